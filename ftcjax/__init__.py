@@ -1,0 +1,30 @@
+"""ftcjax: a differentiable, batched JAX simulator and gain tuner for the finite-time
+backstepping quadrotor controller of Jiang, Lin & Song (IEEE Access 6, 2018).
+
+Quick use::
+
+    import ftcjax
+    cfg = ftcjax.SimConfig(dt=5e-4, duration=20.0)
+    log = ftcjax.rollout(cfg, ftcjax.Gains.paper(), ftcjax.Scenario.case1())
+"""
+
+from . import metrics, numerics, quaternion
+from .controller import PaperState, exponents
+from .controllers import CONTROLLERS, ControllerSpec, OpenLoopGains, get_controller, register_controller
+from .model import hover_state, plant_derivative
+from .params import DisturbanceParams, Gains, NominalCoeffs, PlantParams
+from .references import Reference, ref_eval, ref_position
+from .scenarios import Scenario, batch_size, index, stack
+from .simulate import closed_loop_step, integrate, rollout, rollout_batch, sample_mesh, shard_samples
+from .types import Log, PlantState, SimConfig, tree_cast
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "CONTROLLERS", "ControllerSpec", "DisturbanceParams", "Gains", "Log", "NominalCoeffs",
+    "OpenLoopGains", "PaperState", "PlantParams", "PlantState", "Reference", "Scenario", "SimConfig",
+    "batch_size", "closed_loop_step", "exponents", "get_controller", "hover_state", "index",
+    "integrate", "metrics", "numerics", "plant_derivative", "quaternion", "ref_eval", "ref_position",
+    "register_controller", "rollout", "rollout_batch", "sample_mesh", "shard_samples", "stack",
+    "tree_cast",
+]

@@ -1,0 +1,187 @@
+"""The paper's finite-time backstepping controller (Section III-IV, Eq. 24-43) and its variants.
+
+One implementation serves four variants, chosen by the static ``SimConfig.controller``:
+
+* ``proposed``: everything.
+* ``bs``: alpha1 = 1 (so alpha2 = alpha_c2 = alpha3 = 1), the traditional backstepping / DSC special
+  case of Remark 8; observers and auxiliary systems kept.
+* ``no_do``: observers off, Delta_F_hat = Delta_M_hat = 0 (their states stay at zero).
+* ``no_aux``: auxiliary (anti-windup) systems off, xi_t = xi_M = 0.
+
+The controller sees the full plant state (the paper's VICON + IMU setup) and knows only the
+nominal coefficients (``NominalCoeffs``) and the input limits. Its internal states (observers,
+filters, auxiliary systems) advance by one forward-Euler step per sample dt.
+
+The auxiliary systems are integrated in their cubic coordinates chi = xi^3/3 (Eq. 30, 43; the
+xi-form of Eq. 34 is singular at xi = 0), and xi = cbrt(3 chi).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from . import quaternion as quat
+from .filters import ft_filter_update, quat_filter_update, thrust_direction_rate
+from .numerics import norm_pow, safe_norm, sig, sign_pm, vsig
+from .observer import ObserverState, observer_init, observer_update
+from .params import Gains, NominalCoeffs, PlantParams
+from .references import RefSample
+from .types import PlantState, pytree
+
+__all__ = ["PaperState", "exponents", "paper_init", "paper_step", "PAPER_VARIANTS", "safe_cbrt"]
+
+PAPER_VARIANTS = ("proposed", "bs", "no_do", "no_aux")
+
+
+@pytree
+class PaperState:
+    """Controller state: observers (Eq. 21, 22), filters (Eq. 26, 32, 40), auxiliary states in
+    cubic coordinates (Eq. 30, 43)."""
+
+    obs_V: ObserverState
+    obs_w: ObserverState
+    V_t: jax.Array
+    q_t: jax.Array
+    omega_tf: jax.Array
+    chi_t: jax.Array
+    chi_M: jax.Array
+
+
+def exponents(alpha1):
+    """(alpha2, alpha_c2, alpha3) derived from alpha1 (Eq. 26, 33)."""
+    alpha2 = 2.0 - 1.0 / alpha1
+    alpha_c2 = 2.0 * alpha1 - 1.0
+    alpha3 = (alpha1 + alpha_c2 - 1.0) / alpha_c2
+    return alpha2, alpha_c2, alpha3
+
+
+@jax.custom_jvp
+def safe_cbrt(x):
+    """Real cube root (sign kept); its derivative 1/(3 cbrt(x)^2) is replaced by 0 at x = 0
+    (where it is infinite, hazard H4), so gradients stay finite."""
+    return jnp.cbrt(x)
+
+
+@safe_cbrt.defjvp
+def _safe_cbrt_jvp(primals, tangents):
+    (x,), (dx,) = primals, tangents
+    y = jnp.cbrt(x)
+    nz = y != 0
+    safe_y = jnp.where(nz, y, jnp.ones_like(y))
+    return y, jnp.where(nz, dx / (3.0 * safe_y * safe_y), jnp.zeros_like(dx))
+
+
+def _alpha1(cfg, gains):
+    return 1.0 if cfg.controller == "bs" else gains.alpha1
+
+
+def paper_init(cfg, gains: Gains, coeffs: NominalCoeffs, plant: PlantParams, x0: PlantState,
+               ref0: RefSample) -> PaperState:
+    """Initial controller state (equations.md section 10): filters start at the measured state
+    (V_t = V, q_t = q, omega_tf = 0), observers at x_hat = x and zero disturbance estimates, and
+    xi(0) = ``gains.xi_t0``, ``gains.xi_M0`` (0 for ``no_aux``)."""
+    dtype = x0.vel_w.dtype
+    aux = cfg.controller != "no_aux"
+    chi_t = gains.xi_t0 ** 3 / 3.0 if aux else jnp.zeros((), dtype)
+    chi_M = gains.xi_M0 ** 3 / 3.0 if aux else jnp.zeros(3, dtype)
+    return PaperState(obs_V=observer_init(x0.vel_w), obs_w=observer_init(x0.omega_b),
+                      V_t=x0.vel_w, q_t=x0.quat, omega_tf=jnp.zeros_like(x0.omega_b),
+                      chi_t=jnp.asarray(chi_t, dtype), chi_M=jnp.asarray(chi_M, dtype))
+
+
+def paper_step(cfg, gains: Gains, coeffs: NominalCoeffs, plant: PlantParams, cs: PaperState,
+               x: PlantState, ref: RefSample, t):
+    """One controller sample: the channel commands and the next controller state.
+
+    Args:
+      cfg: SimConfig (static): variant, dt, f_chi_t_sign, sign_eps.
+      gains: Gains.  coeffs: nominal coefficients.  plant: only its input limits are read.
+      cs: controller state.  x: measured plant state.  ref: reference sample.  t: time (unused).
+    Returns:
+      (u_c (4,) commands before saturation, next PaperState, diagnostics dict).
+    """
+    variant = cfg.controller
+    use_do = variant != "no_do"
+    use_aux = variant != "no_aux"
+    dt = cfg.dt
+    g = plant.g
+    dtype = x.vel_w.dtype
+    e3 = jnp.array([0.0, 0.0, 1.0], dtype)
+    a1 = _alpha1(cfg, gains)
+    a2, ac2, a3 = exponents(a1)
+    kt0, Kw0 = coeffs.kt0, coeffs.K_omega0
+    DF_hat = cs.obs_V.d_hat if use_do else jnp.zeros(3, dtype)
+    DM_hat = cs.obs_w.d_hat if use_do else jnp.zeros(3, dtype)
+    xi_t = safe_cbrt(3.0 * cs.chi_t)
+    xi_M = safe_cbrt(3.0 * cs.chi_M)
+
+    # Step 1: position loop.
+    P_e = x.pos_w - ref.pos                                                # Eq. (24)
+    V_d = ref.vel - gains.K_P * vsig(P_e, a1)                              # Eq. (25)
+    V_t_next, dV_t = ft_filter_update(cs.V_t, V_d, gains.K_Vf, a2, dt)     # Eq. (26)
+
+    # Step 2: velocity loop, thrust magnitude and direction.
+    V_e = x.vel_w - cs.V_t                                                 # Eq. (27)
+    U_vc = -g * e3 + dV_t - DF_hat - gains.K_V * vsig(V_e, a2)             # Eq. (28)
+    U_vd = U_vc.at[2].set(jnp.minimum(U_vc[2], -gains.T_bar))              # Eq. (31)
+    n_U = safe_norm(U_vd)                                                  # >= T_bar by (31)
+    u_tc = (n_U + sig(xi_t, 2.0 * a1 - 1.0)) / kt0                         # Eq. (29)
+    R3d = -U_vd / n_U                                                      # Eq. (29)
+
+    # Quaternion filter of the thrust direction.
+    omega_t, gamma = thrust_direction_rate(cs.q_t, R3d, gains.K_gamma, a3, ref.yaw_rate)  # (33)
+    q_t_next = quat_filter_update(cs.q_t, omega_t, dt)                     # Eq. (32)
+
+    # Step 3: attitude loop.
+    q_e = quat.mul(quat.conj(cs.q_t), x.quat)                              # q_e = q_t^-1 (x) q
+    q_ew, q_ev = q_e[0], q_e[1:]
+    omega_ed = -gains.K_q * sign_pm(q_ew) * vsig(q_ev, a1)                 # Eq. (39)
+    omega_d = quat.rotate_inv(q_e, omega_t) + omega_ed                     # Eq. (38)
+    omega_tf_next, domega_tf = ft_filter_update(cs.omega_tf, omega_d, gains.K_omegaf, a2, dt)  # (40)
+
+    # Step 4: angular-rate loop.
+    omega_e = x.omega_b - cs.omega_tf                                      # Eq. (41)
+    U_Mc = (-gains.K_omega * vsig(omega_e, a2) - DM_hat + domega_tf
+            + sig(xi_M, 2.0 * a1 - 1.0))                                   # Eq. (42)
+    u_Mc = U_Mc / Kw0                                                      # Eq. (42)
+    u_c = jnp.concatenate([u_tc[None], u_Mc])
+
+    # Saturation as the plant applies it (Eq. 10): the observers and the auxiliary systems see it.
+    u = jnp.clip(u_c, plant.u_min, plant.u_max)
+    U_t1 = kt0 * (u[0] - u_tc)                                             # Eq. (30)
+    U_M1 = Kw0 * (u[1:] - u_Mc)                                            # Eq. (43)
+
+    # Auxiliary (anti-windup) systems in cubic coordinates.
+    if use_aux:
+        pV = norm_pow(V_e, 2.0 / a1 - 2.0)
+        f_chit = (cfg.f_chi_t_sign * pV * jnp.dot(V_e, R3d) * U_t1
+                  + sig(jnp.abs(U_t1), 1.0 + a1))                           # Eq. (30), A8
+        dchi_t = (-gains.K_chit * sig(xi_t, a1 + 2.0) - gains.K_chitf * f_chit * xi_t
+                  + sig(U_t1, a1) * xi_t * xi_t)                           # Eq. (30)
+        pw = norm_pow(omega_e, 2.0 / a1 - 2.0)
+        f_chiM = pw * omega_e * U_M1 + sig(jnp.abs(U_M1), 1.0 + a1)         # Eq. (43)
+        dchi_M = (-gains.K_chiM * sig(xi_M, a1 + 2.0) - gains.K_chiMf * f_chiM * xi_M
+                  + sig(U_M1, a1) * xi_M * xi_M)                           # Eq. (43)
+        chi_t_next = cs.chi_t + dt * dchi_t
+        chi_M_next = cs.chi_M + dt * dchi_M
+    else:
+        chi_t_next, chi_M_next = cs.chi_t, cs.chi_M
+
+    # Disturbance observers with the saturated inputs (Eq. 14, 21, 22).
+    if use_do:
+        U_V = -quat.rotate(x.quat, e3) * kt0 * u[0]                        # Eq. (14)
+        U_M = Kw0 * u[1:]                                                  # Eq. (14)
+        obs_V = observer_update(cs.obs_V, x.vel_w, U_V + g * e3, gains.K_1d, gains.K_2d, dt,
+                                cfg.sign_eps)                              # Eq. (21)
+        obs_w = observer_update(cs.obs_w, x.omega_b, U_M, gains.K_3d, gains.K_4d, dt,
+                                cfg.sign_eps)                              # Eq. (22)
+    else:
+        obs_V, obs_w = cs.obs_V, cs.obs_w
+
+    nxt = PaperState(obs_V=obs_V, obs_w=obs_w, V_t=V_t_next, q_t=q_t_next,
+                     omega_tf=omega_tf_next, chi_t=chi_t_next, chi_M=chi_M_next)
+    diag = {"Delta_F_hat": DF_hat, "Delta_M_hat": DM_hat, "xi_t": xi_t, "xi_M": xi_M,
+            "gamma": gamma, "q_e_w": q_ew, "omega_d": omega_d, "omega_tf": cs.omega_tf,
+            "V_t": cs.V_t, "q_t": cs.q_t}
+    return u_c, nxt, diag

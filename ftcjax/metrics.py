@@ -1,0 +1,113 @@
+"""Tracking and effort metrics on a Log.
+
+Every function works on one sample's Log (time on axis 0) and on a batched Log (time on axis 1):
+time is always the second-to-last axis of vector fields. Metrics are computed from the logged
+rows (every ``log_every`` steps), so time fractions have that resolution.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from .types import Log
+
+__all__ = ["position_rmse", "rmse_norm", "max_abs_error", "final_abs_error", "steady_abs_error",
+           "sat_fraction", "desaturation_time", "settling_time", "summary", "CHANNELS"]
+
+CHANNELS = ("ut", "uphi", "utheta", "upsi")
+
+
+def _window(log: Log, t_from):
+    """(N,) weights selecting rows with t >= t_from (all rows if None)."""
+    if t_from is None:
+        return jnp.ones_like(log.t)
+    return (log.t >= t_from).astype(log.t.dtype)
+
+
+def _wmean(x, w):
+    """Weighted mean over the time axis (-2) of x (..., N, k) with weights w (..., N)."""
+    return jnp.sum(x * w[..., None], -2) / jnp.maximum(jnp.sum(w, -1), 1.0)[..., None]
+
+
+def position_rmse(log: Log, t_from=None):
+    """(..., 3) per-axis RMS of P - P_d over rows with t >= t_from."""
+    e = log.pos_error
+    return jnp.sqrt(_wmean(e * e, _window(log, t_from)))
+
+
+def rmse_norm(log: Log, t_from=None):
+    """(...) RMS of ||P - P_d||."""
+    e = log.pos_error
+    return jnp.sqrt(_wmean(jnp.sum(e * e, -1, keepdims=True), _window(log, t_from))[..., 0])
+
+
+def max_abs_error(log: Log, t_from=None):
+    """(..., 3) per-axis max |P - P_d| over rows with t >= t_from."""
+    w = _window(log, t_from)
+    return jnp.max(jnp.abs(log.pos_error) * w[..., None], -2)
+
+
+def final_abs_error(log: Log):
+    """(..., 3) |P - P_d| at the last row (t = duration)."""
+    return jnp.abs(log.pos_error[..., -1, :])
+
+
+def steady_abs_error(log: Log, window: float = 5.0):
+    """(..., 3) mean |P - P_d| over the last ``window`` seconds."""
+    t_end = log.t[..., -1:]
+    w = (log.t >= t_end - window - 1e-9).astype(log.t.dtype)
+    return _wmean(jnp.abs(log.pos_error), w)
+
+
+def _saturated(log: Log):
+    return log.u_cmd != log.u_sat
+
+
+def sat_fraction(log: Log):
+    """(..., 4) fraction of logged rows in which each channel (u_t, u_phi, u_theta, u_psi) is
+    saturated (command outside its limits, Eq. 10)."""
+    return jnp.mean(_saturated(log).astype(log.t.dtype), -2)
+
+
+def desaturation_time(log: Log, channel: int = 0):
+    """(...) first time after which the channel stays inside its limits (0 if never saturated;
+    the final time if still saturated at the end)."""
+    s = _saturated(log)[..., channel]
+    n = s.shape[-1]
+    idx = jnp.arange(n)
+    last = jnp.max(jnp.where(s, idx, -1), -1)
+    nxt = jnp.minimum(last + 1, n - 1)
+    return jnp.where(last < 0, jnp.zeros_like(log.t[..., 0]), jnp.take_along_axis(log.t, nxt[..., None], -1)[..., 0])
+
+
+def settling_time(log: Log, tol: float = 0.05):
+    """(...) first time after which ||P - P_d|| stays below ``tol`` m (the final time if never)."""
+    e = jnp.linalg.norm(log.pos_error, axis=-1)
+    out = e > tol
+    n = out.shape[-1]
+    last = jnp.max(jnp.where(out, jnp.arange(n), -1), -1)
+    nxt = jnp.minimum(last + 1, n - 1)
+    return jnp.where(last < 0, jnp.zeros_like(log.t[..., 0]), jnp.take_along_axis(log.t, nxt[..., None], -1)[..., 0])
+
+
+def summary(log: Log, steady_window: float = 5.0) -> dict:
+    """The results.json schema for one sample: plain Python numbers and lists."""
+    import numpy as np
+
+    def lst(x):
+        return np.asarray(x).tolist()
+
+    sf = np.asarray(sat_fraction(log))
+    return {
+        "rmse": lst(position_rmse(log)),
+        "rmse_norm": float(rmse_norm(log)),
+        "final_abs_error": lst(final_abs_error(log)),
+        "steady_abs_error": lst(steady_abs_error(log, steady_window)),
+        "max_abs_error": lst(max_abs_error(log)),
+        "sat_fraction": {c: float(v) for c, v in zip(CHANNELS, sf)},
+        "desaturation_time": float(desaturation_time(log)),
+        "settling_time": float(settling_time(log)),
+        "diverged": bool(log.diverged),
+        "finite": bool(np.all(np.isfinite(np.asarray(log.state.pos_w)))
+                       and np.all(np.isfinite(np.asarray(log.u_cmd)))),
+    }

@@ -1,0 +1,93 @@
+"""Scenarios: everything about one simulated flight except the controller's gains.
+
+A ``Scenario`` bundles the true plant, the disturbances, the reference, the initial state and the
+nominal coefficients the controller is told. ``Scenario.case1()``, ``.case2()`` and ``.circle()``
+are the paper's settings. ``stack`` turns a list of scenarios into a batch (leading sample axis).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .model import hover_state
+from .params import DisturbanceParams, NominalCoeffs, PlantParams
+from .references import Reference
+from .types import PlantState, pytree
+
+__all__ = ["Scenario", "stack", "batch_size", "index"]
+
+
+@pytree
+class Scenario:
+    plant: PlantParams
+    dist: DisturbanceParams
+    ref: Reference
+    x0: PlantState
+    coeffs: NominalCoeffs
+
+    @classmethod
+    def case1(cls, dtype=None):
+        """Section V Case 1: step to [10, 10, -5] m from rest at the origin, wind step (5, 5, 0)
+        m/s at 8 s with drag, CoM offset (literal Eq. 67), plant of equations.md section 9."""
+        plant = PlantParams.paper(dtype)
+        return cls(plant=plant, dist=DisturbanceParams.paper(dtype), ref=Reference.step(dtype=dtype),
+                   x0=hover_state(plant), coeffs=NominalCoeffs.paper(dtype))
+
+    @classmethod
+    def case2(cls, dtype=None):
+        """Section V Case 2: take-off and figure-eight (Eq. 69) under the same disturbances."""
+        plant = PlantParams.paper(dtype)
+        return cls(plant=plant, dist=DisturbanceParams.paper(dtype), ref=Reference.figure8(dtype),
+                   x0=hover_state(plant), coeffs=NominalCoeffs.paper(dtype))
+
+    @classmethod
+    def circle(cls, dtype=None):
+        """Section VI experiment: climb, hover, circle (Eq. 70) with the experiment's identified
+        coefficients on the 550 g plant of ``PlantParams.experiment``. Still air (drag on the
+        vehicle's own speed, no wind) and a 1 cm CoM offset stand in for the lab."""
+        plant = PlantParams.experiment(dtype)
+        d = DisturbanceParams.paper(dtype)
+        z3 = jnp.zeros_like(d.wind_w)
+        dist = d.replace(wind_w=z3, P_C=jnp.asarray([0.01, 0.01, 0.0], d.P_C.dtype))
+        return cls(plant=plant, dist=dist, ref=Reference.circle(dtype), x0=hover_state(plant),
+                   coeffs=NominalCoeffs.experiment(dtype))
+
+    def validate(self, nb: int = 0):
+        """Check shapes and (concrete) values; ``nb`` leading axes are sample axes."""
+        if nb:
+            batch_size(self)
+        self.plant.validate(nb)
+        self.dist.validate(nb)
+        self.ref.validate(nb)
+        self.coeffs.validate(nb)
+        for name, shape in (("pos_w", (3,)), ("vel_w", (3,)), ("quat", (4,)), ("omega_b", (3,)),
+                            ("u_a", (4,))):
+            if tuple(np.shape(getattr(self.x0, name)))[nb:] != shape:
+                raise ValueError(f"Scenario.x0.{name} must have shape {shape}, "
+                                 f"got {tuple(np.shape(getattr(self.x0, name)))}")
+        return self
+
+    @property
+    def dtype(self):
+        return jnp.asarray(self.x0.pos_w).dtype
+
+
+def stack(items):
+    """Stack pytrees (scenarios, gains) along a new leading sample axis."""
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *items)
+
+
+def batch_size(tree) -> int:
+    """Size of the leading axis shared by every leaf; ValueError if they disagree."""
+    sizes = {int(np.shape(l)[0]) if np.ndim(l) else None for l in jax.tree_util.tree_leaves(tree)}
+    if None in sizes or len(sizes) != 1:
+        raise ValueError(f"every leaf must have the same leading sample axis, got sizes {sorted(s for s in sizes if s is not None)}"
+                         + (" and scalars" if None in sizes else ""))
+    return sizes.pop()
+
+
+def index(tree, i):
+    """The i-th sample of a batched pytree."""
+    return jax.tree_util.tree_map(lambda l: l[i], tree)

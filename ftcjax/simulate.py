@@ -1,0 +1,283 @@
+"""The closed-loop engine: one step, the rollout over time (``lax.scan``), batched (``vmap``)
+and sharded over devices (``jax.sharding``) along the sample axis.
+
+One closed-loop step, for one sample (design.md, "The data flow"):
+
+    reference(t) -> controller(measured state, controller state, gains, nominal coeffs)
+                 -> saturation (Eq. 10) -> motor commands (Eq. 11) -> motor lag (Eq. 68)
+                 -> plant dynamics + disturbances (Eq. 1, 8, 64-67), integrated over dt
+
+The controller is sampled every ``dt`` and its output held (zero-order hold) while the plant is
+integrated with RK4 (default) or forward Euler over the same dt; quaternions are renormalised
+after each step. A sample whose state leaves the valid region (``SimConfig.diverge_*``) or stops
+being finite is flagged and frozen from then on, so it can never turn a batch statistic into NaN.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from . import quaternion as quat
+from .controllers import get_controller, CONTROLLERS
+from .disturbances import COM_MODELS
+from .model import plant_derivative, saturate
+from .references import ref_eval
+from .scenarios import Scenario, batch_size
+from .types import Log, PlantState, SimConfig
+
+__all__ = ["rollout", "rollout_batch", "validate_config", "integrate", "closed_loop_step",
+           "sample_mesh", "shard_samples", "INTEGRATORS"]
+
+INTEGRATORS = ("rk4", "euler")
+
+
+# --------------------------------------------------------------------------------------------
+# Validation at the API boundary (before anything is traced).
+
+def validate_config(cfg: SimConfig) -> SimConfig:
+    """Raise ValueError naming the offending field and its valid range."""
+    if not isinstance(cfg, SimConfig):
+        raise ValueError(f"cfg must be a SimConfig, got {type(cfg).__name__}")
+    if not (isinstance(cfg.dt, (int, float)) and math.isfinite(cfg.dt) and cfg.dt > 0):
+        raise ValueError(f"SimConfig.dt must be a finite number > 0 (seconds), got {cfg.dt!r}")
+    if not (isinstance(cfg.duration, (int, float)) and math.isfinite(cfg.duration) and cfg.duration > 0):
+        raise ValueError(f"SimConfig.duration must be a finite number > 0 (seconds), got {cfg.duration!r}")
+    n = cfg.duration / cfg.dt
+    if abs(n - round(n)) > 1e-6 * max(1.0, n):
+        raise ValueError(f"SimConfig.duration must be a whole multiple of dt; got duration={cfg.duration}, "
+                         f"dt={cfg.dt} (ratio {n})")
+    if not (isinstance(cfg.log_every, int) and cfg.log_every >= 1):
+        raise ValueError(f"SimConfig.log_every must be an int >= 1, got {cfg.log_every!r}")
+    if cfg.n_steps % cfg.log_every:
+        raise ValueError(f"SimConfig.log_every must divide the number of steps {cfg.n_steps}, "
+                         f"got {cfg.log_every}")
+    if cfg.integrator not in INTEGRATORS:
+        raise ValueError(f"SimConfig.integrator must be one of {INTEGRATORS}, got {cfg.integrator!r}")
+    if cfg.controller not in CONTROLLERS:
+        raise ValueError(f"SimConfig.controller must be one of {sorted(CONTROLLERS)}, got {cfg.controller!r}")
+    if cfg.com_model not in COM_MODELS:
+        raise ValueError(f"SimConfig.com_model must be one of {COM_MODELS}, got {cfg.com_model!r}")
+    if cfg.f_chi_t_sign not in (1, -1):
+        raise ValueError(f"SimConfig.f_chi_t_sign must be +1 or -1, got {cfg.f_chi_t_sign!r}")
+    if not (cfg.sign_eps >= 0):
+        raise ValueError(f"SimConfig.sign_eps must be >= 0, got {cfg.sign_eps!r}")
+    for name in ("diverge_pos_error", "diverge_speed", "diverge_rate"):
+        if not getattr(cfg, name) > 0:
+            raise ValueError(f"SimConfig.{name} must be > 0, got {getattr(cfg, name)!r}")
+    return cfg
+
+
+def _validate_gains(cfg, gains, nb):
+    spec = get_controller(cfg.controller)
+    if not isinstance(gains, spec.gains_cls):
+        raise ValueError(f"gains must be a {spec.gains_cls.__name__} for controller {cfg.controller!r}, "
+                         f"got {type(gains).__name__}")
+    gains.validate(nb)
+
+
+def _check_dtypes(gains, scenario):
+    dts = {jnp.asarray(l).dtype for l in jax.tree_util.tree_leaves((gains, scenario))
+           if jnp.issubdtype(jnp.asarray(l).dtype, jnp.floating)}
+    if len(dts) > 1:
+        raise ValueError(f"gains and scenario must share one floating dtype, got {sorted(map(str, dts))}; "
+                         "use ftcjax.tree_cast")
+
+
+# --------------------------------------------------------------------------------------------
+# Integration.
+
+def _axpy(a, x, y):
+    return jax.tree_util.tree_map(lambda xi, yi: yi + a * xi, x, y)
+
+
+def integrate(f, t, x: PlantState, dt, method: str = "rk4") -> PlantState:
+    """One fixed step of ``dx/dt = f(t, x)`` (RK4 or forward Euler), quaternion renormalised."""
+    if method == "euler":
+        x1 = _axpy(dt, f(t, x), x)
+    elif method == "rk4":
+        k1 = f(t, x)
+        k2 = f(t + 0.5 * dt, _axpy(0.5 * dt, k1, x))
+        k3 = f(t + 0.5 * dt, _axpy(0.5 * dt, k2, x))
+        k4 = f(t + dt, _axpy(dt, k3, x))
+        incr = jax.tree_util.tree_map(lambda a, b, c, d: (a + 2.0 * b + 2.0 * c + d) / 6.0, k1, k2, k3, k4)
+        x1 = _axpy(dt, incr, x)
+    else:
+        raise ValueError(f"method must be one of {INTEGRATORS}, got {method!r}")
+    return x1.replace(quat=quat.normalize(x1.quat))
+
+
+# --------------------------------------------------------------------------------------------
+# The closed loop.
+
+def _tree_select(pred, a, b):
+    return jax.tree_util.tree_map(lambda x, y: jnp.where(pred, x, y), a, b)
+
+
+def _all_finite(tree):
+    leaves = [jnp.all(jnp.isfinite(l)) for l in jax.tree_util.tree_leaves(tree)
+              if jnp.issubdtype(l.dtype, jnp.floating)]
+    return functools.reduce(jnp.logical_and, leaves, jnp.asarray(True))
+
+
+def closed_loop_step(cfg: SimConfig, gains, sc: Scenario, carry, k):
+    """One closed-loop step at t = k dt for one sample.
+
+    carry = (plant state, controller state, diverged flag). Returns (next carry, record) where
+    the record holds the values at time t (before the step).
+    """
+    spec = get_controller(cfg.controller)
+    x, cs, div = carry
+    dtype = x.vel_w.dtype
+    t = jnp.asarray(k, dtype) * jnp.asarray(cfg.dt, dtype)
+    ref = ref_eval(sc.ref, t)
+    u_c, cs_next, diag = spec.step(cfg, gains, sc.coeffs, sc.plant, cs, x, ref, t)
+    u = saturate(u_c, sc.plant.u_min, sc.plant.u_max)                  # Eq. (10)
+
+    def f(tt, xx):
+        return plant_derivative(tt, xx, u, sc.plant, sc.dist, cfg.com_model, cfg.motor_clip)
+
+    x_next = integrate(f, t, x, jnp.asarray(cfg.dt, dtype), cfg.integrator)
+    bad = ~(_all_finite(x_next) & _all_finite(cs_next))
+    bad |= jnp.linalg.norm(jnp.where(bad, 0.0, x_next.pos_w - ref.pos)) > cfg.diverge_pos_error
+    bad |= jnp.linalg.norm(jnp.where(bad, 0.0, x_next.vel_w)) > cfg.diverge_speed
+    bad |= jnp.linalg.norm(jnp.where(bad, 0.0, x_next.omega_b)) > cfg.diverge_rate
+    div_next = div | bad
+    x_next = _tree_select(div_next, x, x_next)
+    cs_next = _tree_select(div_next, cs, cs_next)
+    rec = (t, x, ref.pos, ref.vel, u_c, u, diag, div)
+    return (x_next, cs_next, div_next), rec
+
+
+def _rollout_impl(cfg: SimConfig, gains, sc: Scenario) -> Log:
+    spec = get_controller(cfg.controller)
+    L = cfg.log_every
+    n_blocks = cfg.n_steps // L
+    dtype = sc.x0.vel_w.dtype
+    ref0 = ref_eval(sc.ref, jnp.zeros((), dtype))
+    cs0 = spec.init(cfg, gains, sc.coeffs, sc.plant, sc.x0, ref0)
+    carry0 = (sc.x0, cs0, jnp.asarray(False))
+    step = functools.partial(closed_loop_step, cfg, gains, sc)
+
+    def block(carry, kb):
+        k0 = kb * L
+        carry, rec = step(carry, k0)
+        if L > 1:
+            carry = jax.lax.fori_loop(1, L, lambda i, c: step(c, k0 + i)[0], carry)
+        return carry, rec
+
+    if cfg.remat:
+        block = jax.checkpoint(block)
+    carry, recs = jax.lax.scan(block, carry0, jnp.arange(n_blocks, dtype=jnp.int32))
+    # The final row, at t = duration: the controller's output there, no further step.
+    _, last = step(carry, jnp.asarray(cfg.n_steps, jnp.int32))
+    recs = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b[None]], 0), recs, last)
+    t, x, ref_pos, ref_vel, u_c, u, diag, div_t = recs
+    return Log(t=t, state=x, ref_pos=ref_pos, ref_vel=ref_vel, u_cmd=u_c, u_sat=u, ctrl=diag,
+               diverged=carry[2], diverged_t=div_t)
+
+
+_rollout_jit = jax.jit(_rollout_impl, static_argnums=0)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 3))
+def _rollout_batch_jit(cfg, gains, scenarios, gains_batched):
+    in_axes = (0 if gains_batched else None, 0)
+    return jax.vmap(functools.partial(_rollout_impl, cfg), in_axes=in_axes)(gains, scenarios)
+
+
+def rollout(cfg: SimConfig, gains, scenario: Scenario) -> Log:
+    """Simulate one sample. Jitted (``cfg`` static); differentiable w.r.t. gains and scenario.
+
+    Args:
+      cfg: static SimConfig.
+      gains: the controller's gains pytree (``Gains`` for the paper's variants).
+      scenario: one Scenario (no sample axis).
+    Returns:
+      Log with time on axis 0, ``cfg.n_log`` rows.
+    """
+    validate_config(cfg)
+    _validate_gains(cfg, gains, 0)
+    scenario.validate(0)
+    _check_dtypes(gains, scenario)
+    return _rollout_jit(cfg, gains, scenario)
+
+
+# --------------------------------------------------------------------------------------------
+# Devices.
+
+def sample_mesh(devices=None) -> Mesh:
+    """A 1-D mesh named ``"samples"`` over all (or the given) devices, every host included."""
+    devs = np.asarray(jax.devices() if devices is None else devices)
+    return Mesh(devs, ("samples",))
+
+
+def shard_samples(tree, mesh: Mesh | None = None):
+    """Place a batched pytree with its leading axis split over the mesh.
+
+    Works on one host and on many (``jax.distributed.initialize()``): every process passes the
+    same full batch (e.g. drawn from the same seed) and keeps only its devices' slices. The
+    leading axis must be a multiple of the device count.
+    """
+    mesh = sample_mesh() if mesh is None else mesh
+
+    def put(x):
+        x = np.asarray(x)
+        sh = NamedSharding(mesh, PartitionSpec("samples", *([None] * (x.ndim - 1))))
+        return jax.make_array_from_callback(x.shape, sh, lambda idx: x[idx])
+
+    return jax.tree_util.tree_map(put, tree)
+
+
+def _pad(tree, n_to):
+    def pad(x):
+        x = jnp.asarray(x)
+        extra = n_to - x.shape[0]
+        return x if extra == 0 else jnp.concatenate([x, jnp.repeat(x[-1:], extra, 0)], 0)
+
+    return jax.tree_util.tree_map(pad, tree)
+
+
+def _to_host(tree):
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+        return multihost_utils.process_allgather(tree, tiled=True)
+    return tree
+
+
+def rollout_batch(cfg: SimConfig, gains, scenarios: Scenario, *, gains_batched: bool = False,
+                  shard: bool = True) -> Log:
+    """Simulate a batch of scenarios (leading sample axis on every leaf), ``vmap`` over samples.
+
+    Args:
+      cfg: static SimConfig.
+      gains: one gain set shared by every sample, or (``gains_batched=True``) one per sample.
+      scenarios: a batched Scenario (``ftcjax.stack``).
+      shard: split the sample axis over all devices when there are several (the batch is padded
+        to a multiple of the device count and trimmed afterwards).
+    Returns:
+      Log with every field of shape (B, n_log, ...).
+    """
+    validate_config(cfg)
+    _validate_gains(cfg, gains, 1 if gains_batched else 0)
+    scenarios.validate(1)
+    _check_dtypes(gains, scenarios)
+    B = batch_size(scenarios)
+    if gains_batched and batch_size(gains) != B:
+        raise ValueError(f"gains has {batch_size(gains)} samples but scenarios has {B}")
+    n_dev = jax.device_count()
+    if not (shard and n_dev > 1):
+        return _rollout_batch_jit(cfg, gains, scenarios, gains_batched)
+    Bp = -(-B // n_dev) * n_dev
+    mesh = sample_mesh()
+    scenarios = shard_samples(_pad(scenarios, Bp), mesh)
+    if gains_batched:
+        gains = shard_samples(_pad(gains, Bp), mesh)
+    out = _rollout_batch_jit(cfg, gains, scenarios, gains_batched)
+    out = _to_host(out)
+    return jax.tree_util.tree_map(lambda a: a[:B], out)
