@@ -19,6 +19,7 @@ Exponents may be Python floats or traced arrays (``alpha1`` is a tunable gain).
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 __all__ = ["sig", "vsig", "safe_norm", "norm_pow", "safe_div", "unit", "sign_pm"]
@@ -51,16 +52,37 @@ def sig(x, a):
     return jnp.where(nz, jnp.sign(x) * p, x * _one_if_linear(a, x))
 
 
-def safe_norm(x, axis=-1, keepdims=False):
-    """Euclidean norm over ``axis``, scaled against under/overflow; gradient 0 at x = 0."""
-    x = jnp.asarray(x)
-    m = jnp.max(jnp.abs(x), axis=axis, keepdims=True)
+def _scaled_polar(x):
+    """(nonzero mask, norm, unit vector) over the last axis with keepdims, computed from
+    ``y = x / max|x_i|`` so that neither tiny nor huge vectors under/overflow when squared."""
+    m = jnp.max(jnp.abs(x), axis=-1, keepdims=True)
     nz = m > 0
     safe_m = jnp.where(nz, m, jnp.ones_like(m))
     y = x / safe_m
-    n = safe_m * jnp.sqrt(jnp.sum(y * y, axis=axis, keepdims=True))
-    n = jnp.where(nz, n, jnp.zeros_like(n))
-    return n if keepdims else jnp.squeeze(n, axis=axis)
+    s = jnp.sum(y * y, axis=-1, keepdims=True)           # in [1, n] where x != 0
+    r = jnp.sqrt(jnp.where(nz, s, jnp.ones_like(s)))
+    n = jnp.where(nz, safe_m * r, jnp.zeros_like(m))
+    u = jnp.where(nz, y / r, jnp.zeros_like(y))
+    return nz, n, u
+
+
+@jax.custom_jvp
+def _norm(x):
+    return _scaled_polar(x)[1][..., 0]
+
+
+@_norm.defjvp
+def _norm_jvp(primals, tangents):
+    (x,), (dx,) = primals, tangents
+    _, n, u = _scaled_polar(x)
+    return n[..., 0], jnp.sum(u * dx, -1)                  # d||x|| = u . dx (0 at x = 0)
+
+
+def safe_norm(x, axis=-1, keepdims=False):
+    """Euclidean norm over ``axis``, scaled against under/overflow; gradient 0 at x = 0."""
+    x = jnp.moveaxis(jnp.asarray(x), axis, -1)
+    n = _norm(x)
+    return jnp.moveaxis(n[..., None], -1, axis) if keepdims else n
 
 
 def _norm_parts(x):
@@ -70,11 +92,35 @@ def _norm_parts(x):
     return nz, jnp.where(nz, n, jnp.ones_like(n))
 
 
+@jax.custom_jvp
+def _vsig(x, a):
+    nz, n, u = _scaled_polar(x)
+    safe_n = jnp.where(nz, n, jnp.ones_like(n))
+    return jnp.where(nz, safe_n ** a * u, jnp.zeros_like(x))
+
+
+@_vsig.defjvp
+def _vsig_jvp(primals, tangents):
+    x, a = primals
+    dx, da = tangents
+    nz, n, u = _scaled_polar(x)
+    safe_n = jnp.where(nz, n, jnp.ones_like(n))
+    p = safe_n ** a
+    out = jnp.where(nz, p * u, jnp.zeros_like(x))
+    # d vsig = ||x||^(a-1) (dx + (a - 1) u (u . dx)) + vsig log||x|| da   (x != 0)
+    q = p / safe_n
+    t = q * (dx + (a - 1.0) * u * jnp.sum(u * dx, -1, keepdims=True)) + out * jnp.log(safe_n) * da
+    # at x = 0: the derivative of the identity (a = 1), else 0 (infinite or zero true derivative)
+    t0 = dx * _one_if_linear(a, x)
+    return out, jnp.where(nz, t, t0)
+
+
 def vsig(x, a):
     """Multivariable signed power ``||x||^a x/||x||`` over the last axis; 0 at 0.
 
     ``a = 0`` gives the paper's multivariable ``sign(x) = x/||x||`` (0 at 0); ``a = 1`` is the
-    identity.
+    identity. Custom JVP: exact derivative for x != 0, computed without squaring tiny numbers
+    (finite at 1e-30 in float32); at x = 0 the identity for a = 1 and 0 otherwise.
 
     Args:
       x: (..., n) array.
@@ -83,9 +129,7 @@ def vsig(x, a):
       (..., n) array of ``x``'s dtype.
     """
     x = jnp.asarray(x)
-    nz, n = _norm_parts(x)
-    out = (n ** a) * (x / n)
-    return jnp.where(nz, out, x * _one_if_linear(a, x))
+    return _vsig(x, jnp.asarray(a, x.dtype))
 
 
 def unit(x):

@@ -29,7 +29,7 @@ from .disturbances import COM_MODELS
 from .model import plant_derivative, saturate
 from .references import ref_eval
 from .scenarios import Scenario, batch_size
-from .types import Log, PlantState, SimConfig
+from .types import Log, PlantState, SimConfig, tree_cast
 
 __all__ = ["rollout", "rollout_batch", "validate_config", "integrate", "closed_loop_step",
            "sample_mesh", "shard_samples", "INTEGRATORS"]
@@ -87,6 +87,14 @@ def _check_dtypes(gains, scenario):
     if len(dts) > 1:
         raise ValueError(f"gains and scenario must share one floating dtype, got {sorted(map(str, dts))}; "
                          "use ftcjax.tree_cast")
+
+
+def _canonical(gains, scenario):
+    """Check that gains and scenario share one float dtype, and drop weak types (a Python-float
+    leaf such as ``jnp.asarray(5.0)`` would otherwise make jit compile again)."""
+    _check_dtypes(gains, scenario)
+    dtype = jnp.asarray(scenario.x0.pos_w).dtype
+    return tree_cast((gains, scenario), dtype)
 
 
 # --------------------------------------------------------------------------------------------
@@ -185,10 +193,31 @@ def _rollout_impl(cfg: SimConfig, gains, sc: Scenario) -> Log:
 _rollout_jit = jax.jit(_rollout_impl, static_argnums=0)
 
 
-@functools.partial(jax.jit, static_argnums=(0, 3))
-def _rollout_batch_jit(cfg, gains, scenarios, gains_batched):
+def _batch_local(cfg, gains, scenarios, gains_batched, micro_batch):
+    """vmap over samples, in groups of ``micro_batch`` (``lax.map`` over groups)."""
     in_axes = (0 if gains_batched else None, 0)
-    return jax.vmap(functools.partial(_rollout_impl, cfg), in_axes=in_axes)(gains, scenarios)
+    f = jax.vmap(functools.partial(_rollout_impl, cfg), in_axes=in_axes)
+    if not micro_batch:
+        return f(gains, scenarios)
+    B = batch_size(scenarios)
+    split = lambda x: x.reshape((B // micro_batch, micro_batch) + x.shape[1:])  # noqa: E731
+    s2 = jax.tree_util.tree_map(split, scenarios)
+    if gains_batched:
+        out = jax.lax.map(lambda gs: f(*gs), (jax.tree_util.tree_map(split, gains), s2))
+    else:
+        out = jax.lax.map(lambda ss: f(gains, ss), s2)
+    return jax.tree_util.tree_map(lambda x: x.reshape((B,) + x.shape[2:]), out)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 3, 4, 5))
+def _rollout_batch_jit(cfg, gains, scenarios, gains_batched, micro_batch, mesh):
+    local = functools.partial(_batch_local, cfg, gains_batched=gains_batched, micro_batch=micro_batch)
+    if mesh is None:
+        return local(gains, scenarios)
+    spec = PartitionSpec("samples")
+    sharded = jax.shard_map(local, mesh=mesh, in_specs=(spec if gains_batched else PartitionSpec(), spec),
+                            out_specs=spec, check_vma=False)
+    return sharded(gains, scenarios)
 
 
 def rollout(cfg: SimConfig, gains, scenario: Scenario) -> Log:
@@ -204,7 +233,7 @@ def rollout(cfg: SimConfig, gains, scenario: Scenario) -> Log:
     validate_config(cfg)
     _validate_gains(cfg, gains, 0)
     scenario.validate(0)
-    _check_dtypes(gains, scenario)
+    gains, scenario = _canonical(gains, scenario)
     return _rollout_jit(cfg, gains, scenario)
 
 
@@ -250,34 +279,52 @@ def _to_host(tree):
     return tree
 
 
+DEFAULT_MICRO_BATCH = 64
+
+
 def rollout_batch(cfg: SimConfig, gains, scenarios: Scenario, *, gains_batched: bool = False,
-                  shard: bool = True) -> Log:
+                  shard: bool = True, micro_batch: int | None = DEFAULT_MICRO_BATCH) -> Log:
     """Simulate a batch of scenarios (leading sample axis on every leaf), ``vmap`` over samples.
 
     Args:
       cfg: static SimConfig.
       gains: one gain set shared by every sample, or (``gains_batched=True``) one per sample.
       scenarios: a batched Scenario (``ftcjax.stack``).
-      shard: split the sample axis over all devices when there are several (the batch is padded
-        to a multiple of the device count and trimmed afterwards).
+      shard: split the sample axis over all devices when there are several.
+      micro_batch: samples are simulated in vectorised groups of this size (``lax.map`` over
+        groups on each device). A sample's result then depends only on its own inputs and its
+        position modulo ``micro_batch``, never on the batch size or the device count: the same
+        inputs give bitwise-identical results sharded or not, in one chunk or many. (XLA's CPU
+        vectorisation otherwise changes round-off with the batch layout, and the paper's
+        sliding-mode observers amplify round-off.) ``0`` or ``None``: one vmap over the whole
+        per-device batch (fastest on a GPU, reproducible only to round-off).
+      The batch is padded (with copies of its last sample) to a multiple of
+      ``micro_batch x devices`` and trimmed afterwards.
     Returns:
       Log with every field of shape (B, n_log, ...).
     """
     validate_config(cfg)
     _validate_gains(cfg, gains, 1 if gains_batched else 0)
     scenarios.validate(1)
-    _check_dtypes(gains, scenarios)
+    gains, scenarios = _canonical(gains, scenarios)
     B = batch_size(scenarios)
     if gains_batched and batch_size(gains) != B:
         raise ValueError(f"gains has {batch_size(gains)} samples but scenarios has {B}")
-    n_dev = jax.device_count()
-    if not (shard and n_dev > 1):
-        return _rollout_batch_jit(cfg, gains, scenarios, gains_batched)
-    Bp = -(-B // n_dev) * n_dev
-    mesh = sample_mesh()
-    scenarios = shard_samples(_pad(scenarios, Bp), mesh)
-    if gains_batched:
-        gains = shard_samples(_pad(gains, Bp), mesh)
-    out = _rollout_batch_jit(cfg, gains, scenarios, gains_batched)
-    out = _to_host(out)
-    return jax.tree_util.tree_map(lambda a: a[:B], out)
+    if micro_batch is not None and not (isinstance(micro_batch, int) and micro_batch >= 0):
+        raise ValueError(f"micro_batch must be an int >= 0 or None, got {micro_batch!r}")
+    n_dev = jax.device_count() if shard else 1
+    unit = n_dev * (micro_batch or 1)
+    Bp = -(-B // unit) * unit
+    if Bp != B:
+        scenarios = _pad(scenarios, Bp)
+        gains = _pad(gains, Bp) if gains_batched else gains
+    # The same per-device program runs on one device or many (shard_map over a 1-device mesh
+    # too), so that results do not depend on the device count.
+    mesh = sample_mesh(jax.devices()[:n_dev])
+    if n_dev > 1:
+        scenarios = shard_samples(scenarios, mesh)
+        gains = shard_samples(gains, mesh) if gains_batched else gains
+    out = _rollout_batch_jit(cfg, gains, scenarios, gains_batched, micro_batch or 0, mesh)
+    if n_dev > 1:
+        out = _to_host(out)
+    return jax.tree_util.tree_map(lambda a: a[:B], out) if Bp != B else out

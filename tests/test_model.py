@@ -1,0 +1,130 @@
+"""The true plant against independent references: solve_ivp, closed forms, geometry."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+import ftcjax
+from ftcjax import quaternion as Q
+from ftcjax.model import A_a, channels_to_motors, motors_to_channels, plant_derivative, saturate
+from ftcjax.params import DisturbanceParams, PlantParams
+from ftcjax.simulate import integrate
+from ftcjax.types import PlantState
+
+
+def _flat(x: PlantState):
+    return np.concatenate([np.asarray(x.pos_w), np.asarray(x.vel_w), np.asarray(x.quat),
+                           np.asarray(x.omega_b), np.asarray(x.u_a)])
+
+
+def _unflat(y):
+    y = jnp.asarray(y)
+    return PlantState(pos_w=y[0:3], vel_w=y[3:6], quat=y[6:10], omega_b=y[10:13], u_a=y[13:17])
+
+
+def test_allocation_matrix_geometry():
+    A = np.asarray(A_a())
+    np.testing.assert_array_equal(A @ A.T, 4 * np.eye(4))
+    u = jnp.asarray([1.2, 0.1, -0.2, 0.05])
+    np.testing.assert_allclose(motors_to_channels(channels_to_motors(u)), u, atol=1e-15)
+    # Independent derivation: rotors at (x_i, y_i) in FRD (1 FR, 2 FL, 3 RL, 4 RR), thrust along
+    # -z_b; the moment r x F = (-y T, x T, 0) must match A_p A_a's signs (equations.md section 1).
+    pos = np.array([[1, 1], [1, -1], [-1, -1], [-1, 1]], float)  # (x, y) signs
+    for i in range(4):
+        Tm = np.zeros(4)
+        Tm[i] = 1.0
+        roll, pitch = (A @ Tm)[1], (A @ Tm)[2]
+        m = np.cross([pos[i, 0], pos[i, 1], 0.0], [0, 0, -1.0])
+        assert np.sign(roll) == np.sign(m[0]) and np.sign(pitch) == np.sign(m[1])
+
+
+def test_saturation_eq10():
+    lo, hi = jnp.asarray([0.1, -1, -1, -1.0]), jnp.asarray([2.0, 1, 1, 1])
+    np.testing.assert_array_equal(saturate(jnp.asarray([3.0, -2, 0.5, 1.5]), lo, hi), [2.0, -1, 0.5, 1])
+
+
+def _constant_input_problem():
+    plant = PlantParams.paper()
+    dist = DisturbanceParams.paper().replace(t_wind=jnp.asarray(100.0))   # drag on, no wind
+    q0 = Q.from_euler(jnp.asarray([0.1, -0.05, 0.3]))
+    x0 = PlantState(pos_w=jnp.asarray([0.0, 0.0, -1.0]), vel_w=jnp.asarray([1.0, -0.5, 0.2]), quat=q0,
+                    omega_b=jnp.asarray([0.2, -0.1, 0.3]), u_a=jnp.full(4, 0.25))
+    u = jnp.asarray([1.1, 0.002, -0.001, 0.003])
+    f = jax.jit(lambda t, x: plant_derivative(t, x, u, plant, dist))
+    return f, x0
+
+
+def test_open_loop_matches_solve_ivp():
+    f, x0 = _constant_input_problem()
+    T, dt = 5.0, 1e-3
+    ref = solve_ivp(lambda t, y: _flat(f(t, _unflat(y))), (0, T), _flat(x0), method="DOP853",
+                    rtol=1e-10, atol=1e-12)
+    step = jax.jit(lambda x, t: integrate(f, t, x, dt, "rk4"))
+    x = x0
+    for k in range(int(T / dt)):
+        x = step(x, k * dt)
+    # RK4's global error at dt = 1 ms is ~C dt^4 ~ 1e-10 here; the solve_ivp reference is
+    # accurate to ~1e-9 (rtol 1e-10 over states of size ~10), so 1e-6 is the required bound.
+    err = np.abs(_flat(x) - ref.y[:, -1])
+    err[6:10] = np.minimum(err[6:10], np.abs(_flat(x)[6:10] + ref.y[6:10, -1]))
+    assert err.max() < 1e-6, err.max()
+
+
+def test_rk4_order_four():
+    f, x0 = _constant_input_problem()
+    T = 1.0
+    ref = solve_ivp(lambda t, y: _flat(f(t, _unflat(y))), (0, T), _flat(x0), method="DOP853",
+                    rtol=1e-13, atol=1e-14).y[:, -1]
+    errs = []
+    for dt in (0.02, 0.01, 0.005):
+        step = jax.jit(lambda x, t, dt=dt: integrate(f, t, x, dt, "rk4"))
+        x = x0
+        for k in range(int(round(T / dt))):
+            x = step(x, k * dt)
+        errs.append(np.abs(_flat(x) - ref).max())
+    orders = np.log2(np.asarray(errs[:-1]) / np.asarray(errs[1:]))
+    # Halving dt must divide the error by ~16; 3.6-4.4 allows the O(dt^5) terms at these steps.
+    assert np.all((orders > 3.6) & (orders < 4.4)), (errs, orders)
+
+
+def test_euler_order_one():
+    f, x0 = _constant_input_problem()
+    T = 0.5
+    ref = solve_ivp(lambda t, y: _flat(f(t, _unflat(y))), (0, T), _flat(x0), method="DOP853",
+                    rtol=1e-13, atol=1e-14).y[:, -1]
+    errs = []
+    for dt in (0.002, 0.001):
+        step = jax.jit(lambda x, t, dt=dt: integrate(f, t, x, dt, "euler"))
+        x = x0
+        for k in range(int(round(T / dt))):
+            x = step(x, k * dt)
+        errs.append(np.abs(_flat(x) - ref).max())
+    assert 0.8 < np.log2(errs[0] / errs[1]) < 1.2
+
+
+def test_hover_stays_put():
+    plant = PlantParams.paper()
+    sc = ftcjax.Scenario.case1().replace(dist=DisturbanceParams.none(), x0=ftcjax.hover_state(plant))
+    cfg = ftcjax.SimConfig(dt=1e-3, duration=10.0, controller="open_loop", log_every=100)
+    log = ftcjax.rollout(cfg, ftcjax.OpenLoopGains.hover(plant), sc)
+    drift = np.abs(np.asarray(log.state.pos_w)).max()
+    assert drift < 1e-9, drift     # exact balance: only round-off (~1e-15 per step) accumulates
+
+
+def test_free_fall():
+    plant = PlantParams.paper().replace(u_min=jnp.asarray([0.0, -1, -1, -1]))
+    x0 = ftcjax.hover_state(plant).replace(u_a=jnp.zeros(4))
+    sc = ftcjax.Scenario.case1().replace(plant=plant, dist=DisturbanceParams.none(), x0=x0)
+    cfg = ftcjax.SimConfig(dt=1e-3, duration=2.0, controller="open_loop", log_every=10)
+    log = ftcjax.rollout(cfg, ftcjax.OpenLoopGains(u=jnp.zeros(4)), sc)
+    z = np.asarray(log.state.pos_w[:, 2])
+    # z = g t^2 / 2 is a quadratic, integrated exactly by RK4: only round-off remains.
+    np.testing.assert_allclose(z, 0.5 * 9.81 * np.asarray(log.t) ** 2, atol=1e-10)
+    np.testing.assert_allclose(np.asarray(log.state.pos_w[:, :2]), 0.0, atol=1e-15)
+
+
+def test_quaternion_stays_unit_in_closed_loop():
+    cfg = ftcjax.SimConfig(dt=1e-3, duration=2.0, log_every=10)
+    log = ftcjax.rollout(cfg, ftcjax.Gains.paper(), ftcjax.Scenario.case1())
+    np.testing.assert_allclose(np.linalg.norm(np.asarray(log.state.quat), axis=-1), 1.0, atol=1e-14)

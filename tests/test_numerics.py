@@ -1,0 +1,104 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ftcjax.numerics import norm_pow, safe_norm, sig, sign_pm, unit, vsig
+
+EXPONENTS = [0.1, 0.5, 8.0 / 9.0, 0.9, 1.0, 1.5, 2.0]
+
+
+@pytest.mark.parametrize("a", EXPONENTS)
+def test_sig_matches_formula(a):
+    x = np.random.default_rng(0).normal(size=50) * 3
+    np.testing.assert_allclose(sig(jnp.asarray(x), a), np.abs(x) ** a * np.sign(x), rtol=1e-14)
+
+
+@pytest.mark.parametrize("a", [0.0] + EXPONENTS)
+def test_vsig_matches_formula(a):
+    x = np.random.default_rng(1).normal(size=(20, 3))
+    n = np.linalg.norm(x, axis=-1, keepdims=True)
+    np.testing.assert_allclose(vsig(jnp.asarray(x), a), n ** a * x / n, rtol=1e-13)
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+@pytest.mark.parametrize("a", EXPONENTS)
+@pytest.mark.parametrize("x0", [0.0, 1e-30, -1e-30])
+def test_sig_value_and_grad_finite_at_zero(dtype, a, x0):
+    x = jnp.asarray(x0, dtype)
+    v = sig(x, a)
+    gx = jax.grad(sig)(x, a)
+    ga = jax.grad(lambda aa: sig(x, aa))(jnp.asarray(a, dtype))
+    assert v.dtype == dtype and gx.dtype == dtype
+    assert np.isfinite(v) and np.isfinite(gx) and np.isfinite(ga)
+    # exact value where defined. x**a is evaluated as exp(a log x): at |x| = 1e-30, |a log x|
+    # reaches 138, so float32's relative rounding (6e-8) of that product gives up to ~1e-5 in
+    # the result; float64 keeps it at ~3e-14.
+    rtol = 1e-5 if dtype == jnp.float32 else 1e-12
+    # Results below the dtype's range (1e-60 in float32) must underflow to (sub)normal zero.
+    tiny = 2 * float(np.finfo(np.dtype(dtype)).smallest_subnormal)
+    np.testing.assert_allclose(float(v), np.sign(x0) * abs(float(x)) ** a, rtol=rtol, atol=tiny)
+    if x0 == 0.0:
+        assert float(v) == 0.0
+        # derivative at 0: the true one where finite (a >= 1), 0 where it is infinite (a < 1)
+        assert float(gx) == (1.0 if a == 1.0 else 0.0)
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+@pytest.mark.parametrize("a", [0.0] + EXPONENTS)
+@pytest.mark.parametrize("scale", [0.0, 1e-30])
+def test_vsig_value_and_grad_finite_at_zero(dtype, a, scale):
+    x = jnp.asarray([1.0, -0.5, 0.25], dtype) * scale
+    v = vsig(x, a)
+    jac = jax.jacobian(vsig)(x, a)
+    ga = jax.grad(lambda aa: jnp.sum(vsig(x, aa)))(jnp.asarray(a, dtype))
+    assert v.dtype == dtype
+    assert np.all(np.isfinite(v)) and np.all(np.isfinite(jac)) and np.isfinite(ga)
+    if scale == 0.0:
+        assert np.all(np.asarray(v) == 0.0)
+        expect = np.eye(3) if a == 1.0 else np.zeros((3, 3))
+        np.testing.assert_array_equal(np.asarray(jac), expect)
+    else:
+        # 1e-30 does not underflow in float32: the norm is scaled before squaring.
+        xd = np.asarray([1.0, -0.5, 0.25]) * scale
+        n = np.linalg.norm(xd)
+        # float32: see test_sig_value_and_grad_finite_at_zero for the 1e-5 tolerance.
+        tiny = 2 * float(np.finfo(np.dtype(dtype)).smallest_subnormal)
+        np.testing.assert_allclose(np.asarray(v, np.float64), n ** a * xd / n, rtol=1e-5, atol=tiny)
+
+
+@pytest.mark.parametrize("a", [0.5, 0.9, 1.0, 1.9])
+def test_vsig_grad_matches_finite_differences(a):
+    # away from 0 the function is smooth: central differences with h = 1e-6 are accurate to
+    # O(h^2 * |f'''|) ~ 1e-10, so 1e-7 relative leaves a wide margin.
+    x = jnp.asarray([0.3, -0.7, 0.2])
+    jac = np.asarray(jax.jacobian(vsig)(x, a))
+    h = 1e-6
+    fd = np.stack([(np.asarray(vsig(x.at[i].add(h), a)) - np.asarray(vsig(x.at[i].add(-h), a))) / (2 * h)
+                   for i in range(3)], -1)
+    np.testing.assert_allclose(jac, fd, rtol=1e-7, atol=1e-9)
+
+
+def test_safe_norm_and_unit():
+    x = jnp.zeros(3)
+    assert float(safe_norm(x)) == 0.0
+    assert np.all(np.asarray(jax.grad(safe_norm)(x)) == 0.0)
+    assert np.all(np.asarray(unit(x)) == 0.0)
+    y = jnp.asarray([3.0, 4.0, 0.0])
+    assert float(safe_norm(y)) == 5.0
+    np.testing.assert_allclose(jax.grad(safe_norm)(y), [0.6, 0.8, 0.0], rtol=1e-15)
+    # overflow-safe: squaring 1e200 would overflow float64
+    assert np.isclose(float(safe_norm(jnp.asarray([1e200, 1e200, 0.0]))), np.sqrt(2) * 1e200)
+
+
+def test_norm_pow_zero_exponent_is_one():
+    # Hazard H5: the BS variant has exponent 0, where the value must be 1 even at x = 0.
+    assert float(norm_pow(jnp.zeros(3), 0.0)) == 1.0
+    assert float(norm_pow(jnp.zeros(3), 2.0 / 9.0)) == 0.0
+    g = jax.grad(lambda x: norm_pow(x, 2.0 / 9.0))(jnp.zeros(3))
+    assert np.all(np.isfinite(g))
+    np.testing.assert_allclose(float(norm_pow(jnp.asarray([3.0, 4.0, 0.0]), 0.5)), np.sqrt(5.0))
+
+
+def test_sign_pm():
+    np.testing.assert_array_equal(sign_pm(jnp.asarray([-2.0, 0.0, 3.0])), [-1.0, 1.0, 1.0])

@@ -1,0 +1,169 @@
+"""The rollout engine: batching, sharding, compilation caching, dtypes, bad input, divergence."""
+import json
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import ftcjax
+from ftcjax import simulate
+
+CFG = ftcjax.SimConfig(dt=1e-3, duration=1.0, log_every=50)
+
+
+def _batch(n, seed=0):
+    rng = np.random.default_rng(seed)
+    base = ftcjax.Scenario.case2()
+    items = []
+    for i in range(n):
+        p = base.plant.replace(m=jnp.asarray(0.55 * (1 + 0.1 * rng.uniform(-1, 1))))
+        x0 = base.x0.replace(pos_w=jnp.asarray(rng.normal(size=3) * 0.3))
+        items.append(base.replace(plant=p, x0=x0))
+    return ftcjax.stack(items)
+
+
+def test_vmap_equals_single():
+    scs = _batch(4)
+    logs = ftcjax.rollout_batch(CFG, ftcjax.Gains.paper(), scs)
+    assert logs.state.pos_w.shape == (4, CFG.n_log, 3)
+    for i in range(4):
+        one = ftcjax.rollout(CFG, ftcjax.Gains.paper(), ftcjax.index(scs, i))
+        # Scalar and vectorised code round differently (~1e-16); the observers' discontinuous
+        # sign amplifies that round-off, measured at up to 2.5e-5 m after 1 s (float64) on these
+        # ~1 m trajectories: 1e-4 m bounds it while still catching any real difference.
+        np.testing.assert_allclose(logs.state.pos_w[i], one.state.pos_w, rtol=0, atol=1e-4)
+
+
+def test_batch_results_independent_of_batch_size_and_position():
+    # micro-batching makes every sample's arithmetic independent of the batch layout: exact.
+    scs = _batch(8)
+    g = ftcjax.Gains.paper()
+    full = ftcjax.rollout_batch(CFG, g, scs, micro_batch=4)
+    part = ftcjax.rollout_batch(CFG, g, jax.tree_util.tree_map(lambda x: x[4:7], scs), micro_batch=4)
+    np.testing.assert_array_equal(full.state.pos_w[4:7], part.state.pos_w)
+
+
+def test_batched_gains():
+    scs = _batch(3)
+    g = ftcjax.stack([ftcjax.Gains.paper().replace(K_P=jnp.asarray(k)) for k in (0.5, 1.0, 2.0)])
+    logs = ftcjax.rollout_batch(CFG, g, scs, gains_batched=True)
+    one = ftcjax.rollout(CFG, ftcjax.Gains.paper().replace(K_P=jnp.asarray(2.0)), ftcjax.index(scs, 2))
+    np.testing.assert_allclose(logs.state.pos_w[2], one.state.pos_w, atol=1e-4)  # see test_vmap_equals_single
+
+
+def test_no_recompilation_on_new_values():
+    sc = ftcjax.Scenario.case1()
+    ftcjax.rollout(CFG, ftcjax.Gains.paper(), sc)
+    g2 = ftcjax.Gains.paper().replace(K_V=jnp.asarray(5.0), alpha1=jnp.asarray(0.8))
+    sc2 = sc.replace(plant=sc.plant.replace(m=jnp.asarray(0.6)))
+    ftcjax.rollout(CFG, g2, sc2)           # same shapes, dtypes and structure as the first call
+    n = simulate._rollout_jit._cache_size()
+    g3 = g2.replace(K_q=jnp.asarray(20.0))
+    ftcjax.rollout(CFG, g3, sc2.replace(dist=sc2.dist.replace(t_wind=jnp.asarray(0.5))))
+    assert simulate._rollout_jit._cache_size() == n
+
+
+def test_float32_in_float32_out():
+    sc = ftcjax.Scenario.case1(dtype=jnp.float32)
+    g = ftcjax.Gains.paper(dtype=jnp.float32)
+    log = ftcjax.rollout(CFG, g, sc)
+    for leaf in jax.tree_util.tree_leaves(log):
+        if jnp.issubdtype(leaf.dtype, jnp.floating):
+            assert leaf.dtype == jnp.float32
+    assert np.all(np.isfinite(np.asarray(log.state.pos_w)))
+    log64 = ftcjax.rollout(CFG, ftcjax.Gains.paper(), ftcjax.Scenario.case1())
+    # float32 and float64 agree to float32 chatter level on this 1 s transient
+    np.testing.assert_allclose(log.state.pos_w, log64.state.pos_w, atol=1e-3)
+
+
+def test_mixed_dtypes_rejected():
+    with pytest.raises(ValueError, match="dtype"):
+        ftcjax.rollout(CFG, ftcjax.Gains.paper(dtype=jnp.float32), ftcjax.Scenario.case1())
+
+
+@pytest.mark.parametrize("kw,match", [
+    (dict(dt=0.0), "dt"), (dict(dt=-1e-3), "dt"), (dict(duration=0.0), "duration"),
+    (dict(duration=1.00037), "multiple of dt"), (dict(integrator="rk45"), "integrator"),
+    (dict(controller="lqr"), "controller"), (dict(log_every=0), "log_every"),
+    (dict(log_every=7), "log_every"), (dict(com_model="x"), "com_model"),
+    (dict(f_chi_t_sign=0), "f_chi_t_sign"),
+])
+def test_bad_config(kw, match):
+    with pytest.raises(ValueError, match=match):
+        ftcjax.rollout(CFG.replace(**kw), ftcjax.Gains.paper(), ftcjax.Scenario.case1())
+
+
+@pytest.mark.parametrize("change,match", [
+    (lambda s: s.replace(plant=s.plant.replace(m=jnp.asarray(-1.0))), "PlantParams.m"),
+    (lambda s: s.replace(plant=s.plant.replace(J=jnp.asarray([1e-3, -1e-3, 1e-3]))), "PlantParams.J"),
+    (lambda s: s.replace(plant=s.plant.replace(Tr=jnp.asarray(0.0))), "PlantParams.Tr"),
+    (lambda s: s.replace(plant=s.plant.replace(u_min=jnp.asarray([3.0, -1, -1, -1]))), "u_min"),
+    (lambda s: s.replace(plant=s.plant.replace(J=jnp.ones(4))), "shape"),
+    (lambda s: s.replace(x0=s.x0.replace(quat=jnp.ones(3))), "quat"),
+    (lambda s: s.replace(coeffs=s.coeffs.replace(kt0=jnp.asarray(-10.0))), "kt0"),
+])
+def test_bad_scenario(change, match):
+    with pytest.raises(ValueError, match=match):
+        ftcjax.rollout(CFG, ftcjax.Gains.paper(), change(ftcjax.Scenario.case1()))
+
+
+def test_bad_gains():
+    with pytest.raises(ValueError, match="alpha1"):
+        ftcjax.rollout(CFG, ftcjax.Gains.paper().replace(alpha1=jnp.asarray(0.4)), ftcjax.Scenario.case1())
+    with pytest.raises(ValueError, match="K_V"):
+        ftcjax.rollout(CFG, ftcjax.Gains.paper().replace(K_V=jnp.asarray(-4.0)), ftcjax.Scenario.case1())
+    with pytest.raises(ValueError, match="Gains"):
+        ftcjax.rollout(CFG, ftcjax.OpenLoopGains.default(), ftcjax.Scenario.case1())
+    with pytest.raises(ValueError, match="leading sample axis"):
+        ftcjax.rollout_batch(CFG, ftcjax.Gains.paper(), ftcjax.Scenario.case1())
+
+
+def test_divergence_flagged_frozen_and_finite():
+    sc = ftcjax.Scenario.case1()
+    bad = sc.replace(dist=sc.dist.replace(wind_w=jnp.asarray([400.0, 0, 0]), t_wind=jnp.asarray(0.1)))
+    scs = ftcjax.stack([sc, bad])
+    cfg = CFG.replace(duration=2.0)
+    logs = ftcjax.rollout_batch(cfg, ftcjax.Gains.paper(), scs)
+    assert not bool(logs.diverged[0]) and bool(logs.diverged[1])
+    for leaf in jax.tree_util.tree_leaves(logs):
+        if jnp.issubdtype(leaf.dtype, jnp.floating):
+            assert np.all(np.isfinite(np.asarray(leaf)))
+    k = int(np.argmax(np.asarray(logs.diverged_t[1])))
+    np.testing.assert_array_equal(logs.state.pos_w[1, k:], np.broadcast_to(logs.state.pos_w[1, k], logs.state.pos_w[1, k:].shape))
+
+
+SHARD_SCRIPT = r"""
+import json, os, sys
+import jax
+jax.config.update("jax_enable_x64", True)
+import jax.numpy as jnp, numpy as np
+sys.path.insert(0, os.getcwd())
+import ftcjax
+from tests.test_simulate import _batch, CFG
+assert jax.device_count() == 2, jax.devices()
+scs = _batch(5)                      # odd on purpose: padded to 6 and trimmed
+a = ftcjax.rollout_batch(CFG, ftcjax.Gains.paper(), scs, shard=True)
+b = ftcjax.rollout_batch(CFG, ftcjax.Gains.paper(), scs, shard=False)
+print(json.dumps({"n": int(a.state.pos_w.shape[0]),
+                  "diff": float(np.abs(np.asarray(a.state.pos_w) - np.asarray(b.state.pos_w)).max()),
+                  "sharded": len(a.state.pos_w.sharding.device_set) if hasattr(a.state.pos_w, 'sharding') else 0}))
+"""
+
+
+def test_sharded_over_two_host_devices_equals_unsharded():
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_ENABLE_X64="1")
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    out = subprocess.run([sys.executable, "-c", SHARD_SCRIPT], env=env, cwd=root, capture_output=True,
+                         text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-3000:]
+    res = json.loads(out.stdout.strip().splitlines()[-1])
+    assert res["n"] == 5
+    # XLA compiles the partitioned (2-device) program with different fusion than the 1-device
+    # one, so round-off differs (~1e-16) and the observers' sign amplifies it (measured 2.3e-5 m
+    # after 1 s); on one device results are bitwise layout-independent (test above).
+    assert res["diff"] < 1e-4, res
+    assert res["sharded"] == 2
