@@ -1,0 +1,48 @@
+"""Shared command-line plumbing for the experiment scripts (precision, output folder, gains)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+
+def add_common_args(p: argparse.ArgumentParser, default_out: str):
+    p.add_argument("--out", default=default_out, help=f"output folder (default {default_out})")
+    p.add_argument("--float32", action="store_true",
+                   help="run in float32 (default float64: the sliding-mode observers and the stiff "
+                        "anti-windup states are sensitive to precision, equations.md H16)")
+    p.add_argument("--gains", default=None, help="JSON file of tuned gains (Gains.to_json format)")
+    return p
+
+
+def setup_precision(args):
+    """Enable float64 unless --float32; must run before jax computes anything."""
+    import jax
+    jax.config.update("jax_enable_x64", not args.float32)
+    import jax.numpy as jnp
+    return jnp.float32 if args.float32 else jnp.float64
+
+
+def write_json(path, obj):
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    with open(path, "w") as fh:
+        json.dump(obj, fh, indent=2, sort_keys=False)
+
+
+class Progress:
+    """A one-line progress display on stderr: count, elapsed, ETA."""
+
+    def __init__(self, total: int, label: str = ""):
+        self.total, self.label, self.n, self.t0 = total, label, 0, time.time()
+
+    def update(self, k: int = 1, note: str = ""):
+        self.n += k
+        el = time.time() - self.t0
+        eta = el / self.n * (self.total - self.n) if self.n else float("nan")
+        sys.stderr.write(f"\r{self.label} {self.n}/{self.total}  elapsed {el:6.1f}s  ETA {eta:6.1f}s  {note[:60]:<60}")
+        sys.stderr.flush()
+        if self.n >= self.total:
+            sys.stderr.write("\n")
