@@ -320,7 +320,9 @@ def rollout_batch(cfg: SimConfig, gains, scenarios: Scenario, *, gains_batched: 
         gains = _pad(gains, Bp) if gains_batched else gains
     # The same per-device program runs on one device or many (shard_map over a 1-device mesh
     # too), so that results do not depend on the device count.
-    mesh = sample_mesh(jax.devices()[:n_dev])
+    # Without micro-batching on one device: a plain vmap, which also lets jit partition the batch
+    # by the sharding its inputs already carry (e.g. inside a user's jitted gradient).
+    mesh = sample_mesh(jax.devices()[:n_dev]) if (micro_batch or n_dev > 1) else None
     if n_dev > 1:
         scenarios = shard_samples(scenarios, mesh)
         gains = shard_samples(gains, mesh) if gains_batched else gains

@@ -1,0 +1,278 @@
+"""Throughput, compile time, memory and the machine's limit for the full paper closed loop.
+
+    python -m experiments.benchmark --out results/bench
+
+Measures (float32 unless --float64; proposed controller, RK4, motor lag, wind + drag + CoM):
+* forward throughput in sample-steps/s (samples x steps / wall seconds, after compilation, median
+  of repeats) for B = 1, 64, 1024, 4096, 16384, on 1 device and on all host devices
+  (``--xla_force_host_platform_device_count``, one worker process each);
+* the reverse-mode gradient of the tracking loss (mean squared position error) at B = 1024;
+* the first compile time (B = 1024);
+* the peak resident memory of a gradient over 1,024 samples x 20 s at dt = 1 ms (``--memory-steps``);
+* XLA's flop count per sample-step against a measured float32 matmul rate;
+* the NumPy reference (``experiments/reference_numpy.py``) at B = 64 and 4096, in the same run.
+Writes DIR/bench.json and DIR/throughput.png, and prints a table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+
+BATCHES = (1, 64, 1024, 4096, 16384)
+
+
+def _steps_for(B, budget):
+    return int(min(2000, max(100, budget // B)))
+
+
+def _setup(float64):
+    import jax
+    jax.config.update("jax_enable_x64", bool(float64))
+    import jax.numpy as jnp
+    import ftcjax
+    dtype = jnp.float64 if float64 else jnp.float32
+    return jax, jnp, ftcjax, dtype
+
+
+def _scenarios(ftcjax, jnp, jax, dtype, B):
+    import numpy as np
+    sc = ftcjax.Scenario.case2(dtype)
+    rng = np.random.default_rng(0)
+    scs = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (B,) + x.shape), sc)
+    m = jnp.asarray(0.55 * (1 + 0.1 * rng.uniform(-1, 1, B)), dtype)
+    return scs.replace(plant=scs.plant.replace(m=m))
+
+
+def worker_forward(args):
+    jax, jnp, ftcjax, dtype = _setup(args.float64)
+    import numpy as np
+    out = []
+    g = ftcjax.Gains.paper(dtype)
+    for B in args.batches:
+        steps = _steps_for(B, args.budget)
+        cfg = ftcjax.SimConfig(dt=1e-3, duration=steps * 1e-3, log_every=steps)
+        scs = _scenarios(ftcjax, jnp, jax, dtype, B)
+        t0 = time.perf_counter()
+        mb = args.micro_batch if B >= args.micro_batch * jax.device_count() else 0  # no padding of tiny B
+        ftcjax.rollout_batch(cfg, g, scs, micro_batch=mb).t.block_until_ready()
+        first = time.perf_counter() - t0
+        times = []
+        for _ in range(args.repeats):
+            t0 = time.perf_counter()
+            ftcjax.rollout_batch(cfg, g, scs, micro_batch=mb).t.block_until_ready()
+            times.append(time.perf_counter() - t0)
+        t = float(np.median(times))
+        out.append({"B": B, "steps": steps, "devices": jax.device_count(), "seconds": t, "micro_batch": mb,
+                    "sample_steps_per_s": B * steps / t, "first_call_s": first, "compile_s": first - t})
+        print(json.dumps(out[-1]), file=sys.stderr, flush=True)
+    print(json.dumps(out))
+
+
+def _grad_fn(ftcjax, jax, jnp, cfg, scs):
+    def loss(g, s):
+        logs = ftcjax.rollout_batch(cfg, g, s, micro_batch=0, shard=False)
+        return jnp.mean(jnp.sum(logs.pos_error ** 2, -1))
+    gf = jax.jit(jax.grad(loss))
+    return lambda g: gf(g, scs)
+
+
+def worker_grad(args):
+    jax, jnp, ftcjax, dtype = _setup(args.float64)
+    import numpy as np
+    import resource
+    B, steps = args.grad_batch, args.grad_steps
+    cfg = ftcjax.SimConfig(dt=1e-3, duration=steps * 1e-3, log_every=min(steps, 100), remat=True)
+    scs = _scenarios(ftcjax, jnp, jax, dtype, B)
+    if jax.device_count() > 1:      # pre-sharded inputs: jit partitions the vmapped gradient
+        scs = ftcjax.shard_samples(scs)
+    g = ftcjax.Gains.paper(dtype)
+    f = _grad_fn(ftcjax, jax, jnp, cfg, scs)
+    t0 = time.perf_counter()
+    jax.block_until_ready(f(g))
+    first = time.perf_counter() - t0
+    times = []
+    for _ in range(args.repeats if args.repeats_grad is None else args.repeats_grad):
+        t0 = time.perf_counter()
+        gr = f(g)
+        jax.block_until_ready(gr)
+        times.append(time.perf_counter() - t0)
+    t = float(np.median(times))
+    finite = all(bool(np.all(np.isfinite(np.asarray(x)))) for x in jax.tree_util.tree_leaves(gr))
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 ** 2  # KiB -> GiB
+    print(json.dumps({"B": B, "steps": steps, "devices": jax.device_count(), "seconds": t,
+                      "sample_steps_per_s": B * steps / t, "first_call_s": first,
+                      "peak_rss_GiB": rss, "finite": finite}))
+
+
+def worker_flops(args):
+    jax, jnp, ftcjax, dtype = _setup(args.float64)
+    import numpy as np
+    from ftcjax.simulate import closed_loop_step
+    B = 1024
+    scs = _scenarios(ftcjax, jnp, jax, dtype, B)
+    g = ftcjax.Gains.paper(dtype)
+    cfg = ftcjax.SimConfig(dt=1e-3, duration=1.0)
+    spec = ftcjax.get_controller("proposed")
+
+    def one(sc):
+        ref0 = ftcjax.ref_eval(sc.ref, jnp.zeros((), dtype))
+        cs = spec.init(cfg, g, sc.coeffs, sc.plant, sc.x0, ref0)
+        return closed_loop_step(cfg, g, sc, (sc.x0, cs, jnp.asarray(False)), jnp.asarray(3, jnp.int32))[0]
+
+    comp = jax.jit(jax.vmap(one)).lower(scs).compile()
+    ca = comp.cost_analysis()
+    ca = ca[0] if isinstance(ca, (list, tuple)) else ca
+    flops = float(ca.get("flops", float("nan"))) / B
+    # the init's share (a few vector ops) is counted too, so this slightly over-counts one step
+    n = 2048
+    a = jnp.ones((n, n), dtype)
+    mm = jax.jit(lambda x: x @ x)
+    mm(a).block_until_ready()
+    ts = []
+    for _ in range(5):
+        t0 = time.perf_counter()
+        mm(a).block_until_ready()
+        ts.append(time.perf_counter() - t0)
+    peak = 2 * n ** 3 / float(np.min(ts))
+    print(json.dumps({"flops_per_sample_step": flops, "matmul_flops_per_s": peak,
+                      "devices": jax.device_count(), "matmul_n": n}))
+
+
+def worker_numpy(args):
+    import numpy as np
+    jax, jnp, ftcjax, dtype = _setup(True)
+    from experiments.reference_numpy import NumpyClosedLoop, x0_from_ftcjax
+    out = []
+    for B in (64, 4096):
+        scs = _scenarios(ftcjax, jnp, jax, jnp.float64, B)
+        sim = NumpyClosedLoop.from_ftcjax(scs, ftcjax.Gains.paper())
+        x0 = x0_from_ftcjax(scs)
+        steps = 20 if B > 1000 else 200
+        sim.run(x0, 1e-3, 2)
+        t0 = time.perf_counter()
+        sim.run(x0, 1e-3, steps, log_every=steps)
+        t = time.perf_counter() - t0
+        out.append({"B": B, "steps": steps, "seconds": t, "sample_steps_per_s": B * steps / t})
+    print(json.dumps(out))
+
+
+def _spawn(kind, devices, args, extra=()):
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={devices}").strip()
+    cmd = [sys.executable, "-m", "experiments.benchmark", "--worker", kind, "--budget", str(args.budget),
+           "--repeats", str(args.repeats), "--grad-batch", str(args.grad_batch),
+           "--grad-steps", str(args.grad_steps), "--micro-batch", str(args.micro_batch),
+           "--batches", ",".join(map(str, args.batches))] + list(extra)
+    if args.float64:
+        cmd.append("--float64")
+    t0 = time.time()
+    res = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    if res.returncode != 0:
+        raise RuntimeError(f"worker {kind} failed:\n{res.stderr[-4000:]}")
+    sys.stderr.write(f"  [{kind}, {devices} device(s): {time.time() - t0:.0f} s]\n")
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", default="results/bench")
+    p.add_argument("--float64", action="store_true", help="benchmark float64 instead of float32")
+    p.add_argument("--batches", default=",".join(map(str, BATCHES)))
+    p.add_argument("--budget", type=int, default=4_000_000, help="sample-steps per forward timing (default 4e6)")
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--repeats-grad", type=int, default=None)
+    p.add_argument("--grad-batch", type=int, default=1024)
+    p.add_argument("--grad-steps", type=int, default=500)
+    p.add_argument("--memory-steps", type=int, default=20000,
+                   help="horizon of the peak-memory gradient (20000 = 20 s at dt = 1 ms; 0 skips it)")
+    p.add_argument("--micro-batch", type=int, default=64)
+    p.add_argument("--devices", type=int, default=os.cpu_count() or 1, help="'all devices' count (default: cores)")
+    p.add_argument("--worker", default=None, help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    args.batches = [int(b) for b in str(args.batches).split(",")]
+    if args.worker:
+        {"forward": worker_forward, "grad": worker_grad, "flops": worker_flops, "numpy": worker_numpy}[args.worker](args)
+        return
+    os.makedirs(args.out, exist_ok=True)
+    t0 = time.time()
+    res = {"settings": {"dtype": "float64" if args.float64 else "float32", "dt": 1e-3, "controller": "proposed",
+                        "scenario": "case2 (wind, drag, CoM), RK4, motor lag", "micro_batch": args.micro_batch,
+                        "cores": os.cpu_count(), "budget": args.budget, "repeats": args.repeats}}
+    sys.stderr.write("forward throughput...\n")
+    res["forward"] = {str(d): _spawn("forward", d, args) for d in sorted({1, args.devices})}
+    sys.stderr.write("gradient throughput...\n")
+    res["grad"] = {str(d): _spawn("grad", d, args) for d in sorted({1, args.devices})}
+    if args.memory_steps:
+        sys.stderr.write(f"gradient peak memory (1024 x {args.memory_steps} steps)...\n")
+        res["grad_memory"] = _spawn("grad", 1, args, ["--grad-steps", str(args.memory_steps), "--grad-batch", "1024",
+                                                      "--repeats-grad", "1"])
+    sys.stderr.write("flops and machine peak...\n")
+    res["flops"] = _spawn("flops", 1, args)
+    sys.stderr.write("numpy reference...\n")
+    res["numpy"] = _spawn("numpy", 1, args)
+    alld = res["forward"][str(args.devices)]
+    by_b = {r["B"]: r for r in alld}
+    np_by_b = {r["B"]: r for r in res["numpy"]}
+    f = res["flops"]
+    best = max(r["sample_steps_per_s"] for r in alld)
+    res["derived"] = {
+        "speedup_vs_numpy_B64": by_b.get(64, {}).get("sample_steps_per_s", float("nan")) / np_by_b[64]["sample_steps_per_s"],
+        "speedup_vs_numpy_B4096": by_b.get(4096, {}).get("sample_steps_per_s", float("nan")) / np_by_b[4096]["sample_steps_per_s"],
+        "first_compile_s_B1024": next((r["compile_s"] for r in res["forward"]["1"] if r["B"] == 1024), None),
+        "achieved_flops_per_s": best * f["flops_per_sample_step"],
+        "fraction_of_matmul_peak": best * f["flops_per_sample_step"] / (f["matmul_flops_per_s"] * args.devices),
+    }
+    res["targets"] = {
+        "forward_B4096_all_devices >= 5e6": by_b.get(4096, {}).get("sample_steps_per_s"),
+        "numpy_speedup_B4096 >= 10": res["derived"]["speedup_vs_numpy_B4096"],
+        "numpy_speedup_B64 >= 50": res["derived"]["speedup_vs_numpy_B64"],
+        "grad_B1024 >= 1.25e6": res["grad"][str(args.devices)]["sample_steps_per_s"],
+        "grad_memory_GiB <= 3.73 (4 GB)": res.get("grad_memory", {}).get("peak_rss_GiB"),
+        "first_compile_s <= 15": res["derived"]["first_compile_s_B1024"],
+    }
+    res["settings"]["wall_time_s"] = round(time.time() - t0, 1)
+    with open(os.path.join(args.out, "bench.json"), "w") as fh:
+        json.dump(res, fh, indent=2)
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+        fig, ax = plt.subplots(figsize=(6, 4))
+        for d, rows in res["forward"].items():
+            ax.loglog([r["B"] for r in rows], [r["sample_steps_per_s"] for r in rows], "o-", label=f"JAX, {d} device(s)")
+        ax.loglog([r["B"] for r in res["numpy"]], [r["sample_steps_per_s"] for r in res["numpy"]], "s--", label="NumPy reference")
+        ax.axhline(5e6, color="r", lw=0.8, label="target 5e6")
+        ax.set_xlabel("batch size B")
+        ax.set_ylabel("sample-steps / s")
+        ax.set_title(f"closed-loop throughput ({res['settings']['dtype']}, {os.cpu_count()} cores)")
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(os.path.join(args.out, "throughput.png"), dpi=110)
+    except Exception as e:  # figures are a convenience; the JSON is the result
+        sys.stderr.write(f"figure skipped: {e}\n")
+    print(f"\n{'devices':>7} {'B':>6} {'steps':>6} {'sample-steps/s':>15} {'compile s':>9}")
+    for d, rows in res["forward"].items():
+        for r in rows:
+            print(f"{d:>7} {r['B']:>6} {r['steps']:>6} {r['sample_steps_per_s']:>15.3g} {r['compile_s']:>9.1f}")
+    for r in res["numpy"]:
+        print(f"{'numpy':>7} {r['B']:>6} {r['steps']:>6} {r['sample_steps_per_s']:>15.3g}")
+    for d, r in res["grad"].items():
+        print(f"grad, {d} device(s), B={r['B']}: {r['sample_steps_per_s']:.3g} sample-steps/s")
+    if "grad_memory" in res:
+        print(f"grad peak RSS, 1024 x {res['grad_memory']['steps']} steps: {res['grad_memory']['peak_rss_GiB']:.2f} GiB "
+              f"({res['grad_memory']['seconds']:.0f} s)")
+    print(f"flops/sample-step {f['flops_per_sample_step']:.0f}; matmul peak {f['matmul_flops_per_s']:.3g} flop/s per device; "
+          f"fraction reached {res['derived']['fraction_of_matmul_peak']:.3%}")
+    for k, v in res["targets"].items():
+        print(f"  {k}: {v}")
+    print(f"written {args.out}/bench.json ({res['settings']['wall_time_s']} s)")
+
+
+if __name__ == "__main__":
+    main()
