@@ -69,25 +69,24 @@ def sat_fraction(log: Log):
     return jnp.mean(_saturated(log).astype(log.t.dtype), -2)
 
 
+def _time_after_last(flag, t):
+    """(...) the logged time right after the last row where ``flag`` holds (0 if it never holds;
+    the final time if it holds at the end)."""
+    n = flag.shape[-1]
+    last = jnp.max(jnp.where(flag, jnp.arange(n), -1), -1)
+    nxt = jnp.minimum(last + 1, n - 1)
+    return jnp.where(last < 0, jnp.zeros_like(t[..., 0]), jnp.take_along_axis(t, nxt[..., None], -1)[..., 0])
+
+
 def desaturation_time(log: Log, channel: int = 0):
     """(...) first time after which the channel stays inside its limits (0 if never saturated;
     the final time if still saturated at the end)."""
-    s = _saturated(log)[..., channel]
-    n = s.shape[-1]
-    idx = jnp.arange(n)
-    last = jnp.max(jnp.where(s, idx, -1), -1)
-    nxt = jnp.minimum(last + 1, n - 1)
-    return jnp.where(last < 0, jnp.zeros_like(log.t[..., 0]), jnp.take_along_axis(log.t, nxt[..., None], -1)[..., 0])
+    return _time_after_last(_saturated(log)[..., channel], log.t)
 
 
 def settling_time(log: Log, tol: float = 0.05):
     """(...) first time after which ||P - P_d|| stays below ``tol`` m (the final time if never)."""
-    e = jnp.linalg.norm(log.pos_error, axis=-1)
-    out = e > tol
-    n = out.shape[-1]
-    last = jnp.max(jnp.where(out, jnp.arange(n), -1), -1)
-    nxt = jnp.minimum(last + 1, n - 1)
-    return jnp.where(last < 0, jnp.zeros_like(log.t[..., 0]), jnp.take_along_axis(log.t, nxt[..., None], -1)[..., 0])
+    return _time_after_last(jnp.linalg.norm(log.pos_error, axis=-1) > tol, log.t)
 
 
 def summary(log: Log, steady_window: float = 5.0) -> dict:
