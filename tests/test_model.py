@@ -55,34 +55,38 @@ def _constant_input_problem():
     return f, x0
 
 
+def _reference_solution(f, x0, T, rtol, atol):
+    """solve_ivp (DOP853) of the same plant, the state at T as a flat vector."""
+    return solve_ivp(lambda t, y: _flat(f(t, _unflat(y))), (0, T), _flat(x0), method="DOP853",
+                     rtol=rtol, atol=atol).y[:, -1]
+
+
+def _fixed_step(f, x0, T, dt, method):
+    """ftcjax.integrate stepped from 0 to T, the final state as a flat vector."""
+    step = jax.jit(lambda x, t: integrate(f, t, x, dt, method))
+    x = x0
+    for k in range(int(round(T / dt))):
+        x = step(x, k * dt)
+    return _flat(x)
+
+
 def test_open_loop_matches_solve_ivp():
     f, x0 = _constant_input_problem()
     T, dt = 5.0, 1e-3
-    ref = solve_ivp(lambda t, y: _flat(f(t, _unflat(y))), (0, T), _flat(x0), method="DOP853",
-                    rtol=1e-10, atol=1e-12)
-    step = jax.jit(lambda x, t: integrate(f, t, x, dt, "rk4"))
-    x = x0
-    for k in range(int(T / dt)):
-        x = step(x, k * dt)
+    ref = _reference_solution(f, x0, T, 1e-10, 1e-12)
+    x = _fixed_step(f, x0, T, dt, "rk4")
     # RK4's global error at dt = 1 ms is ~C dt^4 ~ 1e-10 here; the solve_ivp reference is
     # accurate to ~1e-9 (rtol 1e-10 over states of size ~10), so 1e-6 is the required bound.
-    err = np.abs(_flat(x) - ref.y[:, -1])
-    err[6:10] = np.minimum(err[6:10], np.abs(_flat(x)[6:10] + ref.y[6:10, -1]))
+    err = np.abs(x - ref)
+    err[6:10] = np.minimum(err[6:10], np.abs(x[6:10] + ref[6:10]))
     assert err.max() < 1e-6, err.max()
 
 
 def test_rk4_order_four():
     f, x0 = _constant_input_problem()
     T = 1.0
-    ref = solve_ivp(lambda t, y: _flat(f(t, _unflat(y))), (0, T), _flat(x0), method="DOP853",
-                    rtol=1e-13, atol=1e-14).y[:, -1]
-    errs = []
-    for dt in (0.02, 0.01, 0.005):
-        step = jax.jit(lambda x, t, dt=dt: integrate(f, t, x, dt, "rk4"))
-        x = x0
-        for k in range(int(round(T / dt))):
-            x = step(x, k * dt)
-        errs.append(np.abs(_flat(x) - ref).max())
+    ref = _reference_solution(f, x0, T, 1e-13, 1e-14)
+    errs = [np.abs(_fixed_step(f, x0, T, dt, "rk4") - ref).max() for dt in (0.02, 0.01, 0.005)]
     orders = np.log2(np.asarray(errs[:-1]) / np.asarray(errs[1:]))
     # Halving dt must divide the error by ~16; 3.6-4.4 allows the O(dt^5) terms at these steps.
     assert np.all((orders > 3.6) & (orders < 4.4)), (errs, orders)
@@ -91,15 +95,8 @@ def test_rk4_order_four():
 def test_euler_order_one():
     f, x0 = _constant_input_problem()
     T = 0.5
-    ref = solve_ivp(lambda t, y: _flat(f(t, _unflat(y))), (0, T), _flat(x0), method="DOP853",
-                    rtol=1e-13, atol=1e-14).y[:, -1]
-    errs = []
-    for dt in (0.002, 0.001):
-        step = jax.jit(lambda x, t, dt=dt: integrate(f, t, x, dt, "euler"))
-        x = x0
-        for k in range(int(round(T / dt))):
-            x = step(x, k * dt)
-        errs.append(np.abs(_flat(x) - ref).max())
+    ref = _reference_solution(f, x0, T, 1e-13, 1e-14)
+    errs = [np.abs(_fixed_step(f, x0, T, dt, "euler") - ref).max() for dt in (0.002, 0.001)]
     assert 0.8 < np.log2(errs[0] / errs[1]) < 1.2
 
 
