@@ -42,7 +42,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .params import Gains, NominalCoeffs, PlantParams, _arr, check_finite_leaves
-from .types import is_concrete, pytree
+from .types import is_concrete, pytree, tree_cast
 
 __all__ = ["StabilityBounds", "StabilityReport", "margins", "check", "smallest_margin",
            "INNER", "OUTER", "OBSERVER", "EXPONENT", "STATES", "TAU"]
@@ -296,6 +296,12 @@ def _leave_one_out(gains, bounds):
     return out
 
 
+def _canon(gains, bounds):
+    """One float dtype (that of alpha1) and no weak types, so that jit compiles once."""
+    dtype = jnp.asarray(gains.alpha1).dtype
+    return tree_cast((gains, bounds), dtype)
+
+
 def margins(gains, bounds=None, state="saturating"):
     """Every margin of Eq. (52), (62), the observer conditions (17) and the exponent conditions.
 
@@ -315,6 +321,7 @@ def margins(gains, bounds=None, state="saturating"):
         bounds = StabilityBounds.full_envelope(gains)
     if is_concrete(gains.alpha1):
         _validate(gains, bounds, state)
+        gains, bounds = _canon(gains, bounds)
     return _margins_impl(gains, bounds, state == "saturating") if not is_concrete(gains.alpha1) \
         else _margins_jit(gains, bounds, state == "saturating")
 
@@ -385,6 +392,8 @@ def check(gains, bounds=None, f_chi_t_sign=-1):
         raise ValueError(f"f_chi_t_sign must be +1 (printed) or -1 (proof-consistent), got {f_chi_t_sign!r}")
     if bounds is None:
         bounds = StabilityBounds.full_envelope(gains)
+    _validate(gains, bounds, "saturating")
+    gains, bounds = _canon(gains, bounds)
     out, failing, loops = {}, [], {}
     loo = None
     for s in STATES:
@@ -436,6 +445,7 @@ def nearest_feasible(gains, bounds=None, target=0.02, free=TUNABLE, state="satur
     if bad:
         raise ValueError(f"free names must be gains > 0 of Gains, got {bad}; valid: {Gains.POSITIVE + Gains.NONNEG}")
     _validate(gains, StabilityBounds.full_envelope(gains) if bounds is None else bounds, state)
+    gains, bounds = _canon(gains, bounds) if bounds is not None else (_canon(gains, gains)[0], None)
     sat = state == "saturating"
     x0 = jnp.log(jnp.stack([jnp.maximum(getattr(gains, n), 1e-12) for n in free]))
 
