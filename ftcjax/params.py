@@ -204,7 +204,8 @@ class Gains:
     """Every gain of the paper's controller (Remark 7), the observer gains, alpha1 and the two
     constants the paper leaves open (T_bar of Eq. 31, the initial auxiliary states).
 
-    alpha1: the fractional power, 1/2 < alpha1 <= 1 (1: the BS special case, Remark 8); the other
+    alpha1: the fractional power, 2/3 < alpha1 <= 1 (1: the BS special case, Remark 8; alpha3 > 0
+      of Eq. 33 is alpha1 > 2/3, docs/stability.md 4.2); the other
       exponents are derived from it: alpha2 = 2 - 1/alpha1, alpha_c2 = 2 alpha1 - 1,
       alpha3 = (alpha1 + alpha_c2 - 1)/alpha_c2.
     K_P, K_V, K_q, K_omega: nominal tracking gains (Eq. 25, 28, 39, 42).
@@ -255,8 +256,9 @@ class Gains:
             shape = (3,) if f.name == "xi_M0" else ()
             _check_shape(f"Gains.{f.name}", getattr(self, f.name), shape, nb)
         a = self.alpha1
-        if is_concrete(a) and not np.all((np.asarray(a) > 0.5) & (np.asarray(a) <= 1.0)):
-            raise ValueError(f"Gains.alpha1 must be in (0.5, 1] (Remark 8), got {np.asarray(a)}")
+        if is_concrete(a) and not np.all((np.asarray(a) > 2.0 / 3.0) & (np.asarray(a) <= 1.0)):
+            raise ValueError(f"Gains.alpha1 must be in (2/3, 1]: Remark 8 asks 1/2 < alpha1 <= 1 and "
+                             f"alpha3 = (3 alpha1 - 2)/(2 alpha1 - 1) > 0 (Eq. 33); got {np.asarray(a)}")
         for name in self.POSITIVE:
             _check_positive(f"Gains.{name}", getattr(self, name))
         for name in self.NONNEG:

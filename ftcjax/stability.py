@@ -50,7 +50,7 @@ __all__ = ["StabilityBounds", "StabilityReport", "margins", "check", "smallest_m
 INNER = ("C_qv", "C_omega_f", "C_omega_e", "C_xi")  # Eq. (52), A13
 OUTER = ("C_Pe", "C_Vef", "C_Ve", "C_xi_t", "C_gamma_e")  # Eq. (62)
 OBSERVER = ("obs_F_k2", "obs_F_k1", "obs_M_k2", "obs_M_k1")  # Eq. (17) for DOs (21), (22)
-EXPONENT = ("alpha1>1/2", "alpha1<=1", "alpha1>2/3")  # Remark 8; docs/stability.md section 4.3
+EXPONENT = ("alpha1>1/2", "alpha1<=1", "alpha3>0")  # Remark 8, Eq. (33); docs/stability.md 4.2
 STATES = ("unsaturated", "saturating")
 TAU = 1e-3  # soft-min temperature on relative margins: the smooth max-min is within TAU*ln(9)
 _NEWTON_ITERS = 12  # per temperature stage
@@ -235,7 +235,8 @@ def _observer(g, b):
 
 def _exponent(g):
     a = g.alpha1
-    return {"alpha1>1/2": (a - 0.5) / 0.5, "alpha1<=1": 1.0 - a, "alpha1>2/3": (a - 2.0 / 3.0) / (1.0 / 3.0)}
+    # alpha3 = (3 alpha1 - 2)/(2 alpha1 - 1) > 0 is alpha1 > 2/3, which section 3.5 needs too
+    return {"alpha1>1/2": (a - 0.5) / 0.5, "alpha1<=1": 1.0 - a, "alpha3>0": (3 * a - 2) / (2 * a - 1)}
 
 
 def _validate(gains, bounds, state):
@@ -411,9 +412,6 @@ def check(gains, bounds=None, f_chi_t_sign=-1):
     failing += [k for k in OBSERVER if not m[k] > 0]
     failing += [k for k in EXPONENT if not (m[k] >= 0 if k == "alpha1<=1" else m[k] > 0)]
     notes = []
-    if float(gains.alpha1) <= 2.0 / 3.0:
-        notes.append("alpha1 <= 2/3: the K_V^2 and K_Vf^2 terms of dU_v,d/dt carry negative powers; "
-                     "the C_Ve, C_Vef, C_gamma_e values are not a guarantee (docs/stability.md 4.3)")
     if f_chi_t_sign == 1:
         notes.append("f_chi_t_sign=+1 (printed Eq. 30): in the saturating state the thrust "
                      "cross term does not cancel (A8); C_Ve/C_xi_t[saturating] assume the "

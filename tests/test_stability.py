@@ -66,8 +66,12 @@ def test_each_condition_can_fail(name, value, condition):
 def test_observer_and_exponent_conditions_can_fail():
     r = st.check(feasible(), st.StabilityBounds.near_hover(c_dF=5.0))  # K_2d = 8 < 2 c_dF
     assert "obs_F_k2" in r.failing and "obs_M_k2" not in r.failing
-    r = st.check(feasible().replace(alpha1=jnp.asarray(0.6)), HOVER)
-    assert "alpha1>2/3" in r.failing and "alpha1>1/2" not in r.failing
+    # alpha1 = 1 (BS) is allowed and holds its exponent conditions; alpha1 <= 2/3 makes alpha3 <= 0
+    # (Eq. 33 singular), which Gains rejects at the boundary.
+    m = st.margins(feasible().replace(alpha1=jnp.asarray(1.0)), HOVER)
+    assert m["alpha1<=1"] == 0.0 and m["alpha3>0"] == 1.0
+    with pytest.raises(ValueError, match="alpha3"):
+        st.margins(feasible().replace(alpha1=jnp.asarray(0.6)))
 
 
 @pytest.mark.parametrize("name, cond, loop", [("K_omega", "C_omega_e", "inner"),
