@@ -121,6 +121,9 @@ class NumpyClosedLoop:
         M = np.stack([pl["kf"] * pl["l1"] * uc[:, 1], pl["kf"] * pl["l2"] * uc[:, 2], pl["kq"] * uc[:, 3]], -1)
         on = (t > d["t_wind"])[:, None]
         Vw = on * (d["wind_w"] + d["gust_amp"] * np.sin(d["gust_freq"] * t + d["gust_phase"]))
+        if d["turb_amp"].shape[-2] > 0:  # Dryden sum of cosines, wind axes -> earth
+            s = np.sum(d["turb_amp"] * np.cos(d["turb_freq"] * t + d["turb_phase"]), axis=-2)
+            Vw = Vw + np.einsum("bij,bj->bi", d["turb_dir"], s)
         vb = _rot_t(q, V - Vw)
         dF = -0.5 * d["rho"][:, None] * d["A_b"] * vb * np.abs(vb)
         dM = pl["kf"][:, None] * np.stack([d["P_C"][:, 1] * uc[:, 1], d["P_C"][:, 0] * uc[:, 2], 0 * T], -1)

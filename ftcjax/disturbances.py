@@ -20,6 +20,7 @@ import jax.numpy as jnp
 
 from . import quaternion as quat
 from .params import DisturbanceParams, PlantParams
+from .turbulence import turbulence_signal
 
 __all__ = ["wind_velocity", "drag_force_b", "com_moment_b", "disturbance_wrench_b", "COM_MODELS"]
 
@@ -27,10 +28,14 @@ COM_MODELS = ("literal", "physical", "none")
 
 
 def wind_velocity(t, dist: DisturbanceParams):
-    """Earth-frame wind velocity at time t (Eq. 65, step at ``t_wind``, plus the gust). (3,)"""
+    """Earth-frame wind velocity at time t (Eq. 65, step at ``t_wind``, plus the gust after onset,
+    plus Dryden turbulence at all times when ``dist.turb_amp`` has n > 0 rows). (3,)"""
     on = (t > dist.t_wind).astype(dist.wind_w.dtype)
     gust = dist.gust_amp * jnp.sin(dist.gust_freq * t + dist.gust_phase)
-    return on * (dist.wind_w + gust)
+    w = on * (dist.wind_w + gust)
+    if dist.turb_amp.shape[-2] > 0:  # static: shape, not value
+        w = w + dist.turb_dir @ turbulence_signal(t, dist.turb_amp, dist.turb_freq, dist.turb_phase)
+    return w
 
 
 def drag_force_b(t, vel_w, q, dist: DisturbanceParams):

@@ -161,6 +161,9 @@ class DisturbanceParams:
     gust_amp:  (3,) amplitude of a sinusoidal gust added to the wind, m/s (0: off).
     gust_freq: (3,) its frequency, rad/s.
     gust_phase:(3,) its phase, rad.
+    turb_amp, turb_freq, turb_phase: (n, 3) Dryden turbulence as a sum of n cosines per wind axis
+      (``turbulence.dryden_components``); n = 0: none. Added to the wind at all times.
+    turb_dir:  (3, 3) wind axes (u along the mean wind, v across, w down) to earth frame.
     """
 
     wind_w: jax.Array
@@ -171,6 +174,22 @@ class DisturbanceParams:
     gust_amp: jax.Array
     gust_freq: jax.Array
     gust_phase: jax.Array
+    turb_amp: jax.Array = None
+    turb_freq: jax.Array = None
+    turb_phase: jax.Array = None
+    turb_dir: jax.Array = None
+
+    def __post_init__(self):
+        # Fill the turbulence defaults only for user construction (pytree unflattening passes
+        # every field, possibly as placeholders that are not arrays).
+        if not hasattr(self.wind_w, "shape") or not hasattr(self.wind_w, "dtype"):
+            return
+        ref = jnp.asarray(self.wind_w)
+        for name in ("turb_amp", "turb_freq", "turb_phase"):
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, jnp.zeros(ref.shape[:-1] + (0, 3), ref.dtype))
+        if self.turb_dir is None:
+            object.__setattr__(self, "turb_dir", jnp.broadcast_to(jnp.eye(3, dtype=ref.dtype), ref.shape[:-1] + (3, 3)))
 
     @classmethod
     def paper(cls, dtype=None):
@@ -193,6 +212,10 @@ class DisturbanceParams:
             _check_shape(f"DisturbanceParams.{name}", getattr(self, name), (), nb)
         for name in ("wind_w", "A_b", "P_C", "gust_amp", "gust_freq", "gust_phase"):
             _check_shape(f"DisturbanceParams.{name}", getattr(self, name), (3,), nb)
+        n = np.shape(self.turb_amp)[nb:nb + 1]
+        for name in ("turb_amp", "turb_freq", "turb_phase"):
+            _check_shape(f"DisturbanceParams.{name}", getattr(self, name), tuple(n) + (3,), nb)
+        _check_shape("DisturbanceParams.turb_dir", self.turb_dir, (3, 3), nb)
         _check_nonneg("DisturbanceParams.rho", self.rho)
         _check_nonneg("DisturbanceParams.A_b", self.A_b)
         check_finite_leaves("DisturbanceParams", self)
