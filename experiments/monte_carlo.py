@@ -40,6 +40,8 @@ def parse(argv=None):
     p.add_argument("--tol", type=float, default=0.5, help="success: final position error below this, m (default 0.5)")
     p.add_argument("--keep-worst", type=int, default=8, help="full trajectories kept for the k worst samples (default 8)")
     p.add_argument("--no-turbulence", action="store_true", help="sample without Dryden turbulence")
+    p.add_argument("--n-turb", type=int, default=None,
+                   help="cosines per axis of the Dryden synthesis (default: ScenarioRanges.paper(), 16)")
     args = p.parse_args(argv)
     for name in ("samples", "chunk", "log_every"):
         if getattr(args, name) < 1:
@@ -72,6 +74,8 @@ def main(argv=None):
         p.error(f"unknown controller(s) {bad}; valid: {', '.join(sorted(ftcjax.CONTROLLERS))}")
     base = (ftcjax.Scenario.case2 if args.scenario == "case2" else ftcjax.Scenario.case1)(dtype)
     ranges = ScenarioRanges.paper()
+    if args.n_turb is not None:
+        ranges = dataclasses.replace(ranges, n_turb=args.n_turb)
     if args.no_turbulence:
         ranges = dataclasses.replace(ranges, n_turb=0)
     os.makedirs(args.out, exist_ok=True)

@@ -59,7 +59,7 @@ class ScenarioRanges:
     gust_freq: tuple = (0.5, 3.0)
     W20: tuple = (0.0, 7.7)
     h: float = 5.0
-    n_turb: int = 24
+    n_turb: int = 16
     com: tuple = (0.04, 0.04, 0.01)
     mass: tuple = (0.85, 1.15)
     inertia: tuple = (0.8, 1.2)

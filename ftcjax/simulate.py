@@ -27,6 +27,7 @@ from . import quaternion as quat
 from .controllers import get_controller, CONTROLLERS
 from .disturbances import COM_MODELS
 from .model import plant_derivative, saturate
+from .turbulence import turbulence_signal
 from .references import ref_eval
 from .scenarios import Scenario, batch_size
 from .types import Log, PlantState, SimConfig, tree_cast
@@ -146,9 +147,17 @@ def closed_loop_step(cfg: SimConfig, gains, sc: Scenario, carry, k):
     ref = ref_eval(sc.ref, t)
     u_c, cs_next, diag = spec.step(cfg, gains, sc.coeffs, sc.plant, cs, x, ref, t)
     u = saturate(u_c, sc.plant.u_min, sc.plant.u_max)                  # Eq. (10)
+    dist = sc.dist
+    if dist.turb_amp.shape[-2] > 1:
+        # Dryden turbulence held over the step (its band ends near 20 V/L ~ 20 rad/s << 1/dt): one
+        # evaluation of the n-cosine sum per step instead of one per integrator stage, written as a
+        # single zero-frequency "cosine" in the earth frame.
+        vt = dist.turb_dir @ turbulence_signal(t, dist.turb_amp, dist.turb_freq, dist.turb_phase)
+        z = jnp.zeros((1, 3), dtype)
+        dist = dist.replace(turb_amp=vt[None], turb_freq=z, turb_phase=z, turb_dir=jnp.eye(3, dtype=dtype))
 
     def f(tt, xx):
-        return plant_derivative(tt, xx, u, sc.plant, sc.dist, cfg.com_model, cfg.motor_clip)
+        return plant_derivative(tt, xx, u, sc.plant, dist, cfg.com_model, cfg.motor_clip)
 
     x_next = integrate(f, t, x, jnp.asarray(cfg.dt, dtype), cfg.integrator)
     bad = ~(_all_finite(x_next) & _all_finite(cs_next))

@@ -1,0 +1,176 @@
+"""Dryden turbulence, the scenario sampler and the Monte Carlo sweep runner."""
+
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import ftcjax
+from ftcjax import sweep
+from ftcjax.sampling import PARAM_NAMES, ScenarioRanges, sample_scenarios
+from ftcjax.turbulence import dryden_components, dryden_psd, low_altitude, turbulence_signal
+
+SIG, L, V = jnp.asarray([1.2, 1.2, 0.8]), jnp.asarray([40.0, 40.0, 5.0]), 5.0
+
+
+def band_integral(sigma, L, V, W, axis):
+    """Closed-form integral of the Dryden PSD over [0, W]: u: (2/pi) atan(X); v, w:
+    (2 atan(X) - X/(1+X^2))/pi, with X = L W / V (partial fractions)."""
+    X = L * W / V
+    return sigma ** 2 * (2 / np.pi * np.arctan(X) if axis == 0 else (2 * np.arctan(X) - X / (1 + X ** 2)) / np.pi)
+
+
+def test_dryden_psd_integrates_to_sigma_squared():
+    w = np.linspace(0, 2000.0, 2_000_001)
+    for ax in range(3):
+        psd = np.asarray(dryden_psd(jnp.asarray(w), SIG[ax], L[ax], V, ax))
+        assert np.isclose(np.trapezoid(psd, w), band_integral(float(SIG[ax]), float(L[ax]), V, 2000.0, ax), rtol=1e-4)
+        assert np.isclose(band_integral(float(SIG[ax]), float(L[ax]), V, 1e9, ax), float(SIG[ax]) ** 2, rtol=1e-6)
+
+
+def test_turbulence_ensemble_variance():
+    """Across 4000 independent keys, Var s(t) at a fixed t equals the PSD's integral over the
+    synthesised band. Monte Carlo error of a variance from 4000 Gaussian draws ~ sqrt(2/4000) = 2.2 %
+    (plus the random-frequency quadrature, < 1 % at n = 64): tolerance 8 %."""
+    keys = jax.random.split(jax.random.PRNGKey(3), 4000)
+    wmax = 20.0 * V / float(jnp.min(L))
+
+    def one(k):
+        a, f, p = dryden_components(k, SIG, L, V, n=64)
+        return turbulence_signal(3.7, a, f, p)
+
+    s = np.asarray(jax.jit(jax.vmap(one))(keys))
+    for ax in range(3):
+        want = band_integral(float(SIG[ax]), float(L[ax]), V, wmax, ax)
+        assert np.isclose(s[:, ax].var(), want, rtol=0.08), (ax, s[:, ax].var(), want)
+
+
+def test_turbulence_spectrum_welch():
+    """One long realisation (n = 400 cosines, 4096 s at 8 Hz): Welch's PSD estimate, averaged over
+    octave bands from 0.4 rad/s (each holding >= 8 of the synthesised lines), matches the Dryden
+    PSD within 25 % (about 30 averaged Welch segments per estimate)."""
+    from scipy.signal import welch
+    a, f, p = dryden_components(jax.random.PRNGKey(0), SIG, L, V, n=400, omega_max=20.0)
+    t = np.arange(0, 4096, 0.125)
+    s = np.asarray(jax.jit(jax.vmap(lambda tt: turbulence_signal(tt, a, f, p)))(jnp.asarray(t)))
+    for ax in (0, 2):
+        fr, P = welch(s[:, ax], fs=8.0, nperseg=2048)
+        w, P = 2 * np.pi * fr, P / (2 * np.pi)          # per Hz -> per rad/s
+        want = np.asarray(dryden_psd(jnp.asarray(w), SIG[ax], L[ax], V, ax))
+        for lo in (0.4, 0.8, 1.6, 3.2, 6.4):  # >= 8 synthesised lines per band (spacing 0.05)
+            sel = (w >= lo) & (w < 2 * lo)
+            assert np.isclose(P[sel].mean(), want[sel].mean(), rtol=0.25), (ax, lo, P[sel].mean(), want[sel].mean())
+
+
+def test_low_altitude_model():
+    sig, Ls = low_altitude(5.0, 7.7)   # 16.4 ft
+    d = 0.177 + 0.000823 * (5 / 0.3048)
+    assert np.isclose(float(sig[2]), 0.77) and np.isclose(float(sig[0]), 0.77 / d ** 0.4)
+    assert np.isclose(float(Ls[2]), 5.0) and np.isclose(float(Ls[0]), 5.0 / d ** 1.2)
+
+
+def test_sampler_reproducible_and_sliceable():
+    a, Pa = sample_scenarios(7, 6)
+    b, Pb = sample_scenarios(7, 2, start=3)
+    np.testing.assert_array_equal(np.asarray(Pa[3:5]), np.asarray(Pb))
+    np.testing.assert_array_equal(np.asarray(a.dist.turb_amp[3:5]), np.asarray(b.dist.turb_amp))
+    c, Pc = sample_scenarios(8, 6)
+    assert not np.allclose(np.asarray(Pa), np.asarray(Pc))
+    assert Pa.shape == (6, len(PARAM_NAMES))
+    r = ScenarioRanges.paper()
+    i = PARAM_NAMES.index
+    assert np.all((Pa[:, i("mass")] >= r.mass[0]) & (Pa[:, i("mass")] <= r.mass[1]))
+    np.testing.assert_allclose(np.asarray(a.plant.m), 0.55 * np.asarray(Pa[:, i("mass")]), rtol=1e-12)
+    np.testing.assert_allclose(np.linalg.norm(np.asarray(a.dist.wind_w), axis=-1), Pa[:, i("wind_speed")], rtol=1e-12)
+    np.testing.assert_allclose(np.linalg.norm(np.asarray(a.x0.quat), axis=-1), 1.0, rtol=1e-12)
+
+
+def test_sampler_none_is_the_base():
+    base = ftcjax.Scenario.case2()
+    s, _ = sample_scenarios(0, 2, base, ScenarioRanges.none())
+    for x, y in zip(jax.tree_util.tree_leaves(ftcjax.index(s, 1)), jax.tree_util.tree_leaves(base)):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=1e-15)
+
+
+def test_sampler_bad_inputs():
+    with pytest.raises(ValueError, match="mass"):
+        sample_scenarios(0, 2, ranges=dataclasses.replace(ScenarioRanges.paper(), mass=(1.2, 0.8)))
+    with pytest.raises(ValueError, match="n must"):
+        sample_scenarios(0, 0)
+    with pytest.raises(ValueError, match="seed"):
+        sample_scenarios(-1, 2)
+    with pytest.raises(ValueError, match="att0"):
+        sample_scenarios(0, 2, ranges=dataclasses.replace(ScenarioRanges.paper(), att0=(2.0, 0.1, 0.1)))
+
+
+CFG = ftcjax.SimConfig(dt=1e-3, duration=1.0, log_every=50)
+
+
+def test_sweep_independent_of_chunk_size():
+    """Micro-batching makes each sample's arithmetic independent of its chunk: bitwise equal."""
+    g = ftcjax.Gains.paper()
+    a = sweep.run_sweep(CFG, g, 6, seed=2, chunk=6, micro_batch=2)
+    b = sweep.run_sweep(CFG, g, 6, seed=2, chunk=4, micro_batch=2)
+    for k in sweep.METRICS + ("diverged",):
+        np.testing.assert_array_equal(a.metrics[k], b.metrics[k])
+    np.testing.assert_array_equal(a.params, b.params)
+    np.testing.assert_array_equal(a.err, b.err)
+
+
+SHARD_SCRIPT = r"""
+import json, jax, numpy as np, ftcjax
+from ftcjax import sweep
+cfg = ftcjax.SimConfig(dt=1e-3, duration=1.0, log_every=50)
+r = sweep.run_sweep(cfg, ftcjax.Gains.paper(), 6, seed=2, chunk=6, micro_batch=2)
+print(json.dumps({"devices": jax.device_count(), **{k: np.asarray(v).tolist() for k, v in r.metrics.items()}}))
+"""
+
+
+def test_sweep_same_on_two_devices():
+    """1 vs 2 host devices: the same samples and metrics. Not bitwise: the partitioned program
+    rounds differently and the observers' sign amplifies round-off to ~1e-5 m over 1 s
+    (test_simulate); metrics agree to 1e-4 m / 1e-3 relative, the flags exactly."""
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_ENABLE_X64="1")
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    out = subprocess.run([sys.executable, "-c", SHARD_SCRIPT], env=env, cwd=root, capture_output=True,
+                         text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-3000:]
+    two = json.loads(out.stdout.strip().splitlines()[-1])
+    assert two["devices"] == 2
+    one = sweep.run_sweep(CFG, ftcjax.Gains.paper(), 6, seed=2, chunk=6, micro_batch=2)
+    for k in ("rmse", "max_error", "final_error", "sat_fraction"):
+        np.testing.assert_allclose(two[k], one.metrics[k], rtol=1e-3, atol=1e-4)
+    np.testing.assert_array_equal(two["diverged"], one.metrics["diverged"])
+
+
+def test_divergence_flagged_and_excluded():
+    """Mass up to 2.6x: above 1.85x the motors cannot lift the vehicle, it falls past the 5 m
+    divergence threshold, is flagged, counted as a failure and left out of the statistics."""
+    cfg = ftcjax.SimConfig(dt=1e-3, duration=3.0, log_every=50, diverge_pos_error=5.0)
+    r = dataclasses.replace(ScenarioRanges.none(), mass=(0.9, 2.6))
+    res = sweep.run_sweep(cfg, ftcjax.Gains.paper(), 8, seed=0, ranges=r, chunk=8,
+                          base=ftcjax.Scenario.case1().replace(ref=ftcjax.Reference.step((0.0, 0.0, -1.0))))
+    mass = res.params[:, PARAM_NAMES.index("mass")]
+    div = res.metrics["diverged"]
+    assert div.any() and not div.all()
+    assert np.all(div[mass > 2.0]) and not np.any(div[mass < 1.5])
+    st = sweep.statistics(res)
+    assert st["n_diverged"] == int(div.sum())
+    assert st["success_rate"] <= 1 - div.mean() + 1e-12
+    flat = [v for m in sweep.METRICS for v in st[m].values()]
+    assert np.all(np.isfinite(flat))
+    assert np.all(np.isfinite(res.err))
+    assert set(res.worst(int(div.sum()))) == set(np.flatnonzero(div))
+
+
+def test_sweep_bad_inputs():
+    with pytest.raises(ValueError, match="chunk"):
+        sweep.run_sweep(CFG, ftcjax.Gains.paper(), 4, chunk=0)
+    with pytest.raises(ValueError, match="success_tol"):
+        sweep.run_sweep(CFG, ftcjax.Gains.paper(), 4, success_tol=0.0)
