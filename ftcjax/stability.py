@@ -259,7 +259,10 @@ def _validate(gains, bounds, state):
 def _margins_impl(gains, bounds, saturating):
     out = {}
     for loop, (fn, names, n) in _LOOPS.items():
-        theta = jax.lax.stop_gradient(_solve_weights(fn, n, gains, bounds, saturating))
+        # The weights are an argmax held fixed (Danskin): solve on stop-gradient inputs, so that
+        # differentiating margins never traces derivatives of the Newton solver itself.
+        sg = jax.lax.stop_gradient
+        theta = _solve_weights(fn, n, sg(gains), sg(bounds), saturating)
         C, gn, gam = fn(gains, bounds, theta, saturating)
         for k in names:
             out[k] = C[k]

@@ -1,0 +1,76 @@
+"""The tuning loss: a Monte Carlo tracking cost over a scenario batch.
+
+Per sample (from the logged rows, time step dt * log_every):
+
+    J = int ||P - P_d||^2 dt                                       (tracking, m^2 s)
+      + w_sat * int sum_i relu(|u_c,i - mid_i| - half_i)^2 dt      (command beyond the limits)
+      + w_effort * int ||u_c - u_hover||^2 dt                      (control effort)
+
+where mid/half are the centre and half-width of each channel's limits (Eq. 10) and u_hover is the
+plant's hover command. The saturation term is the squared excess of the command over its limits,
+a smooth stand-in for "time in saturation" (whose gradient is zero almost everywhere). Defaults
+w_sat = 0.01, w_effort = 1e-3: both a few percent of the tracking term at the paper's gains.
+
+The batch loss is the mean of J over the samples that did not diverge (``mask``), or, with
+``cvar`` = a in (0, 1), the mean of the worst (1 - a) fraction (CVaR_a). Diverged samples are masked
+out (their frozen states are finite, so their gradient is zero, not NaN) and counted.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+import ftcjax
+
+__all__ = ["LossConfig", "per_sample_cost", "batch_loss"]
+
+
+@dataclasses.dataclass(frozen=True)
+class LossConfig:
+    w_sat: float = 0.01
+    w_effort: float = 1e-3
+    cvar: float | None = None
+
+    def validate(self):
+        if self.w_sat < 0 or self.w_effort < 0:
+            raise ValueError(f"w_sat and w_effort must be >= 0, got {self.w_sat}, {self.w_effort}")
+        if self.cvar is not None and not 0.0 < self.cvar < 1.0:
+            raise ValueError(f"cvar must be None or in (0, 1), got {self.cvar}")
+        return self
+
+
+def per_sample_cost(log, scenarios, dt_log, lc: LossConfig):
+    """(B,) cost J of each sample of a batched Log (see module docstring) and its parts."""
+    e2 = jnp.sum(log.pos_error ** 2, -1)                                   # (B, n)
+    lo, hi = scenarios.plant.u_min[:, None, :], scenarios.plant.u_max[:, None, :]
+    mid, half = 0.5 * (hi + lo), 0.5 * (hi - lo)
+    excess = jax.nn.relu(jnp.abs(log.u_cmd - mid) - half)
+    hover = jnp.concatenate([scenarios.plant.hover_throttle[:, None],
+                             jnp.zeros_like(scenarios.plant.u_min[:, 1:])], -1)[:, None, :]
+    track = jnp.sum(e2, -1) * dt_log
+    sat = jnp.sum(excess ** 2, (-1, -2)) * dt_log
+    effort = jnp.sum((log.u_cmd - hover) ** 2, (-1, -2)) * dt_log
+    return track + lc.w_sat * sat + lc.w_effort * effort, dict(track=track, sat=sat, effort=effort)
+
+
+def batch_loss(cfg, gains, scenarios, lc: LossConfig = LossConfig()):
+    """(loss, aux) for one gain set over a batched scenario; jit/grad-able. aux: n_diverged,
+    mean tracking part, mean RMSE (m) over non-diverged samples."""
+    log = ftcjax.rollout_batch(cfg, gains, scenarios, micro_batch=0, shard=False)
+    J, parts = per_sample_cost(log, scenarios, cfg.dt * cfg.log_every, lc)
+    ok = ~log.diverged
+    J = jnp.where(ok, J, 0.0)
+    n_ok = jnp.maximum(jnp.sum(ok), 1)
+    if lc.cvar is None:
+        loss = jnp.sum(J) / n_ok
+    else:
+        B = J.shape[0]
+        k = max(1, int(round((1 - lc.cvar) * B)))
+        loss = jnp.mean(jax.lax.top_k(jnp.where(ok, J, -jnp.inf), k)[0].clip(0.0))
+    rmse = jnp.sqrt(jnp.mean(jnp.sum(log.pos_error ** 2, -1), -1))
+    aux = dict(n_diverged=jnp.sum(~ok), track=jnp.sum(jnp.where(ok, parts["track"], 0.0)) / n_ok,
+               rmse=jnp.sum(jnp.where(ok, rmse, 0.0)) / n_ok)
+    return loss, aux
