@@ -8,7 +8,7 @@ Quick use::
     log = ftcjax.rollout(cfg, ftcjax.Gains.paper(), ftcjax.Scenario.case1())
 """
 
-from . import metrics, numerics, quaternion, stability
+from . import metrics, numerics, quaternion, sampling, stability, sweep, turbulence
 from .controller import PaperState, exponents
 from .controllers import CONTROLLERS, ControllerSpec, OpenLoopGains, get_controller, register_controller
 from .model import hover_state, plant_derivative
@@ -25,6 +25,7 @@ __all__ = [
     "OpenLoopGains", "PaperState", "PlantParams", "PlantState", "Reference", "Scenario", "SimConfig",
     "batch_size", "closed_loop_step", "exponents", "get_controller", "hover_state", "index",
     "integrate", "metrics", "numerics", "plant_derivative", "quaternion", "ref_eval", "ref_position",
-    "register_controller", "rollout", "rollout_batch", "sample_mesh", "shard_samples", "stability", "stack",
+    "register_controller", "rollout", "rollout_batch", "sample_mesh", "sampling", "shard_samples", "stability",
+    "stack", "sweep", "turbulence",
     "tree_cast",
 ]

@@ -1,8 +1,4 @@
 """The rollout engine: batching, sharding, compilation caching, dtypes, bad input, divergence."""
-import json
-import os
-import subprocess
-import sys
 
 import jax
 import jax.numpy as jnp
@@ -10,6 +6,7 @@ import numpy as np
 import pytest
 
 import ftcjax
+from conftest import run_on_two_devices
 from ftcjax import simulate
 
 CFG = ftcjax.SimConfig(dt=1e-3, duration=1.0, log_every=50)
@@ -155,12 +152,7 @@ print(json.dumps({"n": int(a.state.pos_w.shape[0]),
 
 
 def test_sharded_over_two_host_devices_equals_unsharded():
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_ENABLE_X64="1")
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    out = subprocess.run([sys.executable, "-c", SHARD_SCRIPT], env=env, cwd=root, capture_output=True,
-                         text=True, timeout=600)
-    assert out.returncode == 0, out.stderr[-3000:]
-    res = json.loads(out.stdout.strip().splitlines()[-1])
+    res = run_on_two_devices(SHARD_SCRIPT)
     assert res["n"] == 5
     # XLA compiles the partitioned (2-device) program with different fusion than the 1-device
     # one, so round-off differs (~1e-16) and the observers' sign amplifies it (measured 2.3e-5 m

@@ -1,10 +1,6 @@
 """Dryden turbulence, the scenario sampler and the Monte Carlo sweep runner."""
 
 import dataclasses
-import json
-import os
-import subprocess
-import sys
 
 import jax
 import jax.numpy as jnp
@@ -12,6 +8,7 @@ import numpy as np
 import pytest
 
 import ftcjax
+from conftest import run_on_two_devices
 from ftcjax import sweep
 from ftcjax.sampling import PARAM_NAMES, ScenarioRanges, sample_scenarios
 from ftcjax.turbulence import dryden_components, dryden_psd, low_altitude, turbulence_signal
@@ -92,10 +89,16 @@ def test_sampler_reproducible_and_sliceable():
 
 
 def test_sampler_none_is_the_base():
+    """Collapsed ranges: the base plant, reference, coefficients and initial state exactly; the
+    sampled disturbances (wind, CoM offset) are zero, as documented."""
     base = ftcjax.Scenario.case2()
     s, _ = sample_scenarios(0, 2, base, ScenarioRanges.none())
-    for x, y in zip(jax.tree_util.tree_leaves(ftcjax.index(s, 1)), jax.tree_util.tree_leaves(base)):
-        np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=1e-15)
+    s1 = ftcjax.index(s, 1)
+    for part in ("plant", "ref", "coeffs", "x0"):
+        for x, y in zip(jax.tree_util.tree_leaves(getattr(s1, part)), jax.tree_util.tree_leaves(getattr(base, part))):
+            np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=1e-15)
+    assert not np.any(np.asarray(s.dist.wind_w)) and not np.any(np.asarray(s.dist.P_C))
+    assert s.dist.turb_amp.shape == (2, 0, 3)
 
 
 def test_sampler_bad_inputs():
@@ -136,12 +139,7 @@ def test_sweep_same_on_two_devices():
     """1 vs 2 host devices: the same samples and metrics. Not bitwise: the partitioned program
     rounds differently and the observers' sign amplifies round-off to ~1e-5 m over 1 s
     (test_simulate); metrics agree to 1e-4 m / 1e-3 relative, the flags exactly."""
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_ENABLE_X64="1")
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    out = subprocess.run([sys.executable, "-c", SHARD_SCRIPT], env=env, cwd=root, capture_output=True,
-                         text=True, timeout=600)
-    assert out.returncode == 0, out.stderr[-3000:]
-    two = json.loads(out.stdout.strip().splitlines()[-1])
+    two = run_on_two_devices(SHARD_SCRIPT)
     assert two["devices"] == 2
     one = sweep.run_sweep(CFG, ftcjax.Gains.paper(), 6, seed=2, chunk=6, micro_batch=2)
     for k in ("rmse", "max_error", "final_error", "sat_fraction"):
