@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 
 import ftcjax
-from conftest import run_on_two_devices
 from ftcjax import simulate
 
 CFG = ftcjax.SimConfig(dt=1e-3, duration=1.0, log_every=50)
@@ -152,6 +151,7 @@ print(json.dumps({"n": int(a.state.pos_w.shape[0]),
 
 
 def test_sharded_over_two_host_devices_equals_unsharded():
+    from conftest import run_on_two_devices  # not at module level: SHARD_SCRIPT imports this module
     res = run_on_two_devices(SHARD_SCRIPT)
     assert res["n"] == 5
     # XLA compiles the partitioned (2-device) program with different fusion than the 1-device

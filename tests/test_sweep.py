@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 
 import ftcjax
-from conftest import run_on_two_devices
 from ftcjax import sweep
 from ftcjax.sampling import PARAM_NAMES, ScenarioRanges, sample_scenarios
 from ftcjax.turbulence import dryden_components, dryden_psd, low_altitude, turbulence_signal
@@ -139,6 +138,7 @@ def test_sweep_same_on_two_devices():
     """1 vs 2 host devices: the same samples and metrics. Not bitwise: the partitioned program
     rounds differently and the observers' sign amplifies round-off to ~1e-5 m over 1 s
     (test_simulate); metrics agree to 1e-4 m / 1e-3 relative, the flags exactly."""
+    from conftest import run_on_two_devices  # not at module level: SHARD_SCRIPT imports this module
     two = run_on_two_devices(SHARD_SCRIPT)
     assert two["devices"] == 2
     one = sweep.run_sweep(CFG, ftcjax.Gains.paper(), 6, seed=2, chunk=6, micro_batch=2)
