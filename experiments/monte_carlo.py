@@ -102,15 +102,16 @@ def main(argv=None):
               f"RMSE mean {stats['rmse']['mean'] if stats['rmse'] else float('nan'):.4f} m "
               f"p95 {stats['rmse']['p95'] if stats['rmse'] else float('nan'):.4f} m; "
               f"{res.info['wall_s']:.1f} s, {res.info['samples_per_s']:.1f} samples/s", flush=True)
-        idx = list(res.worst(args.keep_worst)) + list(res.quantile_samples().values())
+        worst, quant = list(res.worst(args.keep_worst)), res.quantile_samples()
+        idx = worst + list(quant.values())
         if idx:
             logs = sweep.resimulate(cfg, gains, idx, args.seed, base, ranges)
             np.savez_compressed(os.path.join(args.out, f"worst_{name}.npz"), index=np.asarray(idx),
                                 t=np.asarray(logs.t[0]), pos=np.asarray(logs.state.pos_w),
                                 ref=np.asarray(logs.ref_pos), u_sat=np.asarray(logs.u_sat),
                                 diverged=np.asarray(logs.diverged),
-                                labels=np.asarray([f"worst{i}" for i in range(len(idx) - len(res.quantile_samples()))]
-                                                  + [f"p{q}" for q in res.quantile_samples()]))
+                                labels=np.asarray([f"worst{i}" for i in range(len(worst))]
+                                                  + [f"p{q}" for q in quant]))
     write_json(os.path.join(args.out, "summary.json"), summary)
     np.savez_compressed(os.path.join(args.out, "samples.npz"), param_names=np.asarray(PARAM_NAMES),
                         params=results[names[0]].params,

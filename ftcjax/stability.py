@@ -35,7 +35,6 @@ hypotheses, as in the paper).
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import jax
 import jax.numpy as jnp
