@@ -18,8 +18,28 @@ def add_common_args(p: argparse.ArgumentParser, default_out: str):
     return p
 
 
+CPU_COLLECTIVE_FLAGS = ("--xla_cpu_collective_timeout_seconds=86400",
+                        "--xla_cpu_collective_call_terminate_timeout_seconds=86400")
+
+
+def patient_cpu_collectives():
+    """Lift XLA's CPU collective timeouts (40 s by default) before the backend starts.
+
+    With several host devices (``--xla_force_host_platform_device_count``) on few cores, one
+    device's thread can reach a cross-device gather long after the other (it was descheduled,
+    or the chunk is long); XLA then aborts the process ("Termination timeout for all gather").
+    Must run before jax creates its backend; a flag already in XLA_FLAGS is kept."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    for f in CPU_COLLECTIVE_FLAGS:
+        if f.split("=")[0] not in flags:
+            flags = f"{flags} {f}".strip()
+    os.environ["XLA_FLAGS"] = flags
+
+
 def setup_precision(args):
-    """Enable float64 unless --float32; must run before jax computes anything."""
+    """Enable float64 unless --float32 (and lift the CPU collective timeouts); must run before
+    jax computes anything."""
+    patient_cpu_collectives()
     import jax
     jax.config.update("jax_enable_x64", not args.float32)
     import jax.numpy as jnp

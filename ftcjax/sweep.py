@@ -131,6 +131,10 @@ def run_sweep(cfg: SimConfig, gains, n: int, seed: int = 0, base=None, ranges: S
         m = min(chunk, n - start)
         scs, P = sample_scenarios(seed, m, base, ranges, start=start)
         log = rollout_batch(cfg, gains, scs, micro_batch=micro_batch)
+        # Bring the chunk to the host shard by shard before reducing it: a reduction on the
+        # sharded arrays would be a second multi-device program whose cross-device gather can
+        # stall on an oversubscribed CPU host (XLA's CPU collectives rendezvous with a timeout).
+        log = jax.device_get(log.replace(ctrl={}))
         sm = sample_metrics(log, settle_tol, t_from)
         for k in mets:
             mets[k].append(sm[k])

@@ -386,6 +386,8 @@ def main(argv=None):
         out = args.out
         c = {k: getattr(args, k, DEFAULTS[k]) for k in DEFAULTS}
         _validate(p, c)
+    from experiments.common import patient_cpu_collectives
+    patient_cpu_collectives()
     import jax
     jax.config.update("jax_enable_x64", not c["float32"])
     import ftcjax

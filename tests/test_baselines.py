@@ -1,0 +1,190 @@
+"""Baseline controllers (APM-style, PX4-style, SE(3)): building blocks against independent
+references, closed-loop hover and step recovery, finite gain gradients."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+import ftcjax
+from ftcjax import DisturbanceParams, Reference, Scenario, SimConfig
+from ftcjax import quaternion as quat
+from ftcjax.baselines import common as bc
+
+BASELINES = {"apm": ftcjax.APMGains, "px4": ftcjax.PX4Gains, "se3": ftcjax.SE3Gains}
+
+
+# --- building blocks ------------------------------------------------------------------------
+
+def test_sqrt_controller_linear_then_sqrt_and_smooth():
+    p, lim, dt = 2.0, 3.0, 1e-3
+    lin = lim / p ** 2
+    e = jnp.linspace(-3.0, 3.0, 2001)
+    c = bc.sqrt_controller(e, p, lim, dt)
+    inside = np.abs(np.asarray(e)) <= lin
+    np.testing.assert_allclose(np.asarray(c)[inside], p * np.asarray(e)[inside], rtol=1e-12)
+    out = ~inside
+    # Beyond the linear zone: stopping from speed c at deceleration lim covers c^2/(2 lim), the
+    # error less lin/2 (ArduPilot's definition); closed form, so round-off level tolerance.
+    np.testing.assert_allclose(np.asarray(c)[out] ** 2 / (2 * lim), np.abs(np.asarray(e)[out]) - lin / 2,
+                               rtol=1e-10)
+    # C1 at the switch: one-sided derivatives agree (both p) to the FD truncation, 1e-6.
+    d = jax.vmap(jax.grad(lambda x: bc.sqrt_controller(x, p, lim, dt)))(jnp.array([lin - 1e-9, lin + 1e-9]))
+    np.testing.assert_allclose(np.asarray(d), p, rtol=1e-6)
+    # The vector form shapes the norm and keeps the direction; gradient finite at exactly 0.
+    v = jnp.array([3.0, -4.0])
+    cv = bc.sqrt_controller_vec(v, p, lim, dt)
+    np.testing.assert_allclose(np.linalg.norm(cv), bc.sqrt_controller(5.0, p, lim, dt), rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(cv) / np.linalg.norm(cv), np.asarray(v) / 5.0, rtol=1e-12)
+    J = jax.jacobian(lambda x: bc.sqrt_controller_vec(x, p, lim, dt))(jnp.zeros(2))
+    np.testing.assert_allclose(np.asarray(J), p * np.eye(2))
+
+
+def test_rotation_vector_matches_scipy_and_is_finite_at_identity():
+    rng = np.random.default_rng(0)
+    for rv in [rng.normal(size=3) * s for s in (1e-7, 1e-3, 0.5, 2.0, 3.0)]:
+        r = Rotation.from_rotvec(rv)
+        x, y, z, w = r.as_quat()
+        for sgn in (1.0, -1.0):                       # q and -q are the same rotation
+            got = bc.rotation_vector(sgn * jnp.array([w, x, y, z]))
+            # Series branch below 1e-4 is accurate to O(n^4) ~ 1e-16 relative; atan2 branch exact.
+            np.testing.assert_allclose(np.asarray(got), r.as_rotvec(), rtol=1e-9, atol=1e-15)
+    J = jax.jacobian(bc.rotation_vector)(quat.identity(jnp.float64))
+    assert np.all(np.isfinite(np.asarray(J)))
+    np.testing.assert_allclose(np.asarray(J)[:, 1:], 2.0 * np.eye(3))   # d(2 q_v)/d q_v
+
+
+def test_thrust_to_quat_axis_and_heading():
+    b3 = jnp.array([0.3, -0.2, 0.9])
+    b3 = b3 / jnp.linalg.norm(b3)
+    psi = 0.7
+    q = bc.thrust_to_quat(b3, jnp.asarray(psi))
+    np.testing.assert_allclose(np.linalg.norm(q), 1.0, rtol=1e-12)
+    R = Rotation.from_quat(np.roll(np.asarray(q), -1)).as_matrix()
+    np.testing.assert_allclose(R[:, 2], np.asarray(b3), atol=1e-12)     # body z is the thrust axis
+    # The tilt is applied in the heading frame: a level target returns the pure heading.
+    q0 = bc.thrust_to_quat(jnp.array([0.0, 0.0, 1.0]), jnp.asarray(psi))
+    np.testing.assert_allclose(Rotation.from_quat(np.roll(np.asarray(q0), -1)).as_euler("ZYX")[0], psi,
+                               atol=1e-12)
+
+
+def test_reduced_attitude_weights_only_the_heading():
+    q = quat.from_euler(jnp.array([0.1, -0.2, 0.0]))
+    q_des = quat.from_euler(jnp.array([0.3, 0.1, 0.8]))
+    e3 = jnp.array([0.0, 0.0, 1.0])
+    for w in (0.0, 0.4, 1.0):
+        qd = bc.reduced_attitude_target(q, q_des, w)
+        # The thrust axis is always the desired one (property of the construction).
+        np.testing.assert_allclose(np.asarray(quat.rotate(qd, e3)), np.asarray(quat.rotate(q_des, e3)),
+                                   atol=1e-12)
+    np.testing.assert_allclose(np.abs(np.dot(np.asarray(bc.reduced_attitude_target(q, q_des, 1.0)),
+                                             np.asarray(q_des))), 1.0, atol=1e-12)
+
+
+def test_thrust_priority_mixer_keeps_collective_and_motor_range():
+    u_min = jnp.array([0.1, -1.0, -1.0, -1.0])
+    u_max = jnp.array([2.0, 1.0, 1.0, 1.0])
+    rng = np.random.default_rng(1)
+    for _ in range(50):
+        u_t = rng.uniform(0.1, 2.0)
+        att = rng.normal(size=3) * 0.8
+        u, k_rp, k_y = bc.thrust_priority_mix(jnp.asarray(u_t), jnp.asarray(att), u_min, u_max)
+        m = np.asarray(ftcjax.model.channels_to_motors(u))
+        assert np.all(m >= -1e-12) and np.all(m <= 0.5 + 1e-12)         # each motor in [0, u_t,max/4]
+        np.testing.assert_allclose(float(u[0]), u_t, rtol=1e-12)        # collective kept
+        # roll and pitch scaled together (the direction of the tilt demand is kept)
+        a = np.clip(att, -1, 1)
+        np.testing.assert_allclose(np.asarray(u[1:3]), float(k_rp) * a[:2], rtol=1e-12)
+    # No saturation: commands pass through unchanged.
+    u, k_rp, k_y = bc.thrust_priority_mix(jnp.asarray(1.0), jnp.array([0.05, -0.05, 0.02]), u_min, u_max)
+    assert float(k_rp) == 1.0 and float(k_y) == 1.0
+
+
+def test_gains_io_roundtrip_and_errors(tmp_path):
+    for name, G in BASELINES.items():
+        g = G.default()
+        path = tmp_path / f"{name}.json"
+        g.to_json(path)
+        g2 = G.from_json(path)
+        for f in g.to_dict():
+            np.testing.assert_array_equal(np.asarray(getattr(g, f)), np.asarray(getattr(g2, f)))
+        with pytest.raises(ValueError, match="must be > 0"):
+            g.replace(**{G.TUNABLE[0]: jnp.asarray(-1.0)}).validate()
+        with pytest.raises(ValueError, match="unknown gain"):
+            G.from_dict({"nope": 1.0})
+    with pytest.raises(ValueError, match="holds APMGains"):
+        ftcjax.PX4Gains.from_json(tmp_path / "apm.json")
+
+
+# --- closed loop ----------------------------------------------------------------------------
+
+def _matched(sc):
+    """The scenario with the true plant equal to the nominal model the controllers are told
+    (so that a controller without integral action can hold the set-point exactly)."""
+    p, c = sc.plant, sc.coeffs
+    kf = c.kt0 * p.m
+    J = jnp.stack([kf * p.l1, kf * p.l2, p.kq]) / c.K_omega0
+    plant = p.replace(kf=kf, J=J)
+    x0 = sc.x0.replace(u_a=jnp.full((4,), 0.25) * plant.hover_throttle)   # motors at its hover
+    return sc.replace(plant=plant, x0=x0)
+
+
+@pytest.fixture(scope="module")
+def closed_loop_logs():
+    """Per baseline, one batched rollout (dt 2 ms, 8 s, float64) of: hover at the set-point on
+    the matched plant, a 1 m step on the matched plant, and a 1 m step on the paper's mismatched
+    plant (nominal coefficients ~10 % off)."""
+    base = Scenario.case1().replace(dist=DisturbanceParams.none(), ref=Reference.step(target=(0.0, 0.0, 0.0)))
+    hover = _matched(base)
+    step = _matched(base.replace(ref=Reference.step(target=(1.0, 0.0, 0.0))))
+    mism = base.replace(ref=Reference.step(target=(1.0, 0.0, 0.0)))
+    scs = ftcjax.stack([hover, step, mism])
+    out = {}
+    for name, G in BASELINES.items():
+        cfg = SimConfig(dt=2e-3, duration=8.0, controller=name, log_every=25)
+        out[name] = ftcjax.rollout_batch(cfg, G.default(), scs)
+    return out
+
+
+@pytest.mark.parametrize("name", list(BASELINES))
+def test_baseline_holds_hover_and_recovers_from_a_step(name, closed_loop_logs):
+    log = closed_loop_logs[name]
+    assert not np.any(np.asarray(log.diverged))
+    e = np.linalg.norm(np.asarray(log.pos_error), axis=-1)          # (3, n_log)
+    # Hover at the set-point on the matched plant: the plant starts at the exact hover
+    # equilibrium, so any drift is the controller's; 1 mm over 8 s is far above round-off.
+    assert e[0].max() < 1e-3, e[0].max()
+    # 1 m step: settles below 2 cm by 8 s (a loose bound: the slowest, APM, reaches it at ~5 s)
+    # and does not overshoot by more than 30 %.
+    assert e[1, -1] < 2e-2, e[1, -1]
+    x = np.asarray(log.state.pos_w)[1, :, 0]
+    assert x.max() < 1.3
+    # On the mismatched plant the error stays bounded (10 cm: SE(3) has no integral action and
+    # keeps a steady offset of about Delta kt / k_x ~ 6 cm; the cascades integrate it away).
+    assert e[2, -1] < 0.1, e[2, -1]
+
+
+@pytest.mark.parametrize("name", list(BASELINES))
+def test_baseline_gain_gradients_are_finite_and_match_fd(name):
+    G = BASELINES[name]
+    g0 = G.default()
+    sc = Scenario.case1().replace(ref=Reference.step(target=(1.0, 0.5, -0.5)))
+    cfg = SimConfig(dt=2e-3, duration=1.0, controller=name, log_every=5)
+
+    def loss(g):
+        log = ftcjax.rollout(cfg, g, sc)
+        return jnp.mean(jnp.sum(log.pos_error ** 2, -1))
+
+    grads = jax.jit(jax.grad(loss))(g0)
+    for f in G.TUNABLE:
+        assert np.isfinite(float(getattr(grads, f))), f
+    assert any(abs(float(getattr(grads, f))) > 0 for f in G.TUNABLE)
+    # Central difference on the gain with the largest sensitivity (float64; h = 1e-5 relative
+    # gives truncation ~1e-10 and round-off ~1e-11 relative to the loss, so 1e-4 is safe).
+    f = max(G.TUNABLE, key=lambda k: abs(float(getattr(grads, k))) * float(getattr(g0, k)))
+    v = float(getattr(g0, f))
+    h = 1e-5 * v
+    fl = jax.jit(loss)
+    fd = (float(fl(g0.replace(**{f: jnp.asarray(v + h)}))) - float(fl(g0.replace(**{f: jnp.asarray(v - h)})))) / (2 * h)
+    np.testing.assert_allclose(float(getattr(grads, f)), fd, rtol=1e-4)
