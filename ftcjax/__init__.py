@@ -9,6 +9,8 @@ Quick use::
 """
 
 from . import metrics, numerics, quaternion, sampling, stability, sweep, turbulence
+from . import baselines
+from .baselines import APMGains, PX4Gains, SE3Gains
 from .controller import PaperState, exponents
 from .controllers import CONTROLLERS, ControllerSpec, OpenLoopGains, get_controller, register_controller
 from .model import hover_state, plant_derivative
@@ -21,7 +23,7 @@ from .types import Log, PlantState, SimConfig, tree_cast
 __version__ = "0.1.0"
 
 __all__ = [
-    "CONTROLLERS", "ControllerSpec", "DisturbanceParams", "Gains", "Log", "NominalCoeffs",
+    "APMGains", "CONTROLLERS", "ControllerSpec", "PX4Gains", "SE3Gains", "baselines", "DisturbanceParams", "Gains", "Log", "NominalCoeffs",
     "OpenLoopGains", "PaperState", "PlantParams", "PlantState", "Reference", "Scenario", "SimConfig",
     "batch_size", "closed_loop_step", "exponents", "get_controller", "hover_state", "index",
     "integrate", "metrics", "numerics", "plant_derivative", "quaternion", "ref_eval", "ref_position",
