@@ -14,7 +14,10 @@ def add_common_args(p: argparse.ArgumentParser, default_out: str):
     p.add_argument("--float32", action="store_true",
                    help="run in float32 (default float64: the sliding-mode observers and the stiff "
                         "anti-windup states are sensitive to precision, equations.md H16)")
-    p.add_argument("--gains", default=None, help="JSON file of tuned gains (Gains.to_json format)")
+    p.add_argument("--gains", default=None,
+                   help="JSON file of tuned gains (to_json format, e.g. tuning.tune's tuned_gains.json); "
+                        "with several controllers, NAME=FILE[,NAME=FILE...]; a plain FILE applies to every "
+                        "controller whose gains class it holds")
     return p
 
 
@@ -44,6 +47,25 @@ def setup_precision(args):
     jax.config.update("jax_enable_x64", not args.float32)
     import jax.numpy as jnp
     return jnp.float32 if args.float32 else jnp.float64
+
+
+def load_gains(ftcjax, controller, spec, dtype):
+    """Gains for ``controller`` from the --gains argument ``spec`` (None, FILE or NAME=FILE,...):
+    the file's gains when it names this controller (or holds its gains class), else the
+    controller's defaults (the paper's Section V gains for the paper's variants)."""
+    cls = ftcjax.get_controller(controller).gains_cls
+    default = cls.paper(dtype) if hasattr(cls, "paper") else cls.default(dtype)
+    if not spec:
+        return default
+    if "=" in spec:
+        files = dict(item.split("=", 1) for item in spec.split(",") if item)
+        bad = [k for k in files if k not in ftcjax.CONTROLLERS]
+        if bad:
+            raise SystemExit(f"--gains: unknown controller(s) {bad}; valid: {', '.join(sorted(ftcjax.CONTROLLERS))}")
+        return cls.from_json(files[controller], dtype) if controller in files else default
+    with open(spec) as fh:
+        kind = json.load(fh).get("controller_gains", "Gains")
+    return cls.from_json(spec, dtype) if kind == cls.__name__ else default
 
 
 def write_json(path, obj):

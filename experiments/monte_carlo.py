@@ -21,7 +21,7 @@ import os
 import sys
 import time
 
-from experiments.common import Progress, add_common_args, setup_precision, write_json
+from experiments.common import Progress, add_common_args, load_gains, setup_precision, write_json
 
 
 def parse(argv=None):
@@ -84,10 +84,7 @@ def main(argv=None):
                                              ranges=dataclasses.asdict(ranges)), "controllers": {}}
     for name in names:
         spec = ftcjax.get_controller(name)
-        if args.gains:
-            gains = spec.gains_cls.from_json(args.gains, dtype)
-        else:
-            gains = spec.gains_cls.paper(dtype) if hasattr(spec.gains_cls, "paper") else spec.gains_cls.default(dtype)
+        gains = load_gains(ftcjax, name, args.gains, dtype)
         cfg = ftcjax.SimConfig(dt=args.dt, duration=args.duration, controller=name, log_every=args.log_every)
         prog = Progress(args.samples, f"{name:>10}")
         t0 = time.time()

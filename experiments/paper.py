@@ -4,10 +4,13 @@
 
 Runs Case 1 (step, wind at 8 s, CoM offset: proposed, no_do, bs, no_aux), Case 2 (take-off +
 figure-8, Eq. 69: proposed, bs, no_do) and the circle (Eq. 70, experiment coefficients on the
-550 g plant of PlantParams.experiment: proposed, bs); writes DIR/results.json, DIR/trajectories.npz
-and figures in the spirit of the paper's Figs. 2-6, 9-10. The paper's claims are evaluated as
-numbers in results.json["claims"], at dt and again at dt/2 (``--no-dt-check`` skips the second).
-Default: float64, dt = 0.5 ms.
+550 g plant of PlantParams.experiment: proposed, bs), and beside them the baselines
+(``ftcjax.baselines``, default gains): apm, px4 and se3 in Cases 1 and 2, apm (the paper's
+experimental comparison) in the circle. Writes DIR/results.json (same schema for every
+controller; ``baselines`` ranks them by RMSE), DIR/trajectories.npz and figures in the spirit of
+the paper's Figs. 2-6, 9-10 plus one position figure per case against the baselines. The paper's
+claims are evaluated as numbers in results.json["claims"], at dt and again at dt/2
+(``--no-dt-check`` skips the second; the baselines are not rerun). Default: float64, dt = 0.5 ms.
 """
 
 from __future__ import annotations
@@ -18,13 +21,19 @@ import time
 
 import numpy as np
 
-from experiments.common import Progress, add_common_args, setup_precision, write_json
+from experiments.common import Progress, add_common_args, load_gains, setup_precision, write_json
 
 CASES = {
-    "case1": dict(duration=20.0, controllers=("proposed", "no_do", "bs", "no_aux")),
-    "case2": dict(duration=28.0, controllers=("proposed", "bs", "no_do")),
-    "circle": dict(duration=26.0, controllers=("proposed", "bs")),
+    "case1": dict(duration=20.0, controllers=("proposed", "no_do", "bs", "no_aux", "apm", "px4", "se3")),
+    "case2": dict(duration=28.0, controllers=("proposed", "bs", "no_do", "apm", "px4", "se3")),
+    "circle": dict(duration=26.0, controllers=("proposed", "bs", "apm")),
 }
+PAPER = ("proposed", "no_do", "bs", "no_aux")
+
+
+def gains_for(ftcjax, c, gains_arg, dtype):
+    """--gains (see experiments.common.load_gains) or each controller's defaults."""
+    return load_gains(ftcjax, c, gains_arg, dtype)
 
 
 def run_case(ftcjax, case, controllers, dt, dtype, gains, log_every, progress=None):
@@ -32,7 +41,7 @@ def run_case(ftcjax, case, controllers, dt, dtype, gains, log_every, progress=No
     out = {}
     for c in controllers:
         cfg = ftcjax.SimConfig(dt=dt, duration=CASES[case]["duration"], controller=c, log_every=log_every)
-        log = ftcjax.rollout(cfg, gains, sc)
+        log = ftcjax.rollout(cfg, gains_for(ftcjax, c, gains, dtype), sc)
         out[c] = log
         if progress:
             progress.update(note=f"{case}/{c} dt={dt}")
@@ -51,7 +60,9 @@ def summarise(ftcjax, logs):
 
 
 def claims(r):
-    """The paper's claims as checks on the numbers (equations.md section 7)."""
+    """The paper's claims as checks on the numbers (equations.md section 7); over the paper's
+    variants only (the baselines are reported beside them in results.json["baselines"])."""
+    r = {case: {k: v for k, v in res.items() if k in PAPER} for case, res in r.items()}
     c1, c2 = r["case1"], r["case2"]
     out = {}
     z = c1["proposed"]["steady_abs_error"][2]
@@ -80,8 +91,9 @@ def figures(ftcjax, logs, out_dir, plant_limits):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from ftcjax import quaternion as Q
-    names = {"proposed": "Proposed", "no_do": "Without DO", "bs": "BS", "no_aux": "Without AU"}
-    styles = {"proposed": "-", "no_do": "--", "bs": "-.", "no_aux": ":"}
+    names = {"proposed": "Proposed", "no_do": "Without DO", "bs": "BS", "no_aux": "Without AU",
+             "apm": "APM-style", "px4": "PX4-style", "se3": "SE(3)"}
+    styles = {"proposed": "-", "no_do": "--", "bs": "-.", "no_aux": ":", "apm": "--", "px4": "-.", "se3": ":"}
     files = []
 
     def save(fig, name):
@@ -209,6 +221,12 @@ def figures(ftcjax, logs, out_dir, plant_limits):
     ax[0].set_title("Circle: attitude and its target (Fig. 10)")
     ax[-1].set_xlabel("t (s)")
     save(fig, "fig10_circle_attitude.png")
+
+    # The proposed law against the baselines, one position figure per case.
+    for case in CASES:
+        others = [c for c in CASES[case]["controllers"] if c not in PAPER]
+        positions(case, ["proposed"] + others, f"baselines_{case}_positions.png",
+                  f"{case}: proposed vs baselines (default gains)")
     return files
 
 
@@ -222,19 +240,22 @@ def main(argv=None):
     args = p.parse_args(argv)
     dtype = setup_precision(args)
     import ftcjax
-    gains = (ftcjax.Gains.from_json(args.gains, dtype) if args.gains else ftcjax.Gains.paper(dtype))
+    gains = args.gains
     os.makedirs(args.out, exist_ok=True)
     t0 = time.time()
     n_runs = sum(len(c["controllers"]) for c in CASES.values())
-    n_runs += 0 if args.no_dt_check else len(CASES["case1"]["controllers"]) + len(CASES["case2"]["controllers"])
+    n_runs += 0 if args.no_dt_check else sum(c in PAPER for k in ("case1", "case2") for c in CASES[k]["controllers"])
     prog = Progress(n_runs, "paper runs")
     logs = {case: run_case(ftcjax, case, spec["controllers"], args.dt, dtype, gains, args.log_every, prog)
             for case, spec in CASES.items()}
     results = {case: summarise(ftcjax, L) for case, L in logs.items()}
     results["claims"] = claims(results)
+    results["baselines"] = {case: {"ranking_by_rmse_norm": sorted(results[case], key=lambda c: results[case][c]["rmse_norm"]),
+                                   "rmse_norm_m": {c: results[case][c]["rmse_norm"] for c in results[case]}}
+                            for case in CASES}
     if not args.no_dt_check:
-        half = {case: summarise(ftcjax, run_case(ftcjax, case, CASES[case]["controllers"], args.dt / 2, dtype,
-                                                 gains, 2 * args.log_every, prog))
+        half = {case: summarise(ftcjax, run_case(ftcjax, case, [c for c in CASES[case]["controllers"] if c in PAPER],
+                                                 args.dt / 2, dtype, gains, 2 * args.log_every, prog))
                 for case in ("case1", "case2")}
         half["circle"] = results["circle"]
         ch = claims(half)
@@ -243,7 +264,9 @@ def main(argv=None):
                                "case1": half["case1"], "case2": half["case2"]}
     results["settings"] = {"dt": args.dt, "dtype": "float32" if args.float32 else "float64",
                            "integrator": "rk4", "log_every": args.log_every,
-                           "gains": gains.to_dict(), "gains_file": args.gains,
+                           "gains": gains_for(ftcjax, "proposed", gains, dtype).to_dict(), "gains_file": args.gains,
+                           "baseline_gains": {c: gains_for(ftcjax, c, gains, dtype).to_dict()
+                                              for case in CASES.values() for c in case["controllers"] if c not in PAPER},
                            "durations_s": {k: v["duration"] for k, v in CASES.items()},
                            "wall_time_s": None}
     np.savez_compressed(os.path.join(args.out, "trajectories.npz"), **{

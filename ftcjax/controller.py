@@ -23,7 +23,7 @@ import jax.numpy as jnp
 
 from . import quaternion as quat
 from .filters import ft_filter_update, quat_filter_update, thrust_direction_rate
-from .numerics import norm_pow, safe_norm, sig, sign_pm, vsig
+from .numerics import clip_cotangent, norm_pow, safe_norm, sig, sign_pm, vsig
 from .observer import ObserverState, observer_init, observer_update
 from .params import Gains, NominalCoeffs, PlantParams
 from .references import RefSample
@@ -58,8 +58,13 @@ def exponents(alpha1):
 
 @jax.custom_jvp
 def safe_cbrt(x):
-    """Real cube root (sign kept); its derivative 1/(3 cbrt(x)^2) is replaced by 0 at x = 0
-    (where it is infinite, hazard H4), so gradients stay finite."""
+    """Real cube root (sign kept). Its derivative 1/(3 cbrt(x)^2) is infinite at x = 0 (hazard
+    H4) and overflows long before: the auxiliary states converge to 0 in finite time, so
+    cbrt(x) reaches 1e-160 (float64) or 1e-20 (float32), where cbrt(x)^2 underflows and the
+    reverse pass multiplies inf by the zero cotangents of the unsaturated loop (NaN). The
+    derivative is therefore replaced by 0 where |cbrt(x)| < eps^1.5 (3e-24 in float64, 4e-11 in
+    float32), as it is at 0; there xi's term in the commands, sig(xi, 2 alpha1 - 1), is below
+    1.5e-8 in float64 (5e-9 in float32 at the paper's alpha1 = 0.9, 3e-4 at alpha1 -> 2/3)."""
     return jnp.cbrt(x)
 
 
@@ -67,9 +72,9 @@ def safe_cbrt(x):
 def _safe_cbrt_jvp(primals, tangents):
     (x,), (dx,) = primals, tangents
     y = jnp.cbrt(x)
-    nz = y != 0
-    safe_y = jnp.where(nz, y, jnp.ones_like(y))
-    return y, jnp.where(nz, dx / (3.0 * safe_y * safe_y), jnp.zeros_like(dx))
+    big = jnp.abs(y) >= jnp.finfo(y.dtype).eps ** 1.5
+    safe_y = jnp.where(big, y, jnp.ones_like(y))
+    return y, jnp.where(big, dx / (3.0 * safe_y * safe_y), jnp.zeros_like(dx))
 
 
 def _alpha1(cfg, gains):
@@ -95,7 +100,7 @@ def paper_step(cfg, gains: Gains, coeffs: NominalCoeffs, plant: PlantParams, cs:
     """One controller sample: the channel commands and the next controller state.
 
     Args:
-      cfg: SimConfig (static): variant, dt, f_chi_t_sign, sign_eps.
+      cfg: SimConfig (static): variant, dt, f_chi_t_sign, sign_eps, aux_grad_clip.
       gains: Gains.  coeffs: nominal coefficients.  plant: only its input limits are read.
       cs: controller state.  x: measured plant state.  ref: reference sample.  t: time (unused).
     Returns:
@@ -113,6 +118,9 @@ def paper_step(cfg, gains: Gains, coeffs: NominalCoeffs, plant: PlantParams, cs:
     kt0, Kw0 = coeffs.kt0, coeffs.K_omega0
     DF_hat = cs.obs_V.d_hat if use_do else jnp.zeros(3, dtype)
     DM_hat = cs.obs_w.d_hat if use_do else jnp.zeros(3, dtype)
+    if cfg.aux_grad_clip > 0:     # training only: bounded reverse-mode sensitivities (SimConfig)
+        c = jnp.asarray(cfg.aux_grad_clip, dtype)
+        cs = cs.replace(chi_t=clip_cotangent(cs.chi_t, c), chi_M=clip_cotangent(cs.chi_M, c))
     xi_t = safe_cbrt(3.0 * cs.chi_t)
     xi_M = safe_cbrt(3.0 * cs.chi_M)
 

@@ -22,7 +22,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-__all__ = ["sig", "vsig", "safe_norm", "norm_pow", "safe_div", "unit", "sign_pm"]
+__all__ = ["sig", "vsig", "safe_norm", "norm_pow", "safe_div", "unit", "sign_pm", "clip_cotangent"]
 
 
 def _abs_pow(ax, a):
@@ -161,3 +161,22 @@ def sign_pm(x):
     """Scalar sign with ``sign(0) := +1`` (anti-unwinding law, Eq. 39; hazard H11). No gradient."""
     x = jnp.asarray(x)
     return jnp.where(x >= 0, jnp.ones_like(x), -jnp.ones_like(x))
+
+
+@jax.custom_vjp
+def clip_cotangent(x, c):
+    """Identity forward; in reverse mode the incoming cotangent is clipped elementwise to
+    [-c, c] (gradient clipping through time, for one carried state). No effect on values or on
+    forward-mode derivatives of the forward pass."""
+    return x
+
+
+def _clip_fwd(x, c):
+    return x, c
+
+
+def _clip_bwd(c, g):
+    return jnp.clip(g, -c, c), jnp.zeros_like(c)
+
+
+clip_cotangent.defvjp(_clip_fwd, _clip_bwd)

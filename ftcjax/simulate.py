@@ -68,6 +68,8 @@ def validate_config(cfg: SimConfig) -> SimConfig:
         raise ValueError(f"SimConfig.f_chi_t_sign must be +1 or -1, got {cfg.f_chi_t_sign!r}")
     if not (cfg.sign_eps >= 0):
         raise ValueError(f"SimConfig.sign_eps must be >= 0, got {cfg.sign_eps!r}")
+    if not (isinstance(cfg.aux_grad_clip, (int, float)) and cfg.aux_grad_clip >= 0):
+        raise ValueError(f"SimConfig.aux_grad_clip must be a number >= 0 (0 = off), got {cfg.aux_grad_clip!r}")
     for name in ("diverge_pos_error", "diverge_speed", "diverge_rate"):
         if not getattr(cfg, name) > 0:
             raise ValueError(f"SimConfig.{name} must be > 0, got {getattr(cfg, name)!r}")

@@ -120,6 +120,10 @@ class SimConfig:
     f_chi_t_sign: sign of the cross term of f_chi_t in Eq. (30): +1 printed (A8 default), -1
       proof-consistent.
     sign_eps: smooth surrogate of the observers' sign (Eq. 21-22) for training: 0 = exact.
+    aux_grad_clip: for training, clip the reverse-mode cotangent of the auxiliary states chi_t,
+      chi_M to [-c, c] at every step (0 = off; values are unchanged). Their dynamics are not
+      Lipschitz at xi = 0 (d chi_{k+1}/d chi_k ~ 1 + 2 dt |U|^alpha1 / xi when an input
+      saturates while xi ~ 0), so unclipped gradients over long horizons overflow.
     diverge_pos_error, diverge_speed, diverge_rate: a sample whose |P - P_d| (m), |V| (m/s) or
       |omega| (rad/s) exceeds these, or whose state is not finite, is flagged diverged and frozen.
     remat: wrap each logged block in ``jax.checkpoint`` (bounded memory for reverse-mode
@@ -135,6 +139,7 @@ class SimConfig:
     motor_clip: bool = False
     f_chi_t_sign: int = 1
     sign_eps: float = 0.0
+    aux_grad_clip: float = 0.0
     diverge_pos_error: float = 100.0
     diverge_speed: float = 100.0
     diverge_rate: float = 500.0

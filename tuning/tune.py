@@ -12,6 +12,13 @@ sign (``--sign-eps``, training only); optax Adam with global-norm gradient clipp
 through ``lax.scan`` with ``jax.checkpoint`` per logged block (``SimConfig.remat``) so memory stays
 bounded, or forward mode (``--grad-mode forward``, jacfwd; cheaper for few gains).
 
+Long horizons: the anti-windup states' dynamics are not Lipschitz at xi = 0 (in the cubic
+coordinates chi = xi^3/3, d chi_{k+1}/d chi_k ~ 1 + 2 dt |U|^alpha1 / xi when an input saturates
+while xi ~ 0), so on Case 2 beyond ~7 s the unclipped reverse pass overflows (1e120, then NaN).
+The tuner clips the cotangent of chi_t, chi_M at every step to +-``--aux-grad-clip`` (default 1e3;
+``SimConfig.aux_grad_clip``), training only: values are unchanged, and the finite-difference test
+on 0.5 s still matches to 1e-4.
+
 Stability conditions (ftcjax.stability, Eq. 52/62, bounds ``--bounds``): **a log-barrier plus
 feasibility backtracking**. The objective adds -mu log(s) with s the smallest relative margin, so
 the gradient turns away from the boundary before reaching it; and a step whose new gains have
@@ -24,7 +31,11 @@ ascent until s > the floor.
 Validation: every ``--val-every`` iterations, on a held-out batch drawn with seed ``--seed + 1``
 (``--val-samples``), with the exact non-smooth controller at ``--val-dt``.
 
-Writes DIR/tuned_gains.json (``Gains.from_json``), DIR/history.json, DIR/config.json,
+Any registered controller can be tuned (``--controller``, e.g. ``apm``, ``px4``, ``se3``: their
+``TUNABLE`` gains, log-parametrised; the stability conditions apply to the paper's law only).
+
+Writes DIR/tuned_gains.json (the last iterate; ``Gains.from_json``), DIR/best_gains.json (the
+iterate with the lowest validation RMSE so far, marked ``best`` in the history), DIR/history.json, DIR/config.json,
 DIR/checkpoint.npz (every ``--ckpt-every`` iterations: parameters, optimiser state, iteration),
 DIR/tune_loss.png, DIR/tune_gains.png, DIR/tune_tracking.png.
 """
@@ -39,7 +50,7 @@ import time
 
 DEFAULTS = dict(scenario="case2", samples=256, val_samples=1024, iters=200, lr=0.05, clip=1.0,
                 val_every=20, ckpt_every=5, seed=0, duration=20.0, dt=1e-3, val_dt=1e-3, log_every=50,
-                sign_eps=0.05, cvar=None, bounds="near_hover", margin_floor=0.01, barrier=0.01,
+                sign_eps=0.05, aux_grad_clip=1e3, cvar=None, bounds="near_hover", margin_floor=0.01, barrier=0.01,
                 grad_mode="reverse", method="adam", controller="proposed", population=8, es_sigma=0.1,
                 float32=False, gains=None, w_sat=0.01, w_effort=1e-3, restore_step=0.05, restore_iters=300)
 
@@ -65,6 +76,9 @@ def _parser():
     a("--log-every", type=int, default=DEFAULTS["log_every"])
     a("--sign-eps", type=float, default=DEFAULTS["sign_eps"],
       help="smooth observer sign for training (SimConfig.sign_eps; 0: exact; default 0.05)")
+    a("--aux-grad-clip", type=float, default=DEFAULTS["aux_grad_clip"],
+      help="clip the reverse-mode cotangent of the anti-windup states per step (SimConfig.aux_grad_clip; "
+           "0: off; default 1e3)")
     a("--cvar", type=float, default=None, help="optimise CVaR at this level (e.g. 0.9) instead of the mean")
     a("--bounds", choices=("near_hover", "full_envelope"), default=DEFAULTS["bounds"],
       help="bound set of the stability conditions (default near_hover)")
@@ -138,7 +152,8 @@ class Tuner:
         if jax.device_count() > 1:
             self.train = ftcjax.shard_samples(self.train)
         self.cfg = ftcjax.SimConfig(dt=c["dt"], duration=c["duration"], log_every=c["log_every"],
-                                    controller=c["controller"], remat=True, sign_eps=c["sign_eps"])
+                                    controller=c["controller"], remat=True, sign_eps=c["sign_eps"],
+                                    aux_grad_clip=c.get("aux_grad_clip", 0.0))
         self.val_cfg = ftcjax.SimConfig(dt=c["val_dt"], duration=c["duration"], log_every=c["log_every"],
                                         controller=c["controller"])
         self.lc = LossConfig(c["w_sat"], c["w_effort"], c["cvar"]).validate()
@@ -288,6 +303,10 @@ class Tuner:
             every = max(1, c["val_every"] // P) * P if es else c["val_every"]
             if it % every == 0 or last:
                 v, _ = self.validate(theta)
+                prev = [h["val_rmse"] for h in history if h.get("val_rmse") is not None and h.get("phase") in ("tune", "es")]
+                if v["val_rmse"] is not None and (not prev or v["val_rmse"] < min(prev)):
+                    self.par.to_gains(theta).to_json(os.path.join(self.out, "best_gains.json"))
+                    rec["best"] = True
                 rec.update(v)
             history.append(rec)
             if progress:
