@@ -149,7 +149,7 @@ def run_sweep(cfg: SimConfig, gains, n: int, seed: int = 0, base=None, ranges: S
     success = (~metrics["diverged"]) & (metrics["final_error"] < success_tol)
     info = dict(n=n, seed=seed, chunk=chunk, controller=cfg.controller, dt=cfg.dt, duration=cfg.duration,
                 log_every=cfg.log_every, integrator=cfg.integrator, success_tol=success_tol,
-                settle_tol=settle_tol, dtype=str(jnp.asarray(gains.K_P).dtype), wall_s=wall,
+                settle_tol=settle_tol, dtype=str(jnp.asarray(jax.tree_util.tree_leaves(gains)[0]).dtype), wall_s=wall,
                 samples_per_s=n / wall, sample_steps_per_s=n * cfg.n_steps / wall,
                 devices=jax.device_count(), ranges=dataclasses.asdict(ranges), param_names=list(PARAM_NAMES))
     return SweepResult(metrics=metrics, params=np.concatenate(params), t=t_log, err=np.concatenate(errs),

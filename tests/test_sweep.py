@@ -125,6 +125,15 @@ def test_sweep_independent_of_chunk_size():
     np.testing.assert_array_equal(a.err, b.err)
 
 
+def test_sweep_runs_a_baseline():
+    """run_sweep takes any registered controller with its own gains pytree (here SE(3)): finite
+    metrics, float dtype recorded from the gains."""
+    cfg = dataclasses.replace(CFG, controller="se3")
+    r = sweep.run_sweep(cfg, ftcjax.SE3Gains.default(), 3, seed=2, chunk=3, micro_batch=3)
+    assert r.info["controller"] == "se3" and r.info["dtype"] == "float64"
+    assert np.all(np.isfinite(r.metrics["rmse"])) and not np.any(r.metrics["diverged"])
+
+
 SHARD_SCRIPT = r"""
 import json, jax, numpy as np, ftcjax
 from ftcjax import sweep
