@@ -165,26 +165,31 @@ def test_baseline_holds_hover_and_recovers_from_a_step(name, closed_loop_logs):
     assert e[2, -1] < 0.1, e[2, -1]
 
 
-@pytest.mark.parametrize("name", list(BASELINES))
-def test_baseline_gain_gradients_are_finite_and_match_fd(name):
+@pytest.mark.parametrize("name,mode", [("apm", "forward"), ("px4", "forward"), ("se3", "reverse")])
+def test_baseline_gain_gradients_are_finite_and_match_fd(name, mode):
+    """d loss / d (relative change of each TUNABLE gain), 0.6 s after a 3-D step, float64. The
+    tuner's reverse mode is exercised on se3; apm and px4 use forward mode (the same linear map,
+    a fifth of the compile time of the reverse pass through the scan, ~28 s each)."""
     G = BASELINES[name]
     g0 = G.default()
     sc = Scenario.case1().replace(ref=Reference.step(target=(1.0, 0.5, -0.5)))
-    cfg = SimConfig(dt=2e-3, duration=1.0, controller=name, log_every=5)
+    cfg = SimConfig(dt=2e-3, duration=0.6, controller=name, log_every=5)
+    names = G.TUNABLE
 
-    def loss(g):
+    def loss(scale):
+        g = g0.replace(**{n: getattr(g0, n) * scale[i] for i, n in enumerate(names)})
         log = ftcjax.rollout(cfg, g, sc)
         return jnp.mean(jnp.sum(log.pos_error ** 2, -1))
 
-    grads = jax.jit(jax.grad(loss))(g0)
-    for f in G.TUNABLE:
-        assert np.isfinite(float(getattr(grads, f))), f
-    assert any(abs(float(getattr(grads, f))) > 0 for f in G.TUNABLE)
-    # Central difference on the gain with the largest sensitivity (float64; h = 1e-5 relative
-    # gives truncation ~1e-10 and round-off ~1e-11 relative to the loss, so 1e-4 is safe).
-    f = max(G.TUNABLE, key=lambda k: abs(float(getattr(grads, k))) * float(getattr(g0, k)))
-    v = float(getattr(g0, f))
-    h = 1e-5 * v
+    one = jnp.ones(len(names), jnp.float64)
+    d = jax.jit(jax.grad(loss) if mode == "reverse" else jax.jacfwd(loss))(one)
+    d = np.asarray(d)
+    assert np.all(np.isfinite(d)), dict(zip(names, d))
+    assert np.count_nonzero(d) >= len(names) // 2, dict(zip(names, d))
+    # Central difference on the most sensitive gain (float64; a relative step of 1e-5 gives
+    # truncation ~1e-10 and round-off ~1e-11 relative to the loss, so 1e-4 is safe).
+    i = int(np.argmax(np.abs(d)))
     fl = jax.jit(loss)
-    fd = (float(fl(g0.replace(**{f: jnp.asarray(v + h)}))) - float(fl(g0.replace(**{f: jnp.asarray(v - h)})))) / (2 * h)
-    np.testing.assert_allclose(float(getattr(grads, f)), fd, rtol=1e-4)
+    e = jnp.zeros_like(one).at[i].set(1e-5)
+    fd = (float(fl(one + e)) - float(fl(one - e))) / 2e-5
+    np.testing.assert_allclose(d[i], fd, rtol=1e-4)

@@ -104,15 +104,17 @@ def test_cli_rejects_bad_arguments(capsys):
         main(["--resume", "/nonexistent/dir"])
 
 
-def test_tuner_runs_a_baseline_by_name(tmp_path):
-    """The tuner takes any registered controller: a PX4-style cascade, its TUNABLE gains
-    log-parametrised, two Adam iterations on a tiny batch give finite losses and gradients and
-    write gains that load back as PX4Gains."""
-    c = dict(SETTINGS, controller="px4", iters=2, duration=0.25, val_every=2, ckpt_every=2)
+def test_tuner_takes_a_baseline_by_name(tmp_path):
+    """The tuner takes any registered controller: for the PX4-style cascade it tunes exactly its
+    TUNABLE gains (log-parametrised: theta <-> gains round-trips), builds PX4Gains, and has no
+    stability margins to keep (the conditions are the paper's law's). Compilation-free: the
+    baselines' gain gradients are checked against finite differences in test_baselines.py."""
+    c = dict(SETTINGS, controller="px4", iters=2, duration=0.25)
     tuner = Tuner(c, str(tmp_path))
     assert tuner.par.names == ftcjax.PX4Gains.TUNABLE
-    gains, history = tuner.run(progress=False)
-    tuned = [h for h in history if h.get("phase") == "tune"]
-    assert len(tuned) == 2 and all(np.isfinite(h["train_loss"]) and np.isfinite(h["grad_norm"]) for h in tuned)
-    back = ftcjax.PX4Gains.from_json(os.path.join(str(tmp_path), "tuned_gains.json"))
-    np.testing.assert_allclose(float(back.xy_p), float(gains.xy_p), rtol=1e-12)
+    th = tuner.par.to_theta(tuner.g0) + 0.1
+    g = tuner.par.to_gains(th)
+    assert isinstance(g, ftcjax.PX4Gains)
+    np.testing.assert_allclose(float(g.xy_p), float(ftcjax.PX4Gains.default().xy_p) * np.exp(0.1), rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(tuner.par.to_theta(g)), np.asarray(th), rtol=1e-12)
+    assert tuner.cfg.controller == "px4" and not tuner.paper_like
