@@ -117,8 +117,8 @@ CFG = ftcjax.SimConfig(dt=1e-3, duration=1.0, log_every=50)
 def test_sweep_independent_of_chunk_size():
     """Micro-batching makes each sample's arithmetic independent of its chunk: bitwise equal."""
     g = ftcjax.Gains.paper()
-    a = sweep.run_sweep(CFG, g, 6, seed=2, chunk=6, micro_batch=2)
-    b = sweep.run_sweep(CFG, g, 6, seed=2, chunk=4, micro_batch=2)
+    a = sweep.run_sweep(CFG, g, 6, seed=2, chunk=6, micro_batch=3)
+    b = sweep.run_sweep(CFG, g, 6, seed=2, chunk=3, micro_batch=3)
     for k in sweep.METRICS + ("diverged",):
         np.testing.assert_array_equal(a.metrics[k], b.metrics[k])
     np.testing.assert_array_equal(a.params, b.params)
