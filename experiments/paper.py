@@ -31,17 +31,12 @@ CASES = {
 PAPER = ("proposed", "no_do", "bs", "no_aux")
 
 
-def gains_for(ftcjax, c, gains_arg, dtype):
-    """--gains (see experiments.common.load_gains) or each controller's defaults."""
-    return load_gains(ftcjax, c, gains_arg, dtype)
-
-
 def run_case(ftcjax, case, controllers, dt, dtype, gains, log_every, progress=None):
     sc = getattr(ftcjax.Scenario, case)(dtype)
     out = {}
     for c in controllers:
         cfg = ftcjax.SimConfig(dt=dt, duration=CASES[case]["duration"], controller=c, log_every=log_every)
-        log = ftcjax.rollout(cfg, gains_for(ftcjax, c, gains, dtype), sc)
+        log = ftcjax.rollout(cfg, load_gains(ftcjax, c, gains, dtype), sc)
         out[c] = log
         if progress:
             progress.update(note=f"{case}/{c} dt={dt}")
@@ -264,8 +259,8 @@ def main(argv=None):
                                "case1": half["case1"], "case2": half["case2"]}
     results["settings"] = {"dt": args.dt, "dtype": "float32" if args.float32 else "float64",
                            "integrator": "rk4", "log_every": args.log_every,
-                           "gains": gains_for(ftcjax, "proposed", gains, dtype).to_dict(), "gains_file": args.gains,
-                           "baseline_gains": {c: gains_for(ftcjax, c, gains, dtype).to_dict()
+                           "gains": load_gains(ftcjax, "proposed", gains, dtype).to_dict(), "gains_file": args.gains,
+                           "baseline_gains": {c: load_gains(ftcjax, c, gains, dtype).to_dict()
                                               for case in CASES.values() for c in case["controllers"] if c not in PAPER},
                            "durations_s": {k: v["duration"] for k, v in CASES.items()},
                            "wall_time_s": None}

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 
 from .types import pytree, is_concrete
 
-__all__ = ["PlantParams", "NominalCoeffs", "DisturbanceParams", "Gains", "check_finite_leaves"]
+__all__ = ["PlantParams", "NominalCoeffs", "DisturbanceParams", "Gains", "GainsJSON", "check_finite_leaves"]
 
 
 def _arr(x, dtype=None):
@@ -222,8 +222,44 @@ class DisturbanceParams:
         return self
 
 
+class GainsJSON:
+    """Dict and JSON I/O for a gains pytree; the class supplies ``_defaults(dtype)`` (the values
+    of the fields a dict or file leaves out) and ``validate()``."""
+
+    def to_dict(self):
+        """Plain-Python dict (lists and floats), for JSON."""
+        return {f.name: np.asarray(getattr(self, f.name)).tolist() for f in dataclasses.fields(self)}
+
+    @classmethod
+    def from_dict(cls, d, dtype=None):
+        names = [f.name for f in dataclasses.fields(cls)]
+        unknown = set(d) - set(names)
+        if unknown:
+            raise ValueError(f"unknown gain names {sorted(unknown)} for {cls.__name__}; valid names: {names}")
+        base = cls._defaults(dtype).to_dict()
+        base.update(d)
+        return cls(**{k: _arr(base[k], dtype) for k in names}).validate()
+
+    def to_json(self, path):
+        import json
+        with open(path, "w") as fh:
+            json.dump({"controller_gains": type(self).__name__, "gains": self.to_dict()}, fh, indent=2)
+
+    @classmethod
+    def from_json(cls, path, dtype=None):
+        """Load gains written by ``to_json`` (or a plain {name: value} dict file); a file written
+        for another gains class is refused."""
+        import json
+        with open(path) as fh:
+            d = json.load(fh)
+        kind = d.get("controller_gains") if isinstance(d, dict) else None
+        if kind is not None and kind != cls.__name__:
+            raise ValueError(f"{path} holds {kind} gains, not {cls.__name__}")
+        return cls.from_dict(d.get("gains", d), dtype)
+
+
 @pytree
-class Gains:
+class Gains(GainsJSON):
     """Every gain of the paper's controller (Remark 7), the observer gains, alpha1 and the two
     constants the paper leaves open (T_bar of Eq. 31, the initial auxiliary states).
 
@@ -270,6 +306,10 @@ class Gains:
                    K_chit=f(1.0), K_chitf=f(0.1), K_chiM=f(1.0), K_chiMf=f(0.1),
                    T_bar=f(1.0), xi_t0=f(0.01), xi_M0=f([0.01, 0.01, 0.01]))
 
+    @classmethod
+    def _defaults(cls, dtype=None):
+        return cls.paper(dtype)
+
     POSITIVE = ("K_P", "K_V", "K_q", "K_omega", "K_Vf", "K_gamma", "K_omegaf", "K_1d", "K_2d",
                 "K_3d", "K_4d", "K_chitf", "K_chiMf", "T_bar")
     NONNEG = ("K_chit", "K_chiM")
@@ -289,29 +329,3 @@ class Gains:
         check_finite_leaves("Gains", self)
         return self
 
-    def to_dict(self):
-        """Plain-Python dict (lists and floats), for JSON."""
-        return {f.name: np.asarray(getattr(self, f.name)).tolist() for f in dataclasses.fields(self)}
-
-    @classmethod
-    def from_dict(cls, d, dtype=None):
-        names = [f.name for f in dataclasses.fields(cls)]
-        unknown = set(d) - set(names)
-        if unknown:
-            raise ValueError(f"unknown gain names {sorted(unknown)}; valid names: {names}")
-        base = cls.paper(dtype).to_dict()
-        base.update(d)
-        return cls(**{k: _arr(base[k], dtype) for k in names}).validate()
-
-    def to_json(self, path):
-        import json
-        with open(path, "w") as fh:
-            json.dump({"controller_gains": type(self).__name__, "gains": self.to_dict()}, fh, indent=2)
-
-    @classmethod
-    def from_json(cls, path, dtype=None):
-        """Load gains written by ``to_json`` (or a plain {name: value} dict file)."""
-        import json
-        with open(path) as fh:
-            d = json.load(fh)
-        return cls.from_dict(d.get("gains", d), dtype)

@@ -379,8 +379,7 @@ def figures(tuner, history, out):
     # before / after tracking on 3 validation samples
     sub = ftcjax.stack([ftcjax.index(tuner.val, i) for i in range(3)])
     before = ftcjax.rollout_batch(tuner.val_cfg, tuner.g0, sub)
-    after = ftcjax.rollout_batch(tuner.val_cfg, ftcjax.Gains.from_dict(g1, tuner.dtype) if tuner.paper_like
-                                 else type(tuner.g0).from_dict(g1, tuner.dtype), sub)
+    after = ftcjax.rollout_batch(tuner.val_cfg, type(tuner.g0).from_dict(g1, tuner.dtype), sub)
     fig, ax = plt.subplots(1, 3, figsize=(13, 4))
     for i in range(3):
         ax[i].plot(np.asarray(before.ref_pos[i, :, 0]), np.asarray(before.ref_pos[i, :, 1]), "k:", label="reference")

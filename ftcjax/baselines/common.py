@@ -10,7 +10,6 @@ z axis is ``b3 = t / |t|`` (pointing down through the vehicle when level).
 from __future__ import annotations
 
 import dataclasses
-import json
 
 import jax
 import jax.numpy as jnp
@@ -19,7 +18,7 @@ import numpy as np
 from .. import quaternion as quat
 from ..model import A_a
 from ..numerics import safe_norm
-from ..params import _arr, check_finite_leaves
+from ..params import GainsJSON, check_finite_leaves
 from ..types import is_concrete
 
 __all__ = ["GainsIO", "sqrt_controller", "sqrt_controller_vec", "limit_norm", "yaw_quat",
@@ -30,9 +29,10 @@ __all__ = ["GainsIO", "sqrt_controller", "sqrt_controller_vec", "limit_norm", "y
 # --------------------------------------------------------------------------------------------
 # Gains pytrees: defaults, validation and JSON, shared by every baseline.
 
-class GainsIO:
+class GainsIO(GainsJSON):
     """Mixin for a ``@pytree`` gains class with a ``default(dtype)`` classmethod and a ``TUNABLE``
-    tuple: every field must keep the default's shape; ``TUNABLE`` fields must be > 0 (the tuner
+    tuple (dict/JSON I/O from ``params.GainsJSON``, missing fields from ``default``): every field
+    must keep the default's shape; ``TUNABLE`` fields must be > 0 (the tuner
     log-parametrises them), the others >= 0."""
 
     TUNABLE: tuple = ()
@@ -55,31 +55,9 @@ class GainsIO:
         check_finite_leaves(name, self)
         return self
 
-    def to_dict(self):
-        return {f.name: np.asarray(getattr(self, f.name)).tolist() for f in dataclasses.fields(self)}
-
     @classmethod
-    def from_dict(cls, d, dtype=None):
-        names = [f.name for f in dataclasses.fields(cls)]
-        unknown = set(d) - set(names)
-        if unknown:
-            raise ValueError(f"unknown gain names {sorted(unknown)} for {cls.__name__}; valid names: {names}")
-        base = cls.default(dtype).to_dict()
-        base.update(d)
-        return cls(**{k: _arr(base[k], dtype) for k in names}).validate()
-
-    def to_json(self, path):
-        with open(path, "w") as fh:
-            json.dump({"controller_gains": type(self).__name__, "gains": self.to_dict()}, fh, indent=2)
-
-    @classmethod
-    def from_json(cls, path, dtype=None):
-        with open(path) as fh:
-            d = json.load(fh)
-        kind = d.get("controller_gains") if isinstance(d, dict) else None
-        if kind is not None and kind != cls.__name__:
-            raise ValueError(f"{path} holds {kind} gains, not {cls.__name__}")
-        return cls.from_dict(d.get("gains", d), dtype)
+    def _defaults(cls, dtype=None):
+        return cls.default(dtype)
 
 
 # --------------------------------------------------------------------------------------------
