@@ -23,7 +23,7 @@ import jax.numpy as jnp
 
 from . import quaternion as quat
 from .filters import ft_filter_update, quat_filter_update, thrust_direction_rate
-from .numerics import clip_cotangent, norm_pow, safe_norm, sig, sign_pm, vsig
+from .numerics import clip_cotangent, dot_last, norm_pow, real_cbrt, safe_norm, sig, sign_pm, vsig
 from .observer import ObserverState, observer_init, observer_update
 from .params import Gains, NominalCoeffs, PlantParams
 from .references import RefSample
@@ -64,14 +64,15 @@ def safe_cbrt(x):
     reverse pass multiplies inf by the zero cotangents of the unsaturated loop (NaN). The
     derivative is therefore replaced by 0 where |cbrt(x)| < eps^1.5 (3e-24 in float64, 4e-11 in
     float32), as it is at 0; there xi's term in the commands, sig(xi, 2 alpha1 - 1), is below
-    1.5e-8 in float64 (5e-9 in float32 at the paper's alpha1 = 0.9, 3e-4 at alpha1 -> 2/3)."""
-    return jnp.cbrt(x)
+    1.5e-8 in float64 (5e-9 in float32 at the paper's alpha1 = 0.9, 3e-4 at alpha1 -> 2/3).
+    Computed by exp/log (``numerics.real_cbrt``: vectorised on the CPU, where ``cbrt`` is not)."""
+    return real_cbrt(x)
 
 
 @safe_cbrt.defjvp
 def _safe_cbrt_jvp(primals, tangents):
     (x,), (dx,) = primals, tangents
-    y = jnp.cbrt(x)
+    y = real_cbrt(x)
     big = jnp.abs(y) >= jnp.finfo(y.dtype).eps ** 1.5
     safe_y = jnp.where(big, y, jnp.ones_like(y))
     return y, jnp.where(big, dx / (3.0 * safe_y * safe_y), jnp.zeros_like(dx))
@@ -163,7 +164,7 @@ def paper_step(cfg, gains: Gains, coeffs: NominalCoeffs, plant: PlantParams, cs:
     # Auxiliary (anti-windup) systems in cubic coordinates.
     if use_aux:
         pV = norm_pow(V_e, 2.0 / a1 - 2.0)
-        f_chit = (cfg.f_chi_t_sign * pV * jnp.dot(V_e, R3d) * U_t1
+        f_chit = (cfg.f_chi_t_sign * pV * dot_last(V_e, R3d) * U_t1
                   + sig(jnp.abs(U_t1), 1.0 + a1))                           # Eq. (30), A8
         dchi_t = (-gains.K_chit * sig(xi_t, a1 + 2.0) - gains.K_chitf * f_chit * xi_t
                   + sig(U_t1, a1) * xi_t * xi_t)                           # Eq. (30)

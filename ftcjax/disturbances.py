@@ -20,9 +20,10 @@ import jax.numpy as jnp
 
 from . import quaternion as quat
 from .params import DisturbanceParams, PlantParams
+from .numerics import sum_last
 from .turbulence import turbulence_signal
 
-__all__ = ["wind_velocity", "drag_force_b", "com_moment_b", "disturbance_wrench_b", "COM_MODELS"]
+__all__ = ["wind_velocity", "turbulence_wind", "drag_force_b", "com_moment_b", "disturbance_wrench_b", "COM_MODELS"]
 
 COM_MODELS = ("literal", "physical", "none")
 
@@ -34,13 +35,23 @@ def wind_velocity(t, dist: DisturbanceParams):
     gust = dist.gust_amp * jnp.sin(dist.gust_freq * t + dist.gust_phase)
     w = on * (dist.wind_w + gust)
     if dist.turb_amp.shape[-2] > 0:  # static: shape, not value
-        w = w + dist.turb_dir @ turbulence_signal(t, dist.turb_amp, dist.turb_freq, dist.turb_phase)
+        w = w + turbulence_wind(t, dist)
     return w
 
 
-def drag_force_b(t, vel_w, q, dist: DisturbanceParams):
-    """Quadratic drag on the body-frame airspeed (Eq. 66): a body-frame force, N. (3,)"""
-    v_b = quat.rotate_inv(q, vel_w - wind_velocity(t, dist))
+def turbulence_wind(t, dist: DisturbanceParams):
+    """The Dryden turbulence part of the wind, earth frame (3,): the wind-axes signal rotated by
+    ``turb_dir`` (written out: a 3 x 3 product per sample would be a library call on the CPU)."""
+    v = turbulence_signal(t, dist.turb_amp, dist.turb_freq, dist.turb_phase)
+    return sum_last(dist.turb_dir * v[..., None, :])
+
+
+def drag_force_b(t, vel_w, q, dist: DisturbanceParams, wind=None):
+    """Quadratic drag on the body-frame airspeed (Eq. 66): a body-frame force, N. (3,)
+
+    wind: the earth-frame wind at t when the caller has it already (else ``wind_velocity``)."""
+    wind = wind_velocity(t, dist) if wind is None else wind
+    v_b = quat.rotate_inv(q, vel_w - wind)
     return -0.5 * dist.rho * dist.A_b * v_b * jnp.abs(v_b)
 
 
@@ -60,6 +71,6 @@ def com_moment_b(u_ch_actual, plant: PlantParams, dist: DisturbanceParams, com_m
     raise ValueError(f"com_model must be one of {COM_MODELS}, got {com_model!r}")
 
 
-def disturbance_wrench_b(t, vel_w, q, u_ch_actual, plant, dist, com_model="literal"):
-    """(Delta_F_e, Delta_M_e) of Eq. (64): body-frame force and moment."""
-    return drag_force_b(t, vel_w, q, dist), com_moment_b(u_ch_actual, plant, dist, com_model)
+def disturbance_wrench_b(t, vel_w, q, u_ch_actual, plant, dist, com_model="literal", wind=None):
+    """(Delta_F_e, Delta_M_e) of Eq. (64): body-frame force and moment (``wind``: see drag_force_b)."""
+    return drag_force_b(t, vel_w, q, dist, wind), com_moment_b(u_ch_actual, plant, dist, com_model)

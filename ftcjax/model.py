@@ -28,13 +28,16 @@ def A_a(dtype=None):
 
 
 def channels_to_motors(u_ch):
-    """Motor throttles from channel inputs: A_a^-1 = A_a^T / 4 exactly (Eq. 11; hazard H17)."""
-    return 0.25 * (u_ch @ A_a(u_ch.dtype))
+    """Motor throttles from channel inputs: A_a^-1 = A_a^T / 4 exactly (Eq. 11; hazard H17).
+    Written out (A_a's entries are +-1): a 4 x 4 product per sample would be a library call."""
+    t, p, q, r = u_ch[..., 0], u_ch[..., 1], u_ch[..., 2], u_ch[..., 3]
+    return 0.25 * jnp.stack([t - p + q + r, t + p + q - r, t + p - q + r, t - p - q - r], -1)
 
 
 def motors_to_channels(u_m):
-    """Channel inputs from motor throttles, A_a u (Eq. 9)."""
-    return u_m @ A_a(u_m.dtype).T
+    """Channel inputs from motor throttles, A_a u (Eq. 9), written out like ``channels_to_motors``."""
+    a, b, c, d = u_m[..., 0], u_m[..., 1], u_m[..., 2], u_m[..., 3]
+    return jnp.stack([a + b + c + d, -a + b + c - d, a + b - c - d, a - b + c - d], -1)
 
 
 def saturate(u_c, u_min, u_max):
@@ -51,7 +54,7 @@ def plant_wrench_b(u_ch_actual, plant: PlantParams):
 
 
 def plant_derivative(t, x: PlantState, u_sat, plant: PlantParams, dist: DisturbanceParams,
-                     com_model: str = "literal", motor_clip: bool = False) -> PlantState:
+                     com_model: str = "literal", motor_clip: bool = False, wind=None) -> PlantState:
     """Time derivative of the true plant state (Eq. 1, 6, 8, 9, 64-68).
 
     Args:
@@ -61,6 +64,8 @@ def plant_derivative(t, x: PlantState, u_sat, plant: PlantParams, dist: Disturba
       plant, dist: true plant and disturbance parameters.
       com_model: CoM-offset model of ``disturbances.com_moment_b``.
       motor_clip: clip motor commands to [0, 1] (not in the paper; off by default).
+      wind: (3,) earth-frame wind at t, if the caller has evaluated it (the closed loop does so
+        once per distinct RK4 stage time); else ``disturbances.wind_velocity(t, dist)``.
     Returns:
       PlantState of derivatives.
     """
@@ -70,7 +75,7 @@ def plant_derivative(t, x: PlantState, u_sat, plant: PlantParams, dist: Disturba
     du_a = (u_cmd_m - x.u_a) / plant.Tr                                   # Eq. (68)
     u_ch = motors_to_channels(x.u_a)
     T, M = plant_wrench_b(u_ch, plant)                                    # Eq. (9), (11)
-    dF_e, dM_e = disturbance_wrench_b(t, x.vel_w, x.quat, u_ch, plant, dist, com_model)  # Eq. (64)
+    dF_e, dM_e = disturbance_wrench_b(t, x.vel_w, x.quat, u_ch, plant, dist, com_model, wind)  # (64)
     F_b = jnp.stack([jnp.zeros_like(T), jnp.zeros_like(T), -T]) + dF_e     # Eq. (8)
     e3g = jnp.stack([jnp.zeros_like(plant.g), jnp.zeros_like(plant.g), plant.g])
     dV = e3g + quat.rotate(x.quat, F_b) / plant.m                          # Eq. (1)

@@ -19,17 +19,77 @@ Exponents may be Python floats or traced arrays (``alpha1`` is a tunable gain).
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 
-__all__ = ["sig", "vsig", "safe_norm", "norm_pow", "safe_div", "unit", "sign_pm", "clip_cotangent"]
+__all__ = ["sig", "vsig", "safe_norm", "norm_pow", "safe_div", "unit", "sign_pm", "clip_cotangent",
+           "pos_pow", "sum_last", "dot_last", "max_last", "real_cbrt"]
+
+
+# --------------------------------------------------------------------------------------------
+# Cheap building blocks. On XLA's CPU backend ``x ** a`` and ``cbrt`` are scalar libm calls
+# (8 and 14 ns per float32 element here, against 1.5 ns for exp(a log x), which XLA vectorises),
+# and a reduction over a last axis of 3 or 4 becomes a library call outside the surrounding
+# fusion. These helpers keep the closed loop's arithmetic in fused, vectorised elementwise code.
+
+def pos_pow(x, a):
+    """``x ** a`` for ``x > 0`` as ``exp(a log x)`` (a few ulps of ``x ** a``; exact for the
+    static exponents 0, 1 and 2). The caller guards ``x = 0`` (double-where)."""
+    if isinstance(a, (int, float)):
+        if a == 0:
+            return jnp.ones_like(x)
+        if a == 1:
+            return x
+        if a == 2:
+            return x * x
+        if a == 0.5:
+            return jnp.sqrt(x)
+    return jnp.exp(jnp.asarray(a, x.dtype) * jnp.log(x))
+
+
+def sum_last(x, keepdims=False):
+    """Sum over a short last axis, unrolled (elementwise adds that fuse with their neighbours)."""
+    n = x.shape[-1]
+    if n > 8:
+        return jnp.sum(x, -1, keepdims=keepdims)
+    s = x[..., 0]
+    for i in range(1, n):
+        s = s + x[..., i]
+    return s[..., None] if keepdims else s
+
+
+def dot_last(a, b, keepdims=False):
+    """Inner product over the last axis (unrolled like ``sum_last``)."""
+    return sum_last(a * b, keepdims)
+
+
+def max_last(x, keepdims=False):
+    """Maximum over a short last axis, unrolled."""
+    n = x.shape[-1]
+    if n > 8:
+        return jnp.max(x, -1, keepdims=keepdims)
+    m = x[..., 0]
+    for i in range(1, n):
+        m = jnp.maximum(m, x[..., i])
+    return m[..., None] if keepdims else m
+
+
+def real_cbrt(x):
+    """Real cube root ``sign(x) |x|^(1/3)`` (0 at 0) by exp/log; no derivative guard (see
+    ``controller.safe_cbrt``)."""
+    ax = jnp.abs(x)
+    nz = ax > 0
+    safe = jnp.where(nz, ax, jnp.ones_like(ax))
+    return jnp.where(nz, jnp.sign(x) * jnp.exp(jnp.log(safe) * (1.0 / 3.0)), jnp.zeros_like(x))
 
 
 def _abs_pow(ax, a):
     """|x|^a for ax >= 0 with the double-where guard: (value at 0, safe value elsewhere)."""
     nz = ax > 0
     safe = jnp.where(nz, ax, jnp.ones_like(ax))
-    return nz, safe ** a
+    return nz, pos_pow(safe, a)
 
 
 def _one_if_linear(a, like):
@@ -55,11 +115,11 @@ def sig(x, a):
 def _scaled_polar(x):
     """(nonzero mask, norm, unit vector) over the last axis with keepdims, computed from
     ``y = x / max|x_i|`` so that neither tiny nor huge vectors under/overflow when squared."""
-    m = jnp.max(jnp.abs(x), axis=-1, keepdims=True)
+    m = max_last(jnp.abs(x), keepdims=True)
     nz = m > 0
     safe_m = jnp.where(nz, m, jnp.ones_like(m))
     y = x / safe_m
-    s = jnp.sum(y * y, axis=-1, keepdims=True)           # in [1, n] where x != 0
+    s = sum_last(y * y, keepdims=True)                   # in [1, n] where x != 0
     r = jnp.sqrt(jnp.where(nz, s, jnp.ones_like(s)))
     n = jnp.where(nz, safe_m * r, jnp.zeros_like(m))
     u = jnp.where(nz, y / r, jnp.zeros_like(y))
@@ -75,7 +135,7 @@ def _norm(x):
 def _norm_jvp(primals, tangents):
     (x,), (dx,) = primals, tangents
     _, n, u = _scaled_polar(x)
-    return n[..., 0], jnp.sum(u * dx, -1)                  # d||x|| = u . dx (0 at x = 0)
+    return n[..., 0], dot_last(u, dx)                      # d||x|| = u . dx (0 at x = 0)
 
 
 def safe_norm(x, axis=-1, keepdims=False):
@@ -96,7 +156,7 @@ def _norm_parts(x):
 def _vsig(x, a):
     nz, n, u = _scaled_polar(x)
     safe_n = jnp.where(nz, n, jnp.ones_like(n))
-    return jnp.where(nz, safe_n ** a * u, jnp.zeros_like(x))
+    return jnp.where(nz, pos_pow(safe_n, a) * u, jnp.zeros_like(x))
 
 
 @_vsig.defjvp
@@ -105,13 +165,34 @@ def _vsig_jvp(primals, tangents):
     dx, da = tangents
     nz, n, u = _scaled_polar(x)
     safe_n = jnp.where(nz, n, jnp.ones_like(n))
-    p = safe_n ** a
+    log_n = jnp.log(safe_n)
+    p = jnp.exp(a * log_n)            # one log serves the value, the x- and the a-derivative
     out = jnp.where(nz, p * u, jnp.zeros_like(x))
     # d vsig = ||x||^(a-1) (dx + (a - 1) u (u . dx)) + vsig log||x|| da   (x != 0)
     q = p / safe_n
-    t = q * (dx + (a - 1.0) * u * jnp.sum(u * dx, -1, keepdims=True)) + out * jnp.log(safe_n) * da
+    t = q * (dx + (a - 1.0) * u * dot_last(u, dx, keepdims=True)) + out * log_n * da
     # at x = 0: the derivative of the identity (a = 1), else 0 (infinite or zero true derivative)
     t0 = dx * _one_if_linear(a, x)
+    return out, jnp.where(nz, t, t0)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(1,))
+def _vsig_static(x, a):
+    """``_vsig`` for a Python-number exponent (no exponent derivative; exact fast paths)."""
+    nz, n, u = _scaled_polar(x)
+    safe_n = jnp.where(nz, n, jnp.ones_like(n))
+    return jnp.where(nz, pos_pow(safe_n, a) * u, jnp.zeros_like(x))
+
+
+@_vsig_static.defjvp
+def _vsig_static_jvp(a, primals, tangents):
+    (x,), (dx,) = primals, tangents
+    nz, n, u = _scaled_polar(x)
+    safe_n = jnp.where(nz, n, jnp.ones_like(n))
+    p = pos_pow(safe_n, a)
+    out = jnp.where(nz, p * u, jnp.zeros_like(x))
+    t = (p / safe_n) * (dx + (a - 1.0) * u * dot_last(u, dx, keepdims=True))
+    t0 = dx if a == 1 else jnp.zeros_like(dx)
     return out, jnp.where(nz, t, t0)
 
 
@@ -129,6 +210,10 @@ def vsig(x, a):
       (..., n) array of ``x``'s dtype.
     """
     x = jnp.asarray(x)
+    if isinstance(a, (int, float)):
+        if a == 1:
+            return x                  # the identity, exactly (the BS variant's exponents)
+        return _vsig_static(x, float(a))
     return _vsig(x, jnp.asarray(a, x.dtype))
 
 
@@ -148,7 +233,7 @@ def norm_pow(x, p):
     n = jnp.squeeze(n, -1)
     nz = jnp.squeeze(nz, -1)
     at_zero = jnp.where(jnp.asarray(p) == 0, jnp.ones_like(n), jnp.zeros_like(n))
-    return jnp.where(nz, n ** p, at_zero)
+    return jnp.where(nz, pos_pow(n, p), at_zero)
 
 
 def safe_div(num, den, floor):

@@ -180,8 +180,12 @@ class DisturbanceParams:
     turb_dir: jax.Array = None
 
     def __post_init__(self):
-        # Fill the turbulence defaults only for user construction (pytree unflattening passes
-        # every field, possibly as placeholders that are not arrays).
+        # Fill the turbulence defaults only for user construction: pytree unflattening passes
+        # every field, possibly as placeholders that are not arrays (tracers, ``jit(...).lower``'s
+        # argument descriptions), and must not touch them.
+        names = ("turb_amp", "turb_freq", "turb_phase", "turb_dir")
+        if all(getattr(self, n) is not None for n in names):
+            return
         if not hasattr(self.wind_w, "shape") or not hasattr(self.wind_w, "dtype"):
             return
         ref = jnp.asarray(self.wind_w)

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from .numerics import safe_norm
+from .numerics import dot_last, safe_norm
 
 __all__ = [
     "skew", "mul", "conj", "inverse", "to_rotmat", "rotate", "rotate_inv", "kinematics",
@@ -41,7 +41,7 @@ def mul(q1, q2):
     """Quaternion product q1 (x) q2 (Eq. 4)."""
     w1, v1 = q1[..., :1], q1[..., 1:]
     w2, v2 = q2[..., :1], q2[..., 1:]
-    w = w1 * w2 - jnp.sum(v1 * v2, -1, keepdims=True)
+    w = w1 * w2 - dot_last(v1, v2, keepdims=True)
     v = w1 * v2 + w2 * v1 + jnp.cross(v1, v2)
     return jnp.concatenate([w, v], -1)
 
@@ -53,7 +53,7 @@ def conj(q):
 
 def inverse(q):
     """Inverse q^-1 = conj(q) / |q|^2 (equal to the conjugate for unit quaternions)."""
-    return conj(q) / jnp.sum(q * q, -1, keepdims=True)
+    return conj(q) / dot_last(q, q, keepdims=True)
 
 
 def to_rotmat(q):

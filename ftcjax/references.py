@@ -1,8 +1,9 @@
 """Reference trajectories P_d(t) of Section V and VI, with exact time derivatives.
 
 Each reference is a closed-form, piecewise-smooth function of time. Its derivatives
-(velocity, acceleration, jerk) are computed **exactly by forward-mode autodiff** (nested
-``jax.jvp`` of the closed form), not by finite differences. At the switching times (Case 2 at
+(velocity, acceleration, jerk) are exact: written out by hand in ``ref_eval`` (one sine, cosine
+or exponential per axis and time, shared by every derivative), and checked against forward-mode
+autodiff of ``ref_position`` (``ref_eval_autodiff``, nested ``jax.jvp``) in the tests. At the switching times (Case 2 at
 4 s, the circle at 2 s and 6 s) the one-sided derivative of the branch that is active at ``t`` is
 returned (``t <= t_switch`` uses the earlier branch, as in Eq. 69 and 70).
 
@@ -16,7 +17,7 @@ import jax.numpy as jnp
 
 from .types import pytree, static_field
 
-__all__ = ["Reference", "RefSample", "ref_position", "ref_eval", "REFERENCE_KINDS"]
+__all__ = ["Reference", "RefSample", "ref_position", "ref_eval", "ref_eval_autodiff", "REFERENCE_KINDS"]
 
 REFERENCE_KINDS = ("step", "figure8", "circle")
 
@@ -115,8 +116,53 @@ class RefSample:
     yaw_rate: jax.Array
 
 
+def _harmonic(after, amp, w, tau, kind):
+    """(value, d/dt, d2/dt2, d3/dt3) of ``amp sin(w tau)`` (kind "sin") or ``amp (1 - cos(w tau))``
+    ("1-cos") where ``after``, else zeros: one sine and one cosine for all four."""
+    s, c = jnp.sin(w * tau), jnp.cos(w * tau)
+    if kind == "sin":
+        vals = (amp * s, amp * w * c, -amp * w * w * s, -amp * w * w * w * c)
+    else:
+        vals = (amp - amp * c, amp * w * s, amp * w * w * c, -amp * w * w * w * s)
+    zero = jnp.zeros_like(tau)
+    return tuple(jnp.where(after, v, zero) for v in vals)
+
+
 def ref_eval(ref: Reference, t) -> RefSample:
-    """P_d and its first three time derivatives at t, by nested forward-mode autodiff (exact)."""
+    """P_d and its first three time derivatives at t (Eq. 69, 70 differentiated by hand; at a
+    switching time the branch active at t, as in ``ref_position``)."""
+    t = jnp.asarray(t, dtype=ref.target.dtype)
+    zero = jnp.zeros_like(t)
+    yaw = ref.yaw_rate + zero
+    if ref.kind == "step":
+        z3 = jnp.zeros_like(ref.target) + zero
+        return RefSample(pos=ref.target + zero, vel=z3, acc=z3, jerk=z3, yaw_rate=yaw)
+    p = ref.p
+    two_pi = 2.0 * jnp.pi
+    if ref.kind == "figure8":
+        h, r, ts, a, Tx, b, Ty = p[0], p[1], p[2], p[3], p[4], p[5], p[6]
+        e = h * jnp.exp(-r * t)                                                # Eq. (69)
+        zs = (e - h, -r * e, r * r * e, -r * r * r * e)
+        tau, after = t - ts, t > ts
+        xs = _harmonic(after, a, two_pi / Tx, tau, "1-cos")
+        ys = _harmonic(after, b, two_pi / Ty, tau, "sin")
+    elif ref.kind == "circle":
+        c, t1, t2, rad, Tc = p[0], p[1], p[2], p[3], p[4]
+        climb = t <= t1                                                        # Eq. (70)
+        zs = (jnp.where(climb, -c * t * t, -c * t1 * t1 + zero), jnp.where(climb, -2.0 * c * t, zero),
+              jnp.where(climb, -2.0 * c + zero, zero), zero)
+        tau, after = t - t2, t > t2
+        w = two_pi / Tc
+        xs = _harmonic(after, rad, w, tau, "1-cos")
+        ys = _harmonic(after, rad, w, tau, "sin")
+    else:
+        raise ValueError(f"Reference.kind must be one of {REFERENCE_KINDS}, got {ref.kind!r}")
+    pos, vel, acc, jerk = (jnp.stack([xs[i], ys[i], zs[i]]) for i in range(4))
+    return RefSample(pos=pos, vel=vel, acc=acc, jerk=jerk, yaw_rate=yaw)
+
+
+def ref_eval_autodiff(ref: Reference, t) -> RefSample:
+    """``ref_eval`` by nested forward-mode autodiff of ``ref_position`` (the independent check)."""
     t = jnp.asarray(t, dtype=ref.target.dtype)
     one = jnp.ones_like(t)
 

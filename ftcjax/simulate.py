@@ -25,14 +25,14 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from . import quaternion as quat
 from .controllers import get_controller, CONTROLLERS
-from .disturbances import COM_MODELS
+from .disturbances import COM_MODELS, turbulence_wind, wind_velocity
 from .model import plant_derivative, saturate
-from .turbulence import turbulence_signal
+from .numerics import dot_last
 from .references import ref_eval
 from .scenarios import Scenario, batch_size
 from .types import Log, PlantState, SimConfig, tree_cast
 
-__all__ = ["rollout", "rollout_batch", "validate_config", "integrate", "closed_loop_step",
+__all__ = ["rollout", "rollout_batch", "validate_config", "integrate", "closed_loop_step", "stage_winds", "exogenous",
            "sample_mesh", "shard_samples", "INTEGRATORS"]
 
 INTEGRATORS = ("rk4", "euler")
@@ -107,15 +107,23 @@ def _axpy(a, x, y):
     return jax.tree_util.tree_map(lambda xi, yi: yi + a * xi, x, y)
 
 
-def integrate(f, t, x: PlantState, dt, method: str = "rk4") -> PlantState:
-    """One fixed step of ``dx/dt = f(t, x)`` (RK4 or forward Euler), quaternion renormalised."""
+def integrate(f, t, x: PlantState, dt, method: str = "rk4", stage_inputs=None) -> PlantState:
+    """One fixed step of ``dx/dt = f(t, x)`` (RK4 or forward Euler), quaternion renormalised.
+
+    stage_inputs: optional values precomputed at the step's distinct stage times (Euler: ``(at
+    t,)``; RK4: ``(at t, at t + dt/2, at t + dt)``), passed as ``f(t, x, value)``.
+    """
+    if stage_inputs is None:
+        g = lambda tt, xx, i: f(tt, xx)  # noqa: E731
+    else:
+        g = lambda tt, xx, i: f(tt, xx, stage_inputs[i])  # noqa: E731
     if method == "euler":
-        x1 = _axpy(dt, f(t, x), x)
+        x1 = _axpy(dt, g(t, x, 0), x)
     elif method == "rk4":
-        k1 = f(t, x)
-        k2 = f(t + 0.5 * dt, _axpy(0.5 * dt, k1, x))
-        k3 = f(t + 0.5 * dt, _axpy(0.5 * dt, k2, x))
-        k4 = f(t + dt, _axpy(dt, k3, x))
+        k1 = g(t, x, 0)
+        k2 = g(t + 0.5 * dt, _axpy(0.5 * dt, k1, x), 1)
+        k3 = g(t + 0.5 * dt, _axpy(0.5 * dt, k2, x), 1)
+        k4 = g(t + dt, _axpy(dt, k3, x), 2)
         incr = jax.tree_util.tree_map(lambda a, b, c, d: (a + 2.0 * b + 2.0 * c + d) / 6.0, k1, k2, k3, k4)
         x1 = _axpy(dt, incr, x)
     else:
@@ -125,6 +133,29 @@ def integrate(f, t, x: PlantState, dt, method: str = "rk4") -> PlantState:
 
 # --------------------------------------------------------------------------------------------
 # The closed loop.
+
+def stage_winds(t, dist, dt, method: str = "rk4"):
+    """The earth-frame wind at the step's distinct integrator stage times (RK4: t, t + dt/2,
+    t + dt; Euler: t), each evaluated once (not once per stage). Dryden turbulence is held over
+    the step at its value at t: its band ends near 20 V/L ~ 20 rad/s << 1/dt, and one n-cosine
+    sum per step instead of one per stage is most of its cost."""
+    has_turb = dist.turb_amp.shape[-2] > 0            # static: shape, not value
+    plain = dist.replace(turb_amp=dist.turb_amp[..., :0, :], turb_freq=dist.turb_freq[..., :0, :],
+                         turb_phase=dist.turb_phase[..., :0, :]) if has_turb else dist
+    turb = turbulence_wind(t, dist) if has_turb else 0.0
+    times = (t,) if method == "euler" else (t, t + 0.5 * dt, t + dt)
+    return tuple(wind_velocity(tt, plain) + turb for tt in times)
+
+
+def exogenous(cfg: SimConfig, sc: Scenario, k):
+    """What step k needs from outside the loop: (t = k dt, the reference sample at t, the winds
+    at the step's stage times). Independent of the state, so the rollout computes it one step
+    ahead and carries it: XLA's CPU fusion otherwise copies each sine of the gust and the
+    reference into every fusion that reads it (measured: 65 sines per sample-step instead of 11)."""
+    dtype = sc.x0.vel_w.dtype
+    t = jnp.asarray(k, dtype) * jnp.asarray(cfg.dt, dtype)
+    return t, ref_eval(sc.ref, t), stage_winds(t, sc.dist, jnp.asarray(cfg.dt, dtype), cfg.integrator)
+
 
 def _tree_select(pred, a, b):
     return jax.tree_util.tree_map(lambda x, y: jnp.where(pred, x, y), a, b)
@@ -136,36 +167,29 @@ def _all_finite(tree):
     return functools.reduce(jnp.logical_and, leaves, jnp.asarray(True))
 
 
-def closed_loop_step(cfg: SimConfig, gains, sc: Scenario, carry, k):
+def closed_loop_step(cfg: SimConfig, gains, sc: Scenario, carry, k, exo=None):
     """One closed-loop step at t = k dt for one sample.
 
-    carry = (plant state, controller state, diverged flag). Returns (next carry, record) where
-    the record holds the values at time t (before the step).
+    carry = (plant state, controller state, diverged flag); exo: ``exogenous(cfg, sc, k)`` if
+    the caller has it (computed here otherwise). Returns (next carry, record) where the record
+    holds the values at time t (before the step).
     """
     spec = get_controller(cfg.controller)
     x, cs, div = carry
     dtype = x.vel_w.dtype
-    t = jnp.asarray(k, dtype) * jnp.asarray(cfg.dt, dtype)
-    ref = ref_eval(sc.ref, t)
+    t, ref, winds = exogenous(cfg, sc, k) if exo is None else exo
     u_c, cs_next, diag = spec.step(cfg, gains, sc.coeffs, sc.plant, cs, x, ref, t)
     u = saturate(u_c, sc.plant.u_min, sc.plant.u_max)                  # Eq. (10)
-    dist = sc.dist
-    if dist.turb_amp.shape[-2] > 1:
-        # Dryden turbulence held over the step (its band ends near 20 V/L ~ 20 rad/s << 1/dt): one
-        # evaluation of the n-cosine sum per step instead of one per integrator stage, written as a
-        # single zero-frequency "cosine" in the earth frame.
-        vt = dist.turb_dir @ turbulence_signal(t, dist.turb_amp, dist.turb_freq, dist.turb_phase)
-        z = jnp.zeros((1, 3), dtype)
-        dist = dist.replace(turb_amp=vt[None], turb_freq=z, turb_phase=z, turb_dir=jnp.eye(3, dtype=dtype))
 
-    def f(tt, xx):
-        return plant_derivative(tt, xx, u, sc.plant, dist, cfg.com_model, cfg.motor_clip)
+    def f(tt, xx, wind):
+        return plant_derivative(tt, xx, u, sc.plant, sc.dist, cfg.com_model, cfg.motor_clip, wind)
 
-    x_next = integrate(f, t, x, jnp.asarray(cfg.dt, dtype), cfg.integrator)
+    x_next = integrate(f, t, x, jnp.asarray(cfg.dt, dtype), cfg.integrator, winds)
     bad = ~(_all_finite(x_next) & _all_finite(cs_next))
-    bad |= jnp.linalg.norm(jnp.where(bad, 0.0, x_next.pos_w - ref.pos)) > cfg.diverge_pos_error
-    bad |= jnp.linalg.norm(jnp.where(bad, 0.0, x_next.vel_w)) > cfg.diverge_speed
-    bad |= jnp.linalg.norm(jnp.where(bad, 0.0, x_next.omega_b)) > cfg.diverge_rate
+    sq = lambda v: dot_last(v, v)  # noqa: E731   (squared norms against squared limits)
+    bad |= sq(jnp.where(bad, 0.0, x_next.pos_w - ref.pos)) > cfg.diverge_pos_error ** 2
+    bad |= sq(jnp.where(bad, 0.0, x_next.vel_w)) > cfg.diverge_speed ** 2
+    bad |= sq(jnp.where(bad, 0.0, x_next.omega_b)) > cfg.diverge_rate ** 2
     div_next = div | bad
     x_next = _tree_select(div_next, x, x_next)
     cs_next = _tree_select(div_next, cs, cs_next)
@@ -177,11 +201,14 @@ def _rollout_impl(cfg: SimConfig, gains, sc: Scenario) -> Log:
     spec = get_controller(cfg.controller)
     L = cfg.log_every
     n_blocks = cfg.n_steps // L
-    dtype = sc.x0.vel_w.dtype
-    ref0 = ref_eval(sc.ref, jnp.zeros((), dtype))
-    cs0 = spec.init(cfg, gains, sc.coeffs, sc.plant, sc.x0, ref0)
-    carry0 = (sc.x0, cs0, jnp.asarray(False))
-    step = functools.partial(closed_loop_step, cfg, gains, sc)
+    exo0 = exogenous(cfg, sc, jnp.asarray(0, jnp.int32))
+    cs0 = spec.init(cfg, gains, sc.coeffs, sc.plant, sc.x0, exo0[1])
+    carry0 = ((sc.x0, cs0, jnp.asarray(False)), exo0)
+
+    def step(carry_exo, k):
+        carry, exo = carry_exo
+        carry, rec = closed_loop_step(cfg, gains, sc, carry, k, exo)
+        return (carry, exogenous(cfg, sc, k + 1)), rec
 
     def block(carry, kb):
         k0 = kb * L
@@ -194,11 +221,11 @@ def _rollout_impl(cfg: SimConfig, gains, sc: Scenario) -> Log:
         block = jax.checkpoint(block)
     carry, recs = jax.lax.scan(block, carry0, jnp.arange(n_blocks, dtype=jnp.int32))
     # The final row, at t = duration: the controller's output there, no further step.
-    _, last = step(carry, jnp.asarray(cfg.n_steps, jnp.int32))
+    _, last = closed_loop_step(cfg, gains, sc, carry[0], jnp.asarray(cfg.n_steps, jnp.int32), carry[1])
     recs = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b[None]], 0), recs, last)
     t, x, ref_pos, ref_vel, u_c, u, diag, div_t = recs
     return Log(t=t, state=x, ref_pos=ref_pos, ref_vel=ref_vel, u_cmd=u_c, u_sat=u, ctrl=diag,
-               diverged=carry[2], diverged_t=div_t)
+               diverged=carry[0][2], diverged_t=div_t)
 
 
 _rollout_jit = jax.jit(_rollout_impl, static_argnums=0)

@@ -102,3 +102,49 @@ def test_norm_pow_zero_exponent_is_one():
 
 def test_sign_pm():
     np.testing.assert_array_equal(sign_pm(jnp.asarray([-2.0, 0.0, 3.0])), [-1.0, 1.0, 1.0])
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_pos_pow_and_real_cbrt_against_numpy(dtype):
+    # exp(a log x) carries the rounding of log x times a into the result: a relative error of
+    # about (|a log x| + 2) ulp, i.e. < 40 ulp for x in [1e-6, 1e6] and a <= 2 (float32: 40 x
+    # 6e-8 = 2.4e-6 -> 5e-6; float64: 40 x 1.1e-16 -> 1e-14).
+    from ftcjax.numerics import pos_pow, real_cbrt
+    tol = 5e-6 if dtype == jnp.float32 else 1e-14
+    x = np.geomspace(1e-6, 1e6, 301)
+    for a in (0.1, 1.0 / 3.0, 8.0 / 9.0, 1.7, 2.0):
+        for aa in (a, jnp.asarray(a, dtype)):           # static and traced exponents
+            np.testing.assert_allclose(np.asarray(pos_pow(jnp.asarray(x, dtype), aa), np.float64), x ** a, rtol=tol)
+    for a in (0, 1, 2, 0.5):                            # static fast paths: exact
+        np.testing.assert_array_equal(np.asarray(pos_pow(jnp.asarray(x, dtype), a)),
+                                      np.asarray(jnp.asarray(x, dtype) ** a))
+    y = np.concatenate([-x, [0.0], x])
+    np.testing.assert_allclose(np.asarray(real_cbrt(jnp.asarray(y, dtype)), np.float64), np.cbrt(y), rtol=tol)
+    assert float(real_cbrt(jnp.asarray(0.0, dtype))) == 0.0
+
+
+def test_short_reductions_match_numpy():
+    # unrolled sums/maxima over the last axis: the same additions in a fixed order (1e-15).
+    from ftcjax.numerics import dot_last, max_last, sum_last
+    x = np.random.default_rng(3).normal(size=(5, 7, 3))
+    y = np.random.default_rng(4).normal(size=(5, 7, 3))
+    np.testing.assert_allclose(sum_last(jnp.asarray(x)), x.sum(-1), rtol=1e-15)
+    np.testing.assert_allclose(sum_last(jnp.asarray(x), keepdims=True), x.sum(-1, keepdims=True), rtol=1e-15)
+    np.testing.assert_allclose(dot_last(jnp.asarray(x), jnp.asarray(y)), (x * y).sum(-1), rtol=1e-14, atol=1e-15)
+    np.testing.assert_array_equal(max_last(jnp.asarray(x)), x.max(-1))
+    z = np.random.default_rng(5).normal(size=(4, 12))                  # long axis: library reduction
+    np.testing.assert_allclose(sum_last(jnp.asarray(z)), z.sum(-1), rtol=1e-14)
+
+
+@pytest.mark.parametrize("a", [0.0, 0.5, 0.9, 1.9])
+def test_vsig_static_and_traced_exponent_agree(a):
+    # a Python-number exponent takes a separate custom-JVP path (no exponent derivative, exact
+    # fast paths); it must give the traced path's value and Jacobian (round-off: 1e-14).
+    x = jnp.asarray([0.3, -0.7, 0.2])
+    f_static = lambda v: vsig(v, a)  # noqa: E731
+    f_traced = lambda v, aa: vsig(v, aa)  # noqa: E731
+    aa = jnp.asarray(a)
+    np.testing.assert_allclose(f_static(x), f_traced(x, aa), rtol=1e-14)
+    np.testing.assert_allclose(jax.jacobian(f_static)(x), jax.jacobian(f_traced)(x, aa), rtol=1e-13, atol=1e-15)
+    z = jnp.zeros(3)
+    np.testing.assert_array_equal(jax.jacobian(f_static)(z), jax.jacobian(f_traced)(z, aa))

@@ -46,3 +46,16 @@ def test_step_is_constant():
     r = ref_eval(Reference.step(), 3.0)
     np.testing.assert_array_equal(r.pos, [10, 10, -5])
     np.testing.assert_array_equal(r.vel, 0.0)
+
+
+@pytest.mark.parametrize("kind", ["step", "figure8", "circle"])
+def test_hand_derivatives_match_autodiff(kind):
+    # ref_eval differentiates Eq. (69)/(70) by hand; nested forward-mode autodiff of the position
+    # is the independent check. Both are float64 closed forms: 1e-12 absolute (jerk up to ~1).
+    from ftcjax.references import ref_eval_autodiff
+    ref = getattr(Reference, kind)()
+    for t in [0.0, 0.5, 2.0, 3.9, 4.0, 4.0 + 1e-9, 5.5, 6.0, 6.0 + 1e-9, 9.1, 17.3]:
+        a, b = ref_eval(ref, t), ref_eval_autodiff(ref, t)
+        for f in ("pos", "vel", "acc", "jerk", "yaw_rate"):
+            np.testing.assert_allclose(np.asarray(getattr(a, f)), np.asarray(getattr(b, f)), atol=TOL,
+                                       err_msg=f"{kind} {f} at t={t}")
