@@ -75,7 +75,7 @@ def worker_forward(args):
 
 def _grad_fn(ftcjax, jax, jnp, cfg, scs):
     def loss(g, s):
-        logs = ftcjax.rollout_batch(cfg, g, s, micro_batch=0, shard=False)
+        logs = ftcjax.rollout_batch(cfg, g, s, micro_batch=0, shard=True)   # shard_map over devices
         return jnp.mean(jnp.sum(logs.pos_error ** 2, -1))
     gf = jax.jit(jax.grad(loss))
     return lambda g: gf(g, scs)
@@ -88,8 +88,6 @@ def worker_grad(args):
     B, steps = args.grad_batch, args.grad_steps
     cfg = ftcjax.SimConfig(dt=1e-3, duration=steps * 1e-3, log_every=min(steps, 100), remat=True)
     scs = _scenarios(ftcjax, jnp, jax, dtype, B)
-    if jax.device_count() > 1:      # pre-sharded inputs: jit partitions the vmapped gradient
-        scs = ftcjax.shard_samples(scs)
     g = ftcjax.Gains.paper(dtype)
     f = _grad_fn(ftcjax, jax, jnp, cfg, scs)
     t0 = time.perf_counter()

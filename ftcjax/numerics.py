@@ -35,18 +35,25 @@ __all__ = ["sig", "vsig", "safe_norm", "norm_pow", "safe_div", "unit", "sign_pm"
 # fusion. These helpers keep the closed loop's arithmetic in fused, vectorised elementwise code.
 
 def pos_pow(x, a):
-    """``x ** a`` for ``x > 0`` as ``exp(a log x)`` (a few ulps of ``x ** a``; exact for the
-    static exponents 0, 1 and 2). The caller guards ``x = 0`` (double-where)."""
+    """``x ** a`` for ``x > 0`` as ``exp(a log x)`` (a few ulps of ``x ** a``). Exact for the
+    static exponents 0, 1/2 and 1, and for a traced exponent equal to 0 or 1 (so that a traced
+    ``alpha1 = 1`` reproduces the BS variant bitwise). The caller guards ``x = 0`` (double-where)."""
     if isinstance(a, (int, float)):
         if a == 0:
             return jnp.ones_like(x)
         if a == 1:
             return x
-        if a == 2:
-            return x * x
         if a == 0.5:
             return jnp.sqrt(x)
-    return jnp.exp(jnp.asarray(a, x.dtype) * jnp.log(x))
+        return jnp.exp(jnp.asarray(a, x.dtype) * jnp.log(x))
+    return _exp_pow(jnp.log(x), x, a)
+
+
+def _exp_pow(log_x, x, a):
+    """exp(a log x) with its value replaced by x where the traced a equals 1 (derivatives, in x
+    and in a, are those of exp(a log x); y + (x - y) == x exactly since x and y are within ulps)."""
+    y = jnp.exp(a * log_x)
+    return y + jax.lax.stop_gradient(jnp.where(a == 1, x - y, jnp.zeros_like(y)))
 
 
 def sum_last(x, keepdims=False):
@@ -156,7 +163,13 @@ def _norm_parts(x):
 def _vsig(x, a):
     nz, n, u = _scaled_polar(x)
     safe_n = jnp.where(nz, n, jnp.ones_like(n))
-    return jnp.where(nz, pos_pow(safe_n, a) * u, jnp.zeros_like(x))
+    return jnp.where(nz, _vsig_value(x, pos_pow(safe_n, a) * u, a), jnp.zeros_like(x))
+
+
+def _vsig_value(x, pu, a):
+    """||x||^a u, with x itself where the traced a equals 1 (the identity exactly, as for a
+    static 1; derivatives come from the custom JVP)."""
+    return jnp.where(a == 1, x, pu)
 
 
 @_vsig.defjvp
@@ -166,8 +179,8 @@ def _vsig_jvp(primals, tangents):
     nz, n, u = _scaled_polar(x)
     safe_n = jnp.where(nz, n, jnp.ones_like(n))
     log_n = jnp.log(safe_n)
-    p = jnp.exp(a * log_n)            # one log serves the value, the x- and the a-derivative
-    out = jnp.where(nz, p * u, jnp.zeros_like(x))
+    p = _exp_pow(log_n, safe_n, a)    # one log serves the value, the x- and the a-derivative
+    out = jnp.where(nz, _vsig_value(x, p * u, a), jnp.zeros_like(x))
     # d vsig = ||x||^(a-1) (dx + (a - 1) u (u . dx)) + vsig log||x|| da   (x != 0)
     q = p / safe_n
     t = q * (dx + (a - 1.0) * u * dot_last(u, dx, keepdims=True)) + out * log_n * da

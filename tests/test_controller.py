@@ -125,12 +125,16 @@ def test_attitude_law_takes_short_way_round(deg):
     # hemisphere, q_e,w < 0). The anti-unwinding sign(q_e,w) must turn it back by 170 deg in both,
     # never by 190 deg: the roll rate has the sign that shortens the rotation.
     g = Gains.paper()
-    q = Q.from_axis_angle(jnp.asarray([1.0, 0, 0]), jnp.deg2rad(deg))
-    dt, travelled = 1e-3, 0.0
-    for _ in range(3000):
+    q0 = Q.from_axis_angle(jnp.asarray([1.0, 0, 0]), jnp.deg2rad(deg))
+    dt = 1e-3
+
+    def body(carry, _):
+        q, travelled = carry
         w = -g.K_q * ftcjax.numerics.sign_pm(q[0]) * ftcjax.numerics.vsig(q[1:], g.alpha1)
-        travelled += float(w[0]) * dt
-        q = Q.normalize(q + dt * Q.kinematics(q, w))
+        return (Q.normalize(q + dt * Q.kinematics(q, w)), travelled + w[0] * dt), None
+
+    (q, travelled), _ = jax.jit(lambda q: jax.lax.scan(body, (q, jnp.zeros(())), None, length=3000))(q0)
+    travelled = float(travelled)
     expect = -np.deg2rad(170.0) if deg == 170.0 else np.deg2rad(170.0)
     assert abs(travelled - expect) < 0.02, travelled
     assert 1 - abs(float(q[0])) < 1e-6       # reached the identity rotation (up to the sign of q)

@@ -115,9 +115,16 @@ def test_pos_pow_and_real_cbrt_against_numpy(dtype):
     for a in (0.1, 1.0 / 3.0, 8.0 / 9.0, 1.7, 2.0):
         for aa in (a, jnp.asarray(a, dtype)):           # static and traced exponents
             np.testing.assert_allclose(np.asarray(pos_pow(jnp.asarray(x, dtype), aa), np.float64), x ** a, rtol=tol)
-    for a in (0, 1, 2, 0.5):                            # static fast paths: exact
+    for a in (0, 1, 0.5):                               # static fast paths: exact
         np.testing.assert_array_equal(np.asarray(pos_pow(jnp.asarray(x, dtype), a)),
                                       np.asarray(jnp.asarray(x, dtype) ** a))
+    for a in (0.0, 1.0):                                # traced 0 and 1: exact too
+        np.testing.assert_array_equal(np.asarray(pos_pow(jnp.asarray(x, dtype), jnp.asarray(a, dtype))),
+                                      np.asarray(jnp.asarray(x, dtype) ** a))
+    # the exponent derivative at a traced a = 1 is still x log x (not 0 from the exact-value fix)
+    xs = jnp.asarray(2.5, dtype)
+    da = jax.grad(lambda aa: pos_pow(xs, aa))(jnp.asarray(1.0, dtype))
+    np.testing.assert_allclose(float(da), 2.5 * np.log(2.5), rtol=tol)
     y = np.concatenate([-x, [0.0], x])
     np.testing.assert_allclose(np.asarray(real_cbrt(jnp.asarray(y, dtype)), np.float64), np.cbrt(y), rtol=tol)
     assert float(real_cbrt(jnp.asarray(0.0, dtype))) == 0.0

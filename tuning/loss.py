@@ -59,7 +59,10 @@ def per_sample_cost(log, scenarios, dt_log, lc: LossConfig):
 def batch_loss(cfg, gains, scenarios, lc: LossConfig = LossConfig()):
     """(loss, aux) for one gain set over a batched scenario; jit/grad-able. aux: n_diverged,
     mean tracking part, mean RMSE (m) over non-diverged samples."""
-    log = ftcjax.rollout_batch(cfg, gains, scenarios, micro_batch=0, shard=False)
+    # shard=True: inside the jitted gradient the batch is split over every device by shard_map
+    # (measured, 2 host devices, B = 1,024 x 500 steps, float32: 2.6e5 sample-steps/s against
+    # 1.5e5 when left to jit's partitioner).
+    log = ftcjax.rollout_batch(cfg, gains, scenarios, micro_batch=0, shard=True)
     J, parts = per_sample_cost(log, scenarios, cfg.dt * cfg.log_every, lc)
     ok = ~log.diverged
     J = jnp.where(ok, J, 0.0)
