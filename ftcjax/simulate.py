@@ -214,9 +214,14 @@ def _rollout_impl(cfg: SimConfig, gains, sc: Scenario) -> Log:
         k0 = kb * L
         if L == 1:
             return step(carry, k0)
-        # One loop over the block's L steps that keeps the first step's record: the step is
-        # traced (and compiled, and differentiated) once, not once for the record and once for
-        # the loop (compile time -40 %; one select of the record per step).
+        if not cfg.remat:
+            # Forward runs: the first step (recorded) peeled off the loop over the others, whose
+            # records XLA then removes with everything only they need (diagnostics).
+            carry, rec = step(carry, k0)
+            return jax.lax.fori_loop(1, L, lambda i, c: step(c, k0 + i)[0], carry), rec
+        # Gradients (remat): one loop over the L steps that keeps the first step's record, so the
+        # step is traced, compiled and differentiated once, not twice (gradient compile 76 s ->
+        # 50 s, the same run time; in a forward run the kept records would cost ~10-15 %).
         rec0 = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype),
                                       jax.eval_shape(lambda c: step(c, k0)[1], carry))
 
