@@ -173,7 +173,8 @@ def test_baseline_gain_gradients_are_finite_and_match_fd(name, mode):
     G = BASELINES[name]
     g0 = G.default()
     sc = Scenario.case1().replace(ref=Reference.step(target=(1.0, 0.5, -0.5)))
-    cfg = SimConfig(dt=2e-3, duration=0.6, controller=name, log_every=5)
+    # remat: the tuner's gradient configuration (the step traced once per block: quicker to compile)
+    cfg = SimConfig(dt=2e-3, duration=0.6, controller=name, log_every=5, remat=True)
     names = G.TUNABLE
 
     def loss(scale):

@@ -200,7 +200,8 @@ def _cost(cfg, g, sc):
 
 @pytest.mark.parametrize("at_setpoint", [False, True])
 def test_gradients_finite_for_every_gain(at_setpoint):
-    cfg = ftcjax.SimConfig(dt=1e-3, duration=0.5, log_every=10)
+    # remat: the tuner's gradient configuration (the step traced once per block: quicker to compile)
+    cfg = ftcjax.SimConfig(dt=1e-3, duration=0.5, log_every=10, remat=True)
     sc = _matched_hover() if at_setpoint else ftcjax.Scenario.case1()
     g = Gains.paper()
     grads = jax.grad(lambda gg: _cost(cfg, gg, sc))(g)
