@@ -144,8 +144,12 @@ assert jax.device_count() == 2, jax.devices()
 scs = _batch(5)                      # odd on purpose: padded to 6 and trimmed
 a = ftcjax.rollout_batch(CFG, ftcjax.Gains.paper(), scs, shard=True)
 b = ftcjax.rollout_batch(CFG, ftcjax.Gains.paper(), scs, shard=False)
+# inside a user's jit (traced inputs): shard_map alone splits the batch
+c = jax.jit(lambda s: ftcjax.rollout_batch(CFG, ftcjax.Gains.paper(), s, shard=True).state.pos_w)(scs)
 print(json.dumps({"n": int(a.state.pos_w.shape[0]),
                   "diff": float(np.abs(np.asarray(a.state.pos_w) - np.asarray(b.state.pos_w)).max()),
+                  "diff_traced": float(np.abs(np.asarray(c) - np.asarray(a.state.pos_w)).max()),
+                  "traced_devices": len(c.sharding.device_set), "traced_n": int(c.shape[0]),
                   "sharded": len(a.state.pos_w.sharding.device_set) if hasattr(a.state.pos_w, 'sharding') else 0}))
 """
 
@@ -159,3 +163,6 @@ def test_sharded_over_two_host_devices_equals_unsharded():
     # after 1 s); on one device results are bitwise layout-independent (test above).
     assert res["diff"] < 1e-4, res
     assert res["sharded"] == 2
+    # the same per-device program, called from inside jit: padded, split over both devices, trimmed
+    assert res["traced_n"] == 5 and res["traced_devices"] == 2, res
+    assert res["diff_traced"] < 1e-4, res
