@@ -23,7 +23,7 @@ from .params import DisturbanceParams, PlantParams
 from .numerics import sum_last
 from .turbulence import turbulence_signal
 
-__all__ = ["wind_velocity", "turbulence_wind", "drag_force_b", "com_moment_b", "disturbance_wrench_b", "COM_MODELS"]
+__all__ = ["wind_velocity", "steady_gust_wind", "turbulence_wind", "drag_force_b", "com_moment_b", "disturbance_wrench_b", "COM_MODELS"]
 
 COM_MODELS = ("literal", "physical", "none")
 
@@ -31,12 +31,17 @@ COM_MODELS = ("literal", "physical", "none")
 def wind_velocity(t, dist: DisturbanceParams):
     """Earth-frame wind velocity at time t (Eq. 65, step at ``t_wind``, plus the gust after onset,
     plus Dryden turbulence at all times when ``dist.turb_amp`` has n > 0 rows). (3,)"""
-    on = (t > dist.t_wind).astype(dist.wind_w.dtype)
-    gust = dist.gust_amp * jnp.sin(dist.gust_freq * t + dist.gust_phase)
-    w = on * (dist.wind_w + gust)
+    w = steady_gust_wind(t, dist)
     if dist.turb_amp.shape[-2] > 0:  # static: shape, not value
         w = w + turbulence_wind(t, dist)
     return w
+
+
+def steady_gust_wind(t, dist: DisturbanceParams):
+    """The wind without turbulence: the step of Eq. (65) and the sinusoidal gust, after onset. (3,)"""
+    on = (t > dist.t_wind).astype(dist.wind_w.dtype)
+    gust = dist.gust_amp * jnp.sin(dist.gust_freq * t + dist.gust_phase)
+    return on * (dist.wind_w + gust)
 
 
 def turbulence_wind(t, dist: DisturbanceParams):

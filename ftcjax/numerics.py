@@ -56,15 +56,21 @@ def _exp_pow(log_x, x, a):
     return y + jax.lax.stop_gradient(jnp.where(a == 1, x - y, jnp.zeros_like(y)))
 
 
-def sum_last(x, keepdims=False):
-    """Sum over a short last axis, unrolled (elementwise adds that fuse with their neighbours)."""
+def _fold_last(x, op, library_op, keepdims):
+    """``op``-fold over a short last axis, unrolled (elementwise ops that fuse with their
+    neighbours); axes longer than 8 use ``library_op``."""
     n = x.shape[-1]
     if n > 8:
-        return jnp.sum(x, -1, keepdims=keepdims)
+        return library_op(x, -1, keepdims=keepdims)
     s = x[..., 0]
     for i in range(1, n):
-        s = s + x[..., i]
+        s = op(s, x[..., i])
     return s[..., None] if keepdims else s
+
+
+def sum_last(x, keepdims=False):
+    """Sum over a short last axis, unrolled."""
+    return _fold_last(x, jnp.add, jnp.sum, keepdims)
 
 
 def dot_last(a, b, keepdims=False):
@@ -74,22 +80,7 @@ def dot_last(a, b, keepdims=False):
 
 def max_last(x, keepdims=False):
     """Maximum over a short last axis, unrolled."""
-    n = x.shape[-1]
-    if n > 8:
-        return jnp.max(x, -1, keepdims=keepdims)
-    m = x[..., 0]
-    for i in range(1, n):
-        m = jnp.maximum(m, x[..., i])
-    return m[..., None] if keepdims else m
-
-
-def real_cbrt(x):
-    """Real cube root ``sign(x) |x|^(1/3)`` (0 at 0) by exp/log; no derivative guard (see
-    ``controller.safe_cbrt``)."""
-    ax = jnp.abs(x)
-    nz = ax > 0
-    safe = jnp.where(nz, ax, jnp.ones_like(ax))
-    return jnp.where(nz, jnp.sign(x) * jnp.exp(jnp.log(safe) * (1.0 / 3.0)), jnp.zeros_like(x))
+    return _fold_last(x, jnp.maximum, jnp.max, keepdims)
 
 
 def _abs_pow(ax, a):
@@ -117,6 +108,12 @@ def sig(x, a):
     nz, p = _abs_pow(jnp.abs(x), a)
     # At x == 0 the value is x * [a == 1] == 0 exactly; its x-derivative is 1 for a == 1, else 0.
     return jnp.where(nz, jnp.sign(x) * p, x * _one_if_linear(a, x))
+
+
+def real_cbrt(x):
+    """Real cube root ``sign(x) |x|^(1/3)`` (0 at 0): ``sig(x, 1/3)``, by exp/log; no derivative
+    guard (see ``controller.safe_cbrt``)."""
+    return sig(x, 1.0 / 3.0)
 
 
 def _scaled_polar(x):
@@ -159,10 +156,20 @@ def _norm_parts(x):
     return nz, jnp.where(nz, n, jnp.ones_like(n))
 
 
+def _polar_safe(x):
+    """(nonzero mask, norm with 1 at x = 0, unit vector) over the last axis, keepdims."""
+    nz, n, u = _scaled_polar(x)
+    return nz, jnp.where(nz, n, jnp.ones_like(n)), u
+
+
+def _vsig_dx(p, safe_n, u, dx, a):
+    """x-part of d vsig = ||x||^(a-1) (dx + (a - 1) u (u . dx)) for x != 0 (p = ||x||^a)."""
+    return (p / safe_n) * (dx + (a - 1.0) * u * dot_last(u, dx, keepdims=True))
+
+
 @jax.custom_jvp
 def _vsig(x, a):
-    nz, n, u = _scaled_polar(x)
-    safe_n = jnp.where(nz, n, jnp.ones_like(n))
+    nz, safe_n, u = _polar_safe(x)
     return jnp.where(nz, _vsig_value(x, pos_pow(safe_n, a) * u, a), jnp.zeros_like(x))
 
 
@@ -176,14 +183,12 @@ def _vsig_value(x, pu, a):
 def _vsig_jvp(primals, tangents):
     x, a = primals
     dx, da = tangents
-    nz, n, u = _scaled_polar(x)
-    safe_n = jnp.where(nz, n, jnp.ones_like(n))
+    nz, safe_n, u = _polar_safe(x)
     log_n = jnp.log(safe_n)
     p = _exp_pow(log_n, safe_n, a)    # one log serves the value, the x- and the a-derivative
     out = jnp.where(nz, _vsig_value(x, p * u, a), jnp.zeros_like(x))
-    # d vsig = ||x||^(a-1) (dx + (a - 1) u (u . dx)) + vsig log||x|| da   (x != 0)
-    q = p / safe_n
-    t = q * (dx + (a - 1.0) * u * dot_last(u, dx, keepdims=True)) + out * log_n * da
+    # d vsig = (x-part) + vsig log||x|| da   (x != 0)
+    t = _vsig_dx(p, safe_n, u, dx, a) + out * log_n * da
     # at x = 0: the derivative of the identity (a = 1), else 0 (infinite or zero true derivative)
     t0 = dx * _one_if_linear(a, x)
     return out, jnp.where(nz, t, t0)
@@ -191,22 +196,19 @@ def _vsig_jvp(primals, tangents):
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(1,))
 def _vsig_static(x, a):
-    """``_vsig`` for a Python-number exponent (no exponent derivative; exact fast paths)."""
-    nz, n, u = _scaled_polar(x)
-    safe_n = jnp.where(nz, n, jnp.ones_like(n))
+    """``_vsig`` for a Python-number exponent other than 1 (no exponent derivative; the static
+    fast paths of ``pos_pow``)."""
+    nz, safe_n, u = _polar_safe(x)
     return jnp.where(nz, pos_pow(safe_n, a) * u, jnp.zeros_like(x))
 
 
 @_vsig_static.defjvp
 def _vsig_static_jvp(a, primals, tangents):
     (x,), (dx,) = primals, tangents
-    nz, n, u = _scaled_polar(x)
-    safe_n = jnp.where(nz, n, jnp.ones_like(n))
+    nz, safe_n, u = _polar_safe(x)
     p = pos_pow(safe_n, a)
     out = jnp.where(nz, p * u, jnp.zeros_like(x))
-    t = (p / safe_n) * (dx + (a - 1.0) * u * dot_last(u, dx, keepdims=True))
-    t0 = dx if a == 1 else jnp.zeros_like(dx)
-    return out, jnp.where(nz, t, t0)
+    return out, jnp.where(nz, _vsig_dx(p, safe_n, u, dx, a), jnp.zeros_like(dx))   # a != 1: 0 at x = 0
 
 
 def vsig(x, a):

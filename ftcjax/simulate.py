@@ -25,7 +25,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from . import quaternion as quat
 from .controllers import get_controller, CONTROLLERS
-from .disturbances import COM_MODELS, turbulence_wind, wind_velocity
+from .disturbances import COM_MODELS, steady_gust_wind, turbulence_wind
 from .model import plant_derivative, saturate
 from .numerics import dot_last
 from .references import ref_eval
@@ -139,12 +139,9 @@ def stage_winds(t, dist, dt, method: str = "rk4"):
     t + dt; Euler: t), each evaluated once (not once per stage). Dryden turbulence is held over
     the step at its value at t: its band ends near 20 V/L ~ 20 rad/s << 1/dt, and one n-cosine
     sum per step instead of one per stage is most of its cost."""
-    has_turb = dist.turb_amp.shape[-2] > 0            # static: shape, not value
-    plain = dist.replace(turb_amp=dist.turb_amp[..., :0, :], turb_freq=dist.turb_freq[..., :0, :],
-                         turb_phase=dist.turb_phase[..., :0, :]) if has_turb else dist
-    turb = turbulence_wind(t, dist) if has_turb else 0.0
+    turb = turbulence_wind(t, dist) if dist.turb_amp.shape[-2] > 0 else 0.0   # static: shape
     times = (t,) if method == "euler" else (t, t + 0.5 * dt, t + dt)
-    return tuple(wind_velocity(tt, plain) + turb for tt in times)
+    return tuple(steady_gust_wind(tt, dist) + turb for tt in times)
 
 
 def exogenous(cfg: SimConfig, sc: Scenario, k):
