@@ -23,7 +23,7 @@ import time
 
 from experiments.common import Progress, add_common_args, setup_precision, write_json
 
-BOUND_SETS = ("full_envelope", "near_hover")
+from ftcjax.stability.bounds import BOUND_SETS  # noqa: E402  (no jax computation at import)
 
 
 def matched_plant(plant, coeffs, Tr=1e-3):
@@ -68,40 +68,40 @@ def nominal_convergence(gains_batch, dtype, duration=10.0, dt=5e-4, tol=0.01, mo
 
 def bounds_for(name, gains):
     from ftcjax.stability import StabilityBounds
-    return StabilityBounds.full_envelope(gains) if name == "full_envelope" else StabilityBounds.near_hover()
+    return StabilityBounds.named(name, gains)
 
 
-def grid_margins(base, xname, yname, xs, ys, bounds_name):
-    """Smallest margin (saturating state) on the grid; (len(ys), len(xs)) array."""
+def grid_margins(base, xname, yname, xs, ys, bounds_name, state="unsaturated"):
+    """Smallest margin on the grid; (len(ys), len(xs)) array."""
     import jax
     import jax.numpy as jnp
     import numpy as np
-    from ftcjax.stability import _margins_impl
+    from ftcjax.stability import margin_fn
 
     def one(x, y):
         g = base.replace(**{xname: x, yname: y})
-        return _margins_impl(g, bounds_for(bounds_name, g), True)["smallest"]
+        return margin_fn(g, bounds_for(bounds_name, g), state)["smallest"]
 
     X, Y = np.meshgrid(xs, ys)
     f = jax.jit(jax.vmap(one))
     return np.asarray(f(jnp.asarray(X.ravel()), jnp.asarray(Y.ravel()))).reshape(X.shape)
 
 
-def random_check(base, n, bounds_name, dtype, seed=0, spread=0.35, tol=0.01, model="matched"):
+def random_check(base, n, bounds_name, dtype, seed=0, spread=0.35, tol=0.01, model="matched", state="unsaturated"):
     """Draw gain sets log-normally around ``base``, keep those whose margins are all positive,
     simulate them; returns a dict with the counts and every feasible-but-not-converged set."""
     import jax
     import jax.numpy as jnp
     import numpy as np
     import ftcjax
-    from ftcjax.stability import TUNABLE, _margins_impl
+    from ftcjax.stability import TUNABLE, margin_fn
     rng = np.random.default_rng(seed)
     names = [k for k in TUNABLE if k not in ("K_1d", "K_2d", "K_3d", "K_4d")]
 
     @jax.jit
     @jax.vmap
     def smallest(g):
-        return _margins_impl(g, bounds_for(bounds_name, g), True)["smallest"]
+        return margin_fn(g, bounds_for(bounds_name, g), state)["smallest"]
 
     kept = []
     for _ in range(20):
@@ -121,6 +121,120 @@ def random_check(base, n, bounds_name, dtype, seed=0, spread=0.35, tol=0.01, mod
                 counterexamples=bad, spread=spread, bounds=bounds_name, tol=tol, model=model)
 
 
+LOOP_GAINS = {"inner": ("K_q", "K_omega", "K_omegaf", "K_chiM", "K_chiMf"),
+              "outer": ("K_P", "K_V", "K_Vf", "K_gamma", "K_chit", "K_chitf")}
+
+
+def constants(gains):
+    """The constants of the derivation at ``gains`` (docs/stability.md), from their formulas."""
+    from ftcjax.stability import terms as T
+    a = float(gains.alpha1)
+    e = {k: float(v) for k, v in T.exponent_table(a).items()}
+    return dict(alpha1=a, alpha2=e["alpha2"], alpha_c2=e["c2"], alpha3=e["alpha3"], c_n=float(T.c_n(a)),
+                K_gamma1_over_K_gamma=float(T.K_gamma1_factor(e["alpha3"])),
+                omega_d_rate_coef=float(T.omega_d_rate_coef(float(gains.K_q), a)),
+                V_d_rate_coef=float(T.V_d_rate_coef(float(gains.K_P), a)),
+                U_vd_rate_coef_K_V=float(T.U_vd_rate_coef(float(gains.K_V), e["alpha2"])),
+                U_vd_rate_coef_K_Vf=float(T.U_vd_rate_coef(float(gains.K_Vf), e["alpha2"])),
+                gamma_xi2=float(T.sat_gamma(a, float(gains.K_chiMf))),
+                gamma_xi_t2=float(T.sat_gamma(a, float(gains.K_chitf))))
+
+
+def _fmt_intervals(iv, value):
+    if not iv:
+        return "never"
+    parts = []
+    for lo, hi in iv:
+        if lo is None and hi is None:
+            parts.append("always (scanned x1e-3..x1e3)")
+        elif lo is None:
+            parts.append(f"<= {hi:.4g}")
+        elif hi is None:
+            parts.append(f">= {lo:.4g}")
+        else:
+            parts.append(f"{lo:.4g} .. {hi:.4g}")
+    return " or ".join(parts)
+
+
+def paper_findings(gains, bounds_name):
+    """The report of ``gains`` under one bound set: each loop's max-min margin in both states, the
+    failing conditions, and, with the other gains held, the range of each gain over which each
+    loop (unsaturated state) is feasible."""
+    from ftcjax import stability as st
+    b = bounds_for(bounds_name, gains)
+    r = st.check(gains, b)
+    thr = {loop: {k: v for k, v in st.feasible_intervals(gains, names, loop, b).items()}
+           for loop, names in LOOP_GAINS.items()}
+    _, near = st.nearest_feasible(gains, b, target=0.02)
+    return dict(bounds=r.bounds, ok=r.ok, failing=list(r.failing), saturating_ok=r.saturating_ok,
+                saturating_failing=list(r.saturating_failing), loops=r.loops, margins=r.margins,
+                thresholds={loop: {k: dict(intervals=v["intervals"], value=v["value"],
+                                           text=_fmt_intervals(v["intervals"], v["value"]))
+                                   for k, v in d.items()} for loop, d in thr.items()},
+                nearest=near, text=str(r))
+
+
+def findings_table(paper):
+    """Markdown tables of ``paper_findings`` over the bound sets (printed, and copied to the docs)."""
+    sets = list(paper)
+    lines = ["| max-min relative margin | " + " | ".join(sets) + " |", "|---" * (len(sets) + 1) + "|"]
+    for loop in ("inner", "outer"):
+        for s in ("unsaturated", "saturating"):
+            lines.append(f"| {loop}, {s} | " + " | ".join(f"{paper[b]['loops'][f'{loop}[{s}]']:+.3f}" for b in sets) + " |")
+    lines.append("| verdict (unsaturated) | " + " | ".join("holds" if paper[b]["ok"] else "fails" for b in sets) + " |")
+    if all("ablation" in paper[b] for b in sets):
+        lines += ["", "| conditions | loop | " + " | ".join(sets) + " |", "|---" * (len(sets) + 2) + "|"]
+        for label in paper[sets[0]]["ablation"]:
+            for key in paper[sets[0]]["ablation"][label]:
+                lines.append(f"| {label} | {key} | "
+                             + " | ".join(f"{paper[b]['ablation'][label][key]:+.3f}" for b in sets) + " |")
+    lines += ["", "| loop | gain (paper) | " + " | ".join(f"feasible range, {b}" for b in sets) + " |",
+              "|---" * (len(sets) + 2) + "|"]
+    for loop in ("inner", "outer"):
+        for k in LOOP_GAINS[loop]:
+            v = paper[sets[0]]["thresholds"][loop][k]["value"]
+            lines.append(f"| {loop} | {k} ({v:.4g}) | "
+                         + " | ".join(paper[b]["thresholds"][loop][k]["text"] for b in sets) + " |")
+    return "\n".join(lines)
+
+
+def ablation(gains, bounds_name):
+    """Each loop's max-min margin (both states) under four variants of the conditions, to show what
+    each change of the derivation does: ``earlier`` (every Lyapunov part at weight 1, the
+    operator-norm derivative bounds ½ K_q^2, K_P^2, C_U K_V^2, C_U K_Vf^2), ``tight bounds`` (the
+    radial-eigenvalue bounds, weights 1), ``part weights`` (free weights, earlier bounds) and
+    ``both`` (the conditions of ftcjax.stability)."""
+    import dataclasses
+    import jax
+    from ftcjax.stability import terms as T
+    from ftcjax.stability.solver import relative, softmin, solve_weights
+    b = bounds_for(bounds_name, gains)
+    loose = {"omega_d rate": lambda g, b_, e: 0.5 * g.K_q ** 2, "V_d rate": lambda g, b_, e: g.K_P ** 2,
+             "R3d rate (K_V)": lambda g, b_, e: b_.C_U * g.K_V ** 2,
+             "R3d rate (K_Vf)": lambda g, b_, e: b_.C_U * g.K_Vf ** 2}
+
+    def variant(loop, tight, weights):
+        terms = tuple(t if tight or t.name not in loose else dataclasses.replace(t, coef=loose[t.name])
+                      for t in loop.terms)
+        if not weights:
+            terms = tuple(dataclasses.replace(t, source="all") for t in terms)
+            conds = tuple(dataclasses.replace(c, part="all") for c in loop.conditions)
+            return dataclasses.replace(loop, parts=("all",), conditions=conds, terms=terms)
+        return dataclasses.replace(loop, terms=terms)
+
+    out = {}
+    for label, tight, weights in (("earlier", False, False), ("tight bounds", True, False),
+                                  ("part weights", False, True), ("both", True, True)):
+        out[label] = {}
+        for name, loop in T.LOOPS.items():
+            lv = variant(loop, tight, weights)
+            for state in ("unsaturated", "saturating"):
+                sat = state == "saturating"
+                f = jax.jit(lambda g, bb, lv=lv, sat=sat: softmin(relative(lv, g, bb, solve_weights(lv, g, bb, sat), sat)))
+                out[label][f"{name}[{state}]"] = float(f(gains, b))
+    return out
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -131,7 +245,10 @@ def main(argv=None):
     p.add_argument("--span", type=float, default=8.0,
                    help="each axis spans base/span .. base*span, log-spaced (default 8)")
     p.add_argument("--bounds", choices=BOUND_SETS, default="near_hover",
-                   help="bound set for the map (default near_hover; both are reported for the paper's gains)")
+                   help="bound set for the maps and the random check (default near_hover; every set is "
+                        "reported for the paper's gains)")
+    p.add_argument("--state", choices=("unsaturated", "saturating"), default="unsaturated",
+                   help="anti-windup state of the maps and the random check (default unsaturated)")
     p.add_argument("--random", type=int, default=64, help="random feasible gain sets to simulate (default 64)")
     p.add_argument("--tol", type=float, default=0.01, help="convergence tolerance on |P_e| over the last second, m")
     p.add_argument("--seed", type=int, default=0)
@@ -152,20 +269,21 @@ def main(argv=None):
     import ftcjax
     from ftcjax import stability as st
 
+    base = ftcjax.Gains.from_json(args.gains, dtype) if args.gains else None   # read inputs first
     os.makedirs(args.out, exist_ok=True)
     paper = ftcjax.Gains.paper(dtype)
-    out = {"precision": "float32" if args.float32 else "float64", "dt": 5e-4, "paper": {}}
+    out = {"precision": "float32" if args.float32 else "float64", "dt": 5e-4, "state": args.state,
+           "constants": constants(paper), "paper": {}}
+    print("constants at the paper's gains: " + ", ".join(f"{k} = {v:.6g}" for k, v in out["constants"].items()))
     for bn in BOUND_SETS:
-        r = st.check(paper, bounds_for(bn, paper))
-        print(f"--- paper gains, {bn} bounds ---\n{r}")
-        near, info = st.nearest_feasible(paper, bounds_for(bn, paper), target=0.02)
-        print(f"smallest change restoring every condition ({bn}): "
-              + ", ".join(f"{k} x{v:.3g}" for k, v in info["ratio"].items() if abs(v - 1) > 0.01))
-        out["paper"][bn] = dict(ok=r.ok, failing=list(r.failing), loops=r.loops,
-                                margins=r.margins, restore=info)
-    base = ftcjax.Gains.from_json(args.gains, dtype) if args.gains else None
+        t0 = time.time()
+        f = paper_findings(paper, bn)
+        f["ablation"] = ablation(paper, bn)
+        out["paper"][bn] = f
+        print(f"--- paper gains, {bn} bounds ({time.time() - t0:.0f} s) ---\n{f.pop('text')}")
+    print(findings_table(out["paper"]))
     if base is None:  # centre the maps and the random draw on a feasible point near the paper's gains
-        base, _ = st.nearest_feasible(paper, bounds_for(args.bounds, paper), target=0.05)
+        base, _ = st.nearest_feasible(paper, bounds_for(args.bounds, paper), target=0.05, state=args.state)
     out["base_gains"] = base.to_dict()
     pairs = [tuple(s.split(":")) for s in args.pairs.split(",")]
     for xn, yn in pairs:
@@ -177,7 +295,7 @@ def main(argv=None):
         t0 = time.time()
         xs = float(getattr(base, xn)) * np.geomspace(1 / args.span, args.span, args.n)
         ys = float(getattr(base, yn)) * np.geomspace(1 / args.span, args.span, args.n)
-        M = grid_margins(base, xn, yn, xs, ys, args.bounds)
+        M = grid_margins(base, xn, yn, xs, ys, args.bounds, args.state)
         X, Y = np.meshgrid(xs, ys)
         gb = ftcjax.stack([base.replace(**{xn: jnp.asarray(x, dtype), yn: jnp.asarray(y, dtype)})
                            for x, y in zip(X.ravel(), Y.ravel())])
@@ -202,7 +320,7 @@ def main(argv=None):
         ax.plot([float(getattr(paper, xn))], [float(getattr(paper, yn))], "*", ms=14, c="gold", mec="k", label="paper")
         ax.plot([float(getattr(base, xn))], [float(getattr(base, yn))], "s", ms=8, c="lime", mec="k", label="base")
         ax.set_xscale("log"), ax.set_yscale("log"), ax.set_xlabel(xn), ax.set_ylabel(yn)
-        ax.set_title(f"Eq. 52/62 smallest margin ({args.bounds} bounds) vs convergence\n"
+        ax.set_title(f"Eq. 52/62 smallest margin ({args.bounds} bounds, {args.state}) vs convergence\n"
                      f"({args.model} plant, other gains at base; black line: margin 0)", fontsize=9)
         ax.legend(loc="lower right", fontsize=7)
         fig.tight_layout()
@@ -210,7 +328,8 @@ def main(argv=None):
         plt.close(fig)
     out["random"] = {}
     for model in (("matched", "paper") if args.random else ()):
-        r = random_check(base, args.random, args.bounds, dtype, seed=args.seed, tol=args.tol, model=model)
+        r = random_check(base, args.random, args.bounds, dtype, seed=args.seed, tol=args.tol, model=model,
+                         state=args.state)
         print(f"random check ({model} plant): {r['n_converged']}/{r['n_feasible']} feasible gain sets "
               f"converged ({len(r['counterexamples'])} counterexamples)")
         out["random"][model] = r

@@ -28,21 +28,34 @@ def paper_report():
 
 
 def test_paper_gains_report(paper_report):
-    """Section V gains under the full-envelope bounds: every margin is computed and finite, and the
-    known failures (docs/stability.md section 6) are named."""
+    """Section V gains under the full-envelope bounds: every margin is computed and finite; the
+    verdict is the unsaturated state's; what fails is the outer loop (the C_U K_V^2, C_U K_Vf^2
+    terms of dot(R_3d) against K_gamma, docs/stability.md 6), named; the inner loop holds; the
+    saturating state is reported beside the verdict."""
     r = paper_report
     assert not r.ok and not bool(r)
     for s in st.STATES:
         for k in st.INNER + st.OUTER:
             assert np.isfinite(r.margins[s][k])
-    # The K_q^2 term of dot(omega_d) against K_omegaf (inner loop) and the C_U K_Vf^2 term of
-    # dot(R_3d) against K_gamma (outer loop) fail in either state.
-    for name in ("C_qv[unsaturated]", "C_omega_f[unsaturated]", "C_gamma_e[unsaturated]",
-                 "C_xi[saturating]", "C_xi_t[saturating]"):
-        assert name in r.failing
-    assert all(r.margins["saturating"][k] > 0 for k in st.OBSERVER)
+    assert r.loops["inner[unsaturated]"] > 0 > r.loops["outer[unsaturated]"]
+    assert r.failing and all(f.endswith("[unsaturated]") and f[:-len("[unsaturated]")] in st.OUTER
+                             for f in r.failing)
+    assert "C_gamma_e[unsaturated]" in r.failing
+    assert not r.saturating_ok and "C_xi[saturating]" in r.saturating_failing
+    assert all(r.margins["unsaturated"][k] > 0 for k in st.OBSERVER)
     text = str(r)
-    assert "C_qv" in text and "FAILS" in text
+    assert "C_qv" in text and "FAILS" in text and "saturating state" in text
+
+
+def test_paper_gains_by_bound_set():
+    """The verdicts of docs/stability.md 6: the paper's gains hold every unsaturated-state condition
+    at the hover point, and the outer loop fails over the +-20 % band and the full envelope (whose
+    bounds are larger: F_max 11.8 and 20 against 9.81, C_U 0.127 and 1 against 0.102)."""
+    g = ftcjax.Gains.paper()
+    assert st.check(g, HOVER).ok
+    for name in ("band20", "full_envelope"):
+        r = st.check(g, st.StabilityBounds.named(name, g))
+        assert not r.ok and r.loops["inner[unsaturated]"] > 0 > r.loops["outer[unsaturated]"]
 
 
 def test_feasible_base():
@@ -51,16 +64,34 @@ def test_feasible_base():
     assert min(r.loops.values()) > 0.04  # found with target 0.05; rounding costs < 0.01
 
 
-@pytest.mark.parametrize("name, value, condition", [
-    ("K_q", 40.0, "C_qv"), ("K_omegaf", 0.5, "C_omega_f"), ("K_omega", 0.5, "C_omega_e"),
-    ("K_chiM", 0.05, "C_xi"), ("K_P", 0.05, "C_Pe"), ("K_Vf", 0.3, "C_Vef"), ("K_V", 0.2, "C_Ve"),
-    ("K_chit", 0.05, "C_xi_t"), ("K_gamma", 0.5, "C_gamma_e"),
+@pytest.fixture(scope="module")
+def thresholds():
+    """Every crossing of each loop's max-min margin along one gain, from the feasible base."""
+    inner = st.feasible_intervals(feasible(), ("K_q", "K_omegaf", "K_omega", "K_chiM"), "inner", HOVER, span=1e4)
+    outer = st.feasible_intervals(feasible(), ("K_P", "K_Vf", "K_V", "K_chit", "K_gamma"), "outer", HOVER)
+    return {**inner, **outer}
+
+
+@pytest.mark.parametrize("name, condition", [
+    ("K_q", "C_qv"), ("K_omegaf", "C_omega_f"), ("K_omega", "C_omega_e"), ("K_chiM", "C_xi"),
+    ("K_P", "C_Pe"), ("K_Vf", "C_Vef"), ("K_V", "C_Ve"), ("K_chit", "C_xi_t"), ("K_gamma", "C_gamma_e"),
 ])
-def test_each_condition_can_fail(name, value, condition):
-    """From a feasible set, one gain moved far enough breaks its condition and the report names it."""
-    r = st.check(feasible().replace(**{name: jnp.asarray(value)}), HOVER)
-    assert not r.ok
-    assert any(f.startswith(condition + "[") for f in r.failing), r.failing
+def test_each_condition_can_fail(thresholds, name, condition):
+    """From a feasible set, each gain moved 5 % past a threshold of its loop (found by
+    ``feasible_intervals``, not hard-coded) breaks the loop, and the report names the condition
+    the gain leads; 5 % on the feasible side of the threshold, the check passes."""
+    r = thresholds[name]
+    assert r["feasible_at_value"] and r["thresholds"], r
+    (lo, hi), = r["intervals"]           # one feasible interval around the base value
+    named = False
+    for edge, out in ((lo, 0.95), (hi, 1.05)):
+        if edge is None:
+            continue
+        bad = st.check(feasible().replace(**{name: jnp.asarray(edge * out)}), HOVER)
+        good = st.check(feasible().replace(**{name: jnp.asarray(edge / out)}), HOVER)
+        assert not bad.ok and good.ok
+        named |= condition + "[unsaturated]" in bad.failing
+    assert named, (name, r)
 
 
 def test_observer_and_exponent_conditions_can_fail():
@@ -105,13 +136,44 @@ def test_squared_gain_is_not_monotone():
 
 
 def test_weights_are_shared_within_a_loop():
-    """One weight per cross term: C_qv and C_omega_e use the same weight w1, so their gammas obey
-    Young's exact trade-off gamma_omegae1 = a/(1+a) (w1)^(-1/a) for the w1 that gives gamma_q1."""
+    """One Young weight per cross term, shared by the two conditions it feeds, and charges scaled by
+    the ratio of the Lyapunov part weights: with w_1, w_2 the weights of q_v.omega_e, q_v.omega_ef,
+    gamma_q1 = (w_1 + w_2)/(1 + a) and gamma_omegaf1 = (lambda_q/lambda_omega_f) a/(1+a) w_2^(-1/a)."""
     m = st.margins(feasible(), HOVER)
     a = 0.9
-    w = np.asarray(m["inner_weights"])
+    w = np.asarray(m["inner_young_weights"])
+    lam = np.asarray(m["inner_part_weights"])   # (q, omega_f, omega_e+xi_M), the first fixed to 1
+    assert lam[0] == 1.0
     assert np.isclose(m["inner:gamma_q1"], (w[0] + w[1]) / (1 + a), rtol=1e-12)
-    assert np.isclose(m["inner:gamma_omegaf1"], a / (1 + a) * w[1] ** (-1 / a), rtol=1e-12)
+    assert np.isclose(m["inner:gamma_omegaf1"], lam[0] / lam[1] * a / (1 + a) * w[1] ** (-1 / a), rtol=1e-12)
+
+
+def test_weights_are_the_max_min():
+    """The solved log-weights maximise the smooth minimum: the objective is concave along random
+    lines (midpoint >= mean of the ends, up to round-off), and no random perturbation of the
+    solution raises it by more than the solver's tolerance (1e-6 of a relative margin)."""
+    from ftcjax.stability.solver import relative, softmin, solve_weights
+    rng = np.random.default_rng(3)
+    for gains, b in ((ftcjax.Gains.paper(), HOVER), (feasible(), st.StabilityBounds.named("band20"))):
+        for loop in st.LOOPS.values():
+            f = jax.jit(lambda z, loop=loop: softmin(relative(loop, gains, b, z, False)))
+            z = solve_weights(loop, gains, b, False)
+            f0 = float(f(z))
+            for _ in range(20):
+                d = jnp.asarray(rng.standard_normal(z.shape)) * 10 ** rng.uniform(-3, -1)
+                assert float(f(z + d)) <= f0 + 1e-6
+                z1 = z + 10 * d
+                assert float(f(0.5 * (z + z1))) >= 0.5 * (float(f(z)) + float(f(z1))) - 1e-9
+
+
+def test_margins_fall_as_the_bounds_grow():
+    """Larger F_max or C_U only add to the gammas, so no loop's max-min margin rises (near hover,
+    +-20 % band, full envelope are nested)."""
+    g = ftcjax.Gains.paper()
+    vals = [float(st.margins(g, st.StabilityBounds.named(n, g))["outer_smallest"])
+            for n in ("near_hover", "band20", "full_envelope")]
+    assert vals[0] >= vals[1] >= vals[2], vals
+    assert st.StabilityBounds.band(9.81, 9.81).to_dict() == HOVER.to_dict()
 
 
 def test_grad_smallest_margin_matches_finite_differences():
@@ -153,11 +215,17 @@ def test_bad_inputs():
         st.check(ftcjax.Gains.paper(), f_chi_t_sign=0)
     with pytest.raises(ValueError, match="target"):
         st.nearest_feasible(ftcjax.Gains.paper(), target=2.0)
+    with pytest.raises(ValueError, match="U_lo"):
+        st.StabilityBounds.band(12.0, 8.0)
+    with pytest.raises(ValueError, match="U_hi"):
+        st.StabilityBounds.band(1.0, float("nan"))
+    with pytest.raises(ValueError, match="what"):
+        st.feasible_intervals(ftcjax.Gains.paper(), "K_q", "loop")
 
 
 def test_printed_sign_is_reported():
     r = st.check(feasible(), HOVER, f_chi_t_sign=1)
-    assert not r.ok and "f_chi_t_sign=+1[saturating]" in r.failing
+    assert r.ok and not r.saturating_ok and "f_chi_t_sign=+1[saturating]" in r.saturating_failing
 
 
 def test_theory_meets_simulation():
@@ -171,9 +239,9 @@ def test_theory_meets_simulation():
 
 
 def test_nearest_feasible_restores():
-    """Breaking the inner loop by a large K_q, the search restores it by moving K_q and K_omegaf
+    """Breaking the inner loop by a large K_q (above its threshold of about 31), the search restores it by moving K_q and K_omegaf
     only (the outer loop is untouched and already feasible)."""
-    g, info = st.nearest_feasible(feasible().replace(K_q=jnp.asarray(12.0)), HOVER, target=0.02,
+    g, info = st.nearest_feasible(feasible().replace(K_q=jnp.asarray(40.0)), HOVER, target=0.02,
                                   free=("K_q", "K_omegaf"))
     assert info["feasible"] and st.check(g, HOVER).ok
     assert info["ratio"]["K_q"] < 1.0 or info["ratio"]["K_omegaf"] > 1.0
