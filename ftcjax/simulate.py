@@ -382,4 +382,9 @@ def rollout_batch(cfg: SimConfig, gains, scenarios: Scenario, *, gains_batched: 
     out = _rollout_batch_jit(cfg, gains, scenarios, gains_batched, micro_batch or 0, mesh)
     if n_dev > 1 and not traced:
         out = _to_host(out)
+        if Bp != B:
+            # Trim the padding on the host, shard by shard: slicing the sharded arrays would be a
+            # second multi-device program (an all-gather), and XLA's CPU collectives can deadlock
+            # when the host's threads are oversubscribed (seen: a sweep hung at 0 % CPU).
+            return jax.tree_util.tree_map(lambda a: jnp.asarray(np.asarray(a)[:B]), out)
     return jax.tree_util.tree_map(lambda a: a[:B], out) if Bp != B else out
