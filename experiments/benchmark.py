@@ -110,7 +110,7 @@ def worker_grad(args):
 def worker_flops(args):
     jax, jnp, ftcjax, dtype = _setup(args.float64)
     import numpy as np
-    from ftcjax.simulate import closed_loop_step
+    from ftcjax.simulate import LoopCarry, closed_loop_step
     B = 1024
     scs = _scenarios(ftcjax, jnp, jax, dtype, B)
     g = ftcjax.Gains.paper(dtype)
@@ -119,8 +119,9 @@ def worker_flops(args):
 
     def one(sc):
         ref0 = ftcjax.ref_eval(sc.ref, jnp.zeros((), dtype))
-        cs = spec.init(cfg, g, sc.coeffs, sc.plant, sc.x0, ref0)
-        return closed_loop_step(cfg, g, sc, (sc.x0, cs, jnp.asarray(False)), jnp.asarray(3, jnp.int32))[0]
+        cs = spec.init(cfg, g, ftcjax.ControllerInfo.from_scenario(sc), sc.x0, ref0)
+        carry = LoopCarry(plant=sc.x0, ctrl=cs, diverged=jnp.asarray(False))
+        return closed_loop_step(cfg, g, sc, carry, jnp.asarray(3, jnp.int32))[0]
 
     comp = jax.jit(jax.vmap(one)).lower(scs).compile()
     ca = comp.cost_analysis()

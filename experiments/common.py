@@ -21,28 +21,12 @@ def add_common_args(p: argparse.ArgumentParser, default_out: str):
     return p
 
 
-CPU_COLLECTIVE_FLAGS = ("--xla_cpu_collective_timeout_seconds=86400",
-                        "--xla_cpu_collective_call_terminate_timeout_seconds=86400")
-
-
-def patient_cpu_collectives():
-    """Lift XLA's CPU collective timeouts (40 s by default) before the backend starts.
-
-    With several host devices (``--xla_force_host_platform_device_count``) on few cores, one
-    device's thread can reach a cross-device gather long after the other (it was descheduled,
-    or the chunk is long); XLA then aborts the process ("Termination timeout for all gather").
-    Must run before jax creates its backend; a flag already in XLA_FLAGS is kept."""
-    flags = os.environ.get("XLA_FLAGS", "")
-    for f in CPU_COLLECTIVE_FLAGS:
-        if f.split("=")[0] not in flags:
-            flags = f"{flags} {f}".strip()
-    os.environ["XLA_FLAGS"] = flags
-
-
 def setup_precision(args):
-    """Enable float64 unless --float32 (and lift the CPU collective timeouts); must run before
-    jax computes anything."""
-    patient_cpu_collectives()
+    """Use one XLA device per CPU core (unless XLA_FLAGS sets a count or an accelerator is
+    chosen; ``ftcjax.devices.use_all_cores``), lift the CPU collective timeouts, and enable
+    float64 unless --float32; must run before jax computes anything."""
+    from ftcjax.devices import use_all_cores
+    use_all_cores()
     import jax
     jax.config.update("jax_enable_x64", not args.float32)
     import jax.numpy as jnp
@@ -53,8 +37,9 @@ def load_gains(ftcjax, controller, spec, dtype):
     """Gains for ``controller`` from the --gains argument ``spec`` (None, FILE or NAME=FILE,...):
     the file's gains when it names this controller (or holds its gains class), else the
     controller's defaults (the paper's Section V gains for the paper's variants)."""
-    cls = ftcjax.get_controller(controller).gains_cls
-    default = cls.paper(dtype) if hasattr(cls, "paper") else cls.default(dtype)
+    spec = ftcjax.get_controller(controller)
+    cls = spec.gains_cls
+    default = spec.default_gains(dtype)
     if not spec:
         return default
     if "=" in spec:

@@ -8,11 +8,10 @@ Quick use::
     log = ftcjax.rollout(cfg, ftcjax.Gains.paper(), ftcjax.Scenario.case1())
 """
 
-from . import metrics, numerics, quaternion, sampling, stability, sweep, turbulence
-from . import baselines
-from .baselines import APMGains, PX4Gains, SE3Gains
-from .controller import PaperState, exponents
-from .controllers import CONTROLLERS, ControllerSpec, OpenLoopGains, get_controller, register_controller
+from . import controllers, metrics, numerics, quaternion, sampling, stability, sweep, turbulence
+from .controllers import (BASELINES, CONTROLLERS, APMGains, ControllerInfo, ControllerSpec, OpenLoopGains,
+                          PaperState, PX4Gains, SE3Gains, exponents, get_controller, register_controller,
+                          unregister_controller)
 from .model import hover_state, plant_derivative
 from .params import DisturbanceParams, Gains, NominalCoeffs, PlantParams
 from .references import Reference, ref_eval, ref_position
@@ -23,7 +22,8 @@ from .types import Log, PlantState, SimConfig, tree_cast
 __version__ = "0.1.0"
 
 __all__ = [
-    "APMGains", "CONTROLLERS", "ControllerSpec", "PX4Gains", "SE3Gains", "baselines", "DisturbanceParams", "Gains", "Log", "NominalCoeffs",
+    "APMGains", "BASELINES", "CONTROLLERS", "ControllerInfo", "ControllerSpec", "PX4Gains", "SE3Gains", "controllers",
+    "unregister_controller", "DisturbanceParams", "Gains", "Log", "NominalCoeffs",
     "OpenLoopGains", "PaperState", "PlantParams", "PlantState", "Reference", "Scenario", "SimConfig",
     "batch_size", "closed_loop_step", "exponents", "get_controller", "hover_state", "index",
     "integrate", "metrics", "numerics", "plant_derivative", "quaternion", "ref_eval", "ref_position",

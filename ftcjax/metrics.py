@@ -12,7 +12,7 @@ import jax.numpy as jnp
 from .types import Log
 
 __all__ = ["position_rmse", "rmse_norm", "max_abs_error", "final_abs_error", "steady_abs_error",
-           "sat_fraction", "desaturation_time", "settling_time", "summary", "CHANNELS"]
+           "sat_fraction", "desaturation_time", "settling_time", "summary", "CHANNELS", "tail_count", "cvar"]
 
 CHANNELS = ("ut", "uphi", "utheta", "upsi")
 
@@ -87,6 +87,21 @@ def desaturation_time(log: Log, channel: int = 0):
 def settling_time(log: Log, tol: float = 0.05):
     """(...) first time after which ||P - P_d|| stays below ``tol`` m (the final time if never)."""
     return _time_after_last(jnp.linalg.norm(log.pos_error, axis=-1) > tol, log.t)
+
+
+def tail_count(n: int, level: float) -> int:
+    """How many of n samples the CVaR at ``level`` averages: the worst ceil((1 - level) n), >= 1."""
+    import math
+    return max(1, int(math.ceil((1.0 - level) * n - 1e-9)))
+
+
+def cvar(x, level: float = 0.95):
+    """CVaR_level of the values ``x`` (last axis): the mean of the worst (largest)
+    ``tail_count(n, level)`` of them."""
+    import jax
+    x = jnp.asarray(x)
+    k = tail_count(x.shape[-1], level)
+    return jnp.mean(jax.lax.top_k(x, k)[0], -1)
 
 
 def summary(log: Log, steady_window: float = 5.0) -> dict:

@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 
 __all__ = ["sig", "vsig", "safe_norm", "norm_pow", "safe_div", "unit", "sign_pm", "clip_cotangent",
-           "pos_pow", "sum_last", "dot_last", "max_last", "real_cbrt"]
+           "pos_pow", "sum_last", "dot_last", "max_last", "real_cbrt", "smooth_cbrt"]
 
 
 # --------------------------------------------------------------------------------------------
@@ -114,6 +114,17 @@ def real_cbrt(x):
     """Real cube root ``sign(x) |x|^(1/3)`` (0 at 0): ``sig(x, 1/3)``, by exp/log; no derivative
     guard (see ``controller.safe_cbrt``)."""
     return sig(x, 1.0 / 3.0)
+
+
+def smooth_cbrt(x, eps):
+    """The real root y of ``y^3 + eps^2 y = x`` (eps > 0): odd, infinitely differentiable, slope
+    1/eps^2 at 0 and at most that everywhere, and within eps^2/(3 |y|) relative of ``cbrt(x)``
+    once |y| >> eps. Closed form (one real root since eps^2 > 0):
+    y = (2 eps/sqrt 3) sinh(arsinh(3 sqrt(3) x / (2 eps^3)) / 3)."""
+    x = jnp.asarray(x)
+    eps = jnp.asarray(eps, x.dtype)
+    r3 = jnp.sqrt(jnp.asarray(3.0, x.dtype))
+    return (2.0 * eps / r3) * jnp.sinh(jnp.arcsinh(x * (1.5 * r3 / eps ** 3)) / 3.0)
 
 
 def _scaled_polar(x):

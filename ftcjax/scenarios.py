@@ -16,7 +16,9 @@ from .params import DisturbanceParams, NominalCoeffs, PlantParams
 from .references import Reference
 from .types import PlantState, pytree
 
-__all__ = ["Scenario", "stack", "batch_size", "index"]
+__all__ = ["Scenario", "stack", "batch_size", "index", "SCENARIO_NAMES"]
+
+SCENARIO_NAMES = ("case1", "case2", "circle")
 
 
 @pytree
@@ -53,6 +55,13 @@ class Scenario:
         dist = d.replace(wind_w=z3, P_C=jnp.asarray([0.01, 0.01, 0.0], d.P_C.dtype))
         return cls(plant=plant, dist=dist, ref=Reference.circle(dtype), x0=hover_state(plant),
                    coeffs=NominalCoeffs.experiment(dtype))
+
+    @classmethod
+    def named(cls, name, dtype=None):
+        """A built-in scenario by name (``SCENARIO_NAMES``): ``case1``, ``case2``, ``circle``."""
+        if name not in SCENARIO_NAMES:
+            raise ValueError(f"scenario must be one of {SCENARIO_NAMES}, got {name!r}")
+        return getattr(cls, name)(dtype)
 
     def validate(self, nb: int = 0):
         """Check shapes and (concrete) values; ``nb`` leading axes are sample axes."""

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import functools
 import math
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -24,15 +25,16 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from . import quaternion as quat
-from .controllers import get_controller, CONTROLLERS
+from .controllers import CONTROLLERS, ControllerInfo, get_controller
 from .disturbances import COM_MODELS, steady_gust_wind, turbulence_wind
 from .model import plant_derivative, saturate
 from .numerics import dot_last
 from .references import ref_eval
 from .scenarios import Scenario, batch_size
-from .types import Log, PlantState, SimConfig, is_concrete, tree_cast
+from .types import Log, PlantState, SimConfig, is_concrete, pytree, tree_cast
 
-__all__ = ["rollout", "rollout_batch", "validate_config", "integrate", "closed_loop_step", "stage_winds", "exogenous",
+__all__ = ["rollout", "rollout_batch", "validate_config", "integrate", "closed_loop_step", "LoopCarry", "StepRecord",
+           "stage_winds", "exogenous",
            "sample_mesh", "shard_samples", "INTEGRATORS"]
 
 INTEGRATORS = ("rk4", "euler")
@@ -66,8 +68,10 @@ def validate_config(cfg: SimConfig) -> SimConfig:
         raise ValueError(f"SimConfig.com_model must be one of {COM_MODELS}, got {cfg.com_model!r}")
     if cfg.f_chi_t_sign not in (1, -1):
         raise ValueError(f"SimConfig.f_chi_t_sign must be +1 or -1, got {cfg.f_chi_t_sign!r}")
-    if not (cfg.sign_eps >= 0):
-        raise ValueError(f"SimConfig.sign_eps must be >= 0, got {cfg.sign_eps!r}")
+    for name in ("sign_eps", "aux_eps"):
+        v = getattr(cfg, name)
+        if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+            raise ValueError(f"SimConfig.{name} must be a finite number >= 0 (0 = exact), got {v!r}")
     if not (isinstance(cfg.aux_grad_clip, (int, float)) and cfg.aux_grad_clip >= 0):
         raise ValueError(f"SimConfig.aux_grad_clip must be a number >= 0 (0 = off), got {cfg.aux_grad_clip!r}")
     for name in ("diverge_pos_error", "diverge_speed", "diverge_rate"):
@@ -164,18 +168,42 @@ def _all_finite(tree):
     return functools.reduce(jnp.logical_and, leaves, jnp.asarray(True))
 
 
-def closed_loop_step(cfg: SimConfig, gains, sc: Scenario, carry, k, exo=None):
+@pytree
+class LoopCarry:
+    """What the closed loop carries from step to step, for one sample: the true plant state,
+    the controller's state, and the divergence flag."""
+
+    plant: PlantState
+    ctrl: Any
+    diverged: jax.Array
+
+
+@pytree
+class StepRecord:
+    """One step's record (values at time t, before the step): the fields of ``Log``."""
+
+    t: jax.Array
+    state: PlantState
+    ref_pos: jax.Array
+    ref_vel: jax.Array
+    u_cmd: jax.Array
+    u_sat: jax.Array
+    ctrl: Any
+    diverged: jax.Array
+
+
+def closed_loop_step(cfg: SimConfig, gains, sc: Scenario, carry: LoopCarry, k, exo=None):
     """One closed-loop step at t = k dt for one sample.
 
-    carry = (plant state, controller state, diverged flag); exo: ``exogenous(cfg, sc, k)`` if
-    the caller has it (computed here otherwise). Returns (next carry, record) where the record
-    holds the values at time t (before the step).
+    exo: ``exogenous(cfg, sc, k)`` if the caller has it (computed here otherwise). Returns
+    (next ``LoopCarry``, ``StepRecord`` of the values at time t, before the step). The controller
+    is given ``ControllerInfo.from_scenario(sc)``, never the true plant.
     """
     spec = get_controller(cfg.controller)
-    x, cs, div = carry
+    x, cs, div = carry.plant, carry.ctrl, carry.diverged
     dtype = x.vel_w.dtype
     t, ref, winds = exogenous(cfg, sc, k) if exo is None else exo
-    u_c, cs_next, diag = spec.step(cfg, gains, sc.coeffs, sc.plant, cs, x, ref, t)
+    u_c, cs_next, diag = spec.step(cfg, gains, ControllerInfo.from_scenario(sc), cs, x, ref, t)
     u = saturate(u_c, sc.plant.u_min, sc.plant.u_max)                  # Eq. (10)
 
     def f(tt, xx, wind):
@@ -190,8 +218,8 @@ def closed_loop_step(cfg: SimConfig, gains, sc: Scenario, carry, k, exo=None):
     div_next = div | bad
     x_next = _tree_select(div_next, x, x_next)
     cs_next = _tree_select(div_next, cs, cs_next)
-    rec = (t, x, ref.pos, ref.vel, u_c, u, diag, div)
-    return (x_next, cs_next, div_next), rec
+    rec = StepRecord(t=t, state=x, ref_pos=ref.pos, ref_vel=ref.vel, u_cmd=u_c, u_sat=u, ctrl=diag, diverged=div)
+    return LoopCarry(plant=x_next, ctrl=cs_next, diverged=div_next), rec
 
 
 def _rollout_impl(cfg: SimConfig, gains, sc: Scenario) -> Log:
@@ -199,8 +227,8 @@ def _rollout_impl(cfg: SimConfig, gains, sc: Scenario) -> Log:
     L = cfg.log_every
     n_blocks = cfg.n_steps // L
     exo0 = exogenous(cfg, sc, jnp.asarray(0, jnp.int32))
-    cs0 = spec.init(cfg, gains, sc.coeffs, sc.plant, sc.x0, exo0[1])
-    carry0 = ((sc.x0, cs0, jnp.asarray(False)), exo0)
+    cs0 = spec.init(cfg, gains, ControllerInfo.from_scenario(sc), sc.x0, exo0[1])
+    carry0 = (LoopCarry(plant=sc.x0, ctrl=cs0, diverged=jnp.asarray(False)), exo0)
 
     def step(carry_exo, k):
         carry, exo = carry_exo
@@ -234,10 +262,9 @@ def _rollout_impl(cfg: SimConfig, gains, sc: Scenario) -> Log:
     carry, recs = jax.lax.scan(block, carry0, jnp.arange(n_blocks, dtype=jnp.int32))
     # The final row, at t = duration: the controller's output there, no further step.
     _, last = closed_loop_step(cfg, gains, sc, carry[0], jnp.asarray(cfg.n_steps, jnp.int32), carry[1])
-    recs = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b[None]], 0), recs, last)
-    t, x, ref_pos, ref_vel, u_c, u, diag, div_t = recs
-    return Log(t=t, state=x, ref_pos=ref_pos, ref_vel=ref_vel, u_cmd=u_c, u_sat=u, ctrl=diag,
-               diverged=carry[0][2], diverged_t=div_t)
+    r = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b[None]], 0), recs, last)
+    return Log(t=r.t, state=r.state, ref_pos=r.ref_pos, ref_vel=r.ref_vel, u_cmd=r.u_cmd, u_sat=r.u_sat,
+               ctrl=r.ctrl, diverged=carry[0].diverged, diverged_t=r.diverged)
 
 
 _rollout_jit = jax.jit(_rollout_impl, static_argnums=0)

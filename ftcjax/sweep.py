@@ -95,10 +95,9 @@ def statistics(res: SweepResult) -> dict:
         if v.size == 0:
             out[name] = None
             continue
-        tail = np.sort(v)[int(np.floor(0.95 * v.size)):]
         out[name] = dict(mean=float(v.mean()), std=float(v.std()),
                          **{f"p{q}": float(np.percentile(v, q)) for q in QUANTILES},
-                         cvar95=float(tail.mean()) if tail.size else float(v.max()), max=float(v.max()))
+                         cvar95=float(M.cvar(v, 0.95)), max=float(v.max()))
     return out
 
 

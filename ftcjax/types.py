@@ -120,6 +120,9 @@ class SimConfig:
     f_chi_t_sign: sign of the cross term of f_chi_t in Eq. (30): +1 printed (A8 default), -1
       proof-consistent.
     sign_eps: smooth surrogate of the observers' sign (Eq. 21-22) for training: 0 = exact.
+    aux_eps: smooth surrogate of the anti-windup states' cube root for training (xi solves
+      xi^3 + aux_eps^2 xi = 3 chi instead of xi = cbrt(3 chi), Eq. 30/43): 0 = exact. The exact
+      root has slope 1/xi^2 at xi ~ 0, which makes long-horizon reverse-mode gradients overflow.
     aux_grad_clip: for training, clip the reverse-mode cotangent of the auxiliary states chi_t,
       chi_M to [-c, c] at every step (0 = off; values are unchanged). Their dynamics are not
       Lipschitz at xi = 0 (d chi_{k+1}/d chi_k ~ 1 + 2 dt |U|^alpha1 / xi when an input
@@ -139,6 +142,7 @@ class SimConfig:
     motor_clip: bool = False
     f_chi_t_sign: int = 1
     sign_eps: float = 0.0
+    aux_eps: float = 0.0
     aux_grad_clip: float = 0.0
     diverge_pos_error: float = 100.0
     diverge_speed: float = 100.0

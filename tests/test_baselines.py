@@ -10,7 +10,7 @@ from scipy.spatial.transform import Rotation
 import ftcjax
 from ftcjax import DisturbanceParams, Reference, Scenario, SimConfig
 from ftcjax import quaternion as quat
-from ftcjax.baselines import common as bc
+from ftcjax.controllers import cascade as bc
 
 BASELINES = {"apm": ftcjax.APMGains, "px4": ftcjax.PX4Gains, "se3": ftcjax.SE3Gains}
 

@@ -6,7 +6,7 @@ import pytest
 
 import ftcjax
 from ftcjax import quaternion as Q
-from ftcjax.controller import paper_step, safe_cbrt
+from ftcjax.controllers.paper import paper_step, safe_cbrt
 from ftcjax.filters import ft_filter_update, quat_filter_update, thrust_direction_rate
 from ftcjax.observer import observer_init, observer_update
 from ftcjax.params import DisturbanceParams, Gains, NominalCoeffs, PlantParams
@@ -110,10 +110,11 @@ def test_quaternion_filter_aligns_thrust_direction():
 
 def _attitude_rate(q, gains):
     """omega_e,d of Eq. (39) for attitude q against q_t = identity."""
-    cs = ftcjax.get_controller("proposed").init(ftcjax.SimConfig(), gains, NominalCoeffs.paper(),
-                                                PlantParams.paper(), ftcjax.hover_state(PlantParams.paper()), None)
+    info = ftcjax.ControllerInfo.from_scenario(ftcjax.Scenario.case1())
+    cs = ftcjax.get_controller("proposed").init(ftcjax.SimConfig(), gains, info,
+                                                ftcjax.hover_state(PlantParams.paper()), None)
     x = ftcjax.hover_state(PlantParams.paper()).replace(quat=q)
-    _, _, diag = paper_step(ftcjax.SimConfig(), gains, NominalCoeffs.paper(), PlantParams.paper(), cs, x,
+    _, _, diag = paper_step(ftcjax.SimConfig(), gains, info, cs, x,
                             ftcjax.ref_eval(ftcjax.Reference.step(target=(0.0, 0.0, 0.0)), 0.0), 0.0)
     return diag["omega_d"] - Q.rotate_inv(Q.mul(Q.conj(cs.q_t), q), jnp.zeros(3))
 

@@ -146,11 +146,14 @@ a = ftcjax.rollout_batch(CFG, ftcjax.Gains.paper(), scs, shard=True)
 b = ftcjax.rollout_batch(CFG, ftcjax.Gains.paper(), scs, shard=False)
 # inside a user's jit (traced inputs): shard_map alone splits the batch
 c = jax.jit(lambda s: ftcjax.rollout_batch(CFG, ftcjax.Gains.paper(), s, shard=True).state.pos_w)(scs)
+# a batch that needs no padding (6 = 2 devices x micro-batch 1) stays sharded
+d = ftcjax.rollout_batch(CFG, ftcjax.Gains.paper(), _batch(6), shard=True, micro_batch=1)
 print(json.dumps({"n": int(a.state.pos_w.shape[0]),
                   "diff": float(np.abs(np.asarray(a.state.pos_w) - np.asarray(b.state.pos_w)).max()),
                   "diff_traced": float(np.abs(np.asarray(c) - np.asarray(a.state.pos_w)).max()),
                   "traced_devices": len(c.sharding.device_set), "traced_n": int(c.shape[0]),
-                  "sharded": len(a.state.pos_w.sharding.device_set) if hasattr(a.state.pos_w, 'sharding') else 0}))
+                  "padded_devices": len(a.state.pos_w.sharding.device_set),
+                  "unpadded_devices": len(d.state.pos_w.sharding.device_set)}))
 """
 
 
@@ -162,7 +165,9 @@ def test_sharded_over_two_host_devices_equals_unsharded():
     # one, so round-off differs (~1e-16) and the observers' sign amplifies it (measured 2.3e-5 m
     # after 1 s); on one device results are bitwise layout-independent (test above).
     assert res["diff"] < 1e-4, res
-    assert res["sharded"] == 2
+    # a padded batch is trimmed on the host (no second multi-device program), one that needs no
+    # padding is returned as it was computed, split over both devices
+    assert res["padded_devices"] == 1 and res["unpadded_devices"] == 2, res
     # the same per-device program, called from inside jit: padded, split over both devices, trimmed
     assert res["traced_n"] == 5 and res["traced_devices"] == 2, res
     assert res["diff_traced"] < 1e-4, res

@@ -1,5 +1,7 @@
-"""The gain tuner: gradients against finite differences, a short run that lowers the loss inside
-the stability conditions, and checkpoint resume. One tiny Tuner is compiled once and shared."""
+"""The gain tuner: exact gradients of the surrogate loss against finite differences at 5 s, the
+projection onto the stability constraint (reaches the boundary, satisfies the optimality
+condition), short Adam and ES runs that keep every iterate feasible and resume bitwise, non-finite
+gradients refused loudly, and the command line's refusals."""
 
 import json
 import os
@@ -10,20 +12,20 @@ import numpy as np
 import pytest
 
 import ftcjax
+from ftcjax.params import GainsJSON
+from ftcjax.sampling import sample_scenarios
+from ftcjax.types import pytree
+from tuning import core
 from tuning.parametrize import GROUPS, PAPER_TUNED, Parametrization
-from tuning.tune import DEFAULTS, Tuner
+from tuning.settings import TuneSettings
+from tuning.tune import Run, main, summary_line
 
-SETTINGS = dict(DEFAULTS, samples=2, val_samples=2, iters=5, duration=0.5, dt=2.5e-3, val_dt=2.5e-3,
-                log_every=10, val_every=1, ckpt_every=1, lr=0.05)
-
-
-@pytest.fixture(scope="module")
-def tuner(tmp_path_factory):
-    return Tuner(dict(SETTINGS), str(tmp_path_factory.mktemp("tune")))
+TINY = TuneSettings(samples=2, val_samples=2, iters=4, duration=0.5, dt=2.5e-3, val_dt=2.5e-3, log_every=10,
+                    val_every=1, ckpt_every=1, lr=0.05)
 
 
 def test_parametrization_roundtrip_and_constraints():
-    par = Parametrization(ftcjax.Gains.paper())
+    par = Parametrization(ftcjax.Gains.paper(), PAPER_TUNED)
     th = par.to_theta(ftcjax.Gains.paper())
     g = par.to_gains(th)
     for n in PAPER_TUNED:
@@ -35,86 +37,187 @@ def test_parametrization_roundtrip_and_constraints():
         Parametrization(ftcjax.Gains.paper(), ("K_X",))
 
 
-def test_gradient_matches_finite_differences(tuner):
-    """d(objective)/d(theta) by reverse mode through lax.scan (with jax.checkpoint) against central
-    differences, float64, smooth observer sign on, horizon 0.5 s: every gain group is covered. The
-    step h = 1e-6 in log-gain keeps truncation (~h^2 ~ 1e-12) and round-off (~1e-16/h) far below
-    the 1e-4 relative tolerance, and no kink (saturation clip, loss relu) is crossed."""
-    th = tuner.par.to_theta(tuner.g0) + 0.01
-    (_, aux), g = tuner.vg(th, tuner.train)
+def test_gradient_matches_finite_differences_at_5s():
+    """Reverse mode through 2,000 steps (5 s of Case 2 sampled scenarios, dt 2.5 ms, remat, no
+    cotangent clip) on the smooth surrogate (sign_eps 0.05, aux_eps 0.01) against central
+    differences in 3 random directions at gains 30 % off the paper's (float64). h = 1e-5 in theta:
+    truncation ~h^2 |L'''| ~ 1e-10 and round-off ~1e-16 |L| / h ~ 1e-11, far below the 1e-4
+    relative tolerance (tuning.gradcheck shows the same at 20 s)."""
+    s = TuneSettings(samples=2, duration=5.0, dt=2.5e-3, log_every=50)
+    g0 = ftcjax.Gains.paper()
+    par = core.parametrization(s, g0)
+    rng = np.random.default_rng(1)
+    th = par.to_theta(g0) + jnp.asarray(0.3 * rng.uniform(-1, 1, len(par.names)))
+    scs, _ = sample_scenarios(0, 2, ftcjax.Scenario.case2())
+    f = core.loss_fn(s, g0)
+    v, g = jax.jit(jax.value_and_grad(lambda t: f(t, scs)[0]))(th)
     g = np.asarray(g)
-    assert np.all(np.isfinite(g))
-    h = 1e-6
-    for i, name in enumerate(tuner.par.names):
-        e = jnp.zeros_like(th).at[i].set(h)
-        fd = (float(tuner.fwd(th + e, tuner.train)[0]) - float(tuner.fwd(th - e, tuner.train)[0])) / (2 * h)
-        assert np.isclose(g[i], fd, rtol=1e-4, atol=1e-4 * np.max(np.abs(g))), (name, g[i], fd)
-    groups = {k for k, v in GROUPS.items() for n in v if abs(g[tuner.par.names.index(n)]) > 0}
-    assert groups == set(GROUPS), groups
+    assert np.all(np.isfinite(g)) and np.linalg.norm(g) > 0
+    fj = jax.jit(lambda t: f(t, scs)[0])
+    h = 1e-5
+    for _ in range(3):
+        d = rng.standard_normal(len(par.names))
+        d /= np.linalg.norm(d)
+        fd = (float(fj(th + h * d)) - float(fj(th - h * d))) / (2 * h)
+        assert abs(g @ d - fd) <= 1e-4 * abs(fd), (g @ d, fd)
 
 
-def test_gradient_finite_at_setpoint_and_in_saturation(tuner):
-    """Case 2 starts with P = P_d exactly (P_e = 0 in the fractional power of Eq. 25) - finite;
-    a sample pushed 6 m away saturates its thrust and tilt commands - still finite."""
-    sc = tuner.train
-    s0 = ftcjax.index(sc, 0)
-    far = s0.replace(x0=s0.x0.replace(pos_w=jnp.asarray([6.0, -6.0, 3.0])))
-    at = s0.replace(x0=s0.x0.replace(pos_w=jnp.zeros(3), vel_w=jnp.zeros(3), quat=jnp.asarray([1.0, 0, 0, 0])))
-    batch = ftcjax.stack([at, far])
-    log = ftcjax.rollout_batch(tuner.cfg, tuner.g0, batch)
-    assert float(jnp.linalg.norm(log.pos_error[0, 0])) == 0.0
-    assert bool(jnp.any(log.u_cmd[1] != log.u_sat[1]))
-    th = tuner.par.to_theta(tuner.g0)
-    (_, _), g = tuner.vg(th, batch)
-    assert np.all(np.isfinite(np.asarray(g)))
+def test_projection_reaches_the_boundary_and_is_optimal():
+    """From a candidate that breaks the inner loop (K_q x 3), the projection lands on the boundary
+    (smallest constraint = floor + the 1e-3 buffer, to 1e-6) and satisfies the optimality condition
+    of the projection: theta* - theta_c is a non-negative combination of the gradients of the
+    active constraints (least-squares residual below 1e-6 of the step)."""
+    s = TuneSettings(bounds="near_hover")
+    g0 = ftcjax.Gains.paper()
+    par = core.parametrization(s, g0)
+    cons = core.constraint_fn(s, g0)
+    th_c = par.to_theta(g0).at[par.names.index("K_q")].add(np.log(3.0))
+    assert float(jnp.min(cons(th_c))) < 0
+    x, c, k = jax.jit(lambda t: core.project(cons, t, s.margin_floor, s.projection_iters))(th_c)
+    c = np.asarray(c)
+    assert int(k) >= 1 and abs(c.min() - (s.margin_floor + 1e-3)) < 1e-6, c
+    J = np.asarray(jax.jacrev(cons)(x))
+    active = np.abs(c - c.min()) < 1e-4
+    step = np.asarray(x - th_c)
+    mu, *_ = np.linalg.lstsq(J[active].T, step, rcond=None)
+    assert np.all(mu >= 0) and np.linalg.norm(J[active].T @ mu - step) < 1e-6 * np.linalg.norm(step)
 
 
-def test_short_run_lowers_loss_keeps_margins_and_resumes(tuner, tmp_path):
-    """5 iterations on 2 samples: the paper's gains fail the conditions, so a restore phase comes
-    first; afterwards every iterate keeps the smallest margin above the floor, the training loss
-    falls, and a run interrupted after 3 iterations and resumed reproduces the same history."""
-    t_full = Tuner(dict(SETTINGS), str(tmp_path / "full"))
-    t_full.__dict__.update({k: tuner.__dict__[k] for k in ("vg", "fwd", "smallest", "sgrad")})  # share compiles
-    os.makedirs(t_full.out, exist_ok=True)
-    _, hist = t_full.run(progress=False)
-    phases = [h["phase"] for h in hist]
-    assert phases[0] == "initial" and "restore" in phases and phases.count("tune") == 5
+@pytest.fixture(scope="module")
+def adam_runs(tmp_path_factory):
+    """A 4-step Adam run, and the same run stopped after 2 steps and resumed."""
+    full = Run(TINY, str(tmp_path_factory.mktemp("full")), progress=False)
+    g, hist, st = full.run()
+    part = Run(TINY.replace(iters=2), str(tmp_path_factory.mktemp("part")), progress=False)
+    part.run()
+    resumed = Run(TINY, part.out, progress=False)
+    g2, hist2, st2 = resumed.run(resume=True)
+    return full, hist, st, hist2, st2
+
+
+def test_short_adam_run_keeps_every_iterate_feasible(adam_runs):
+    full, hist, st, _, _ = adam_runs
     tune = [h for h in hist if h["phase"] == "tune"]
-    assert all(h["smallest_margin"] > SETTINGS["margin_floor"] for h in hist if h["phase"] in ("tune", "start"))
+    assert [h["phase"] for h in hist][:2] == ["initial", "start"] and len(tune) == 4
+    assert all(h["smallest"] >= TINY.margin_floor for h in tune)
+    assert int(st.refused) == 0 and int(st.nonfinite) == 0
     assert tune[-1]["train_loss"] < tune[0]["train_loss"]
-    g = ftcjax.Gains.from_json(os.path.join(t_full.out, "tuned_gains.json"))
+    g = ftcjax.Gains.from_json(os.path.join(full.out, "tuned_gains.json"))
     assert float(ftcjax.stability.smallest_margin(g, ftcjax.stability.StabilityBounds.near_hover())) > 0
+    for f in ("best_gains.json", "history.json", "checkpoint.npz"):
+        assert os.path.isfile(os.path.join(full.out, f))
 
-    part = Tuner(dict(SETTINGS, iters=3), str(tmp_path / "part"))
-    part.__dict__.update({k: tuner.__dict__[k] for k in ("vg", "fwd", "smallest", "sgrad")})
-    os.makedirs(part.out, exist_ok=True)
-    part.run(progress=False)
-    part.c["iters"] = 5
-    _, hist2 = part.run(resume=True, progress=False)
+
+def test_adam_resume_is_bitwise(adam_runs):
+    _, hist, st, hist2, st2 = adam_runs
     strip = lambda hs: [{k: v for k, v in h.items() if k != "elapsed"} for h in hs]  # noqa: E731
     assert strip(hist2) == strip(hist)
+    assert np.array_equal(np.asarray(st.theta), np.asarray(st2.theta))
 
 
-def test_cli_rejects_bad_arguments(capsys):
-    from tuning.tune import main
+def test_es_resume_is_bitwise(tmp_path):
+    """ES checkpoints its PRNG key: stopped after one population and resumed, it ends bitwise where
+    an uninterrupted run ends."""
+    s = TINY.replace(method="es", population=2, iters=4, val_every=10)
+    _, _, a = Run(s, str(tmp_path / "a"), progress=False).run()
+    Run(s.replace(iters=2), str(tmp_path / "b"), progress=False).run()
+    _, _, b = Run(s, str(tmp_path / "b"), progress=False).run(resume=True)
+    assert int(a.evals) == 4 and int(a.steps) == 2
+    assert np.array_equal(np.asarray(a.theta), np.asarray(b.theta))
+    assert np.array_equal(np.asarray(a.key), np.asarray(b.key))
+
+
+@pytree
+class _OneGain(GainsJSON):
+    """One positive gain k, the collective command of the NaN-gradient controller."""
+
+    k: jax.Array
+
+    @classmethod
+    def default(cls, dtype=None):
+        return cls(k=jnp.asarray(1.0, dtype))
+
+    @classmethod
+    def _defaults(cls, dtype=None):
+        return cls.default(dtype)
+
+    def validate(self, nb=0):
+        return self
+
+
+def _nan_grad_step(cfg, gains, info, state, x, ref, t):
+    """Finite values, NaN gain gradient (d sqrt(|k - k|)/dk = inf * 0): a stand-in for an
+    overflowing reverse pass."""
+    k = gains.k + 0.0 * jnp.sqrt(jnp.abs(gains.k - jax.lax.stop_gradient(gains.k)))
+    return jnp.stack([k, 0.01 + 0 * k, 0.01 + 0 * k, 0.01 + 0 * k]) + 0.0 * x.vel_w[0], state, {}
+
+
+def test_nonfinite_gradients_are_skipped_counted_and_stop_the_run(tmp_path):
+    """Every gradient NaN: each step is skipped and counted, the third in a row stops the run with
+    an error, and no tuned gains are written."""
+    from ftcjax.controllers.open_loop import open_loop_init
+    name = "nan_grad_test"
+    ftcjax.register_controller(ftcjax.ControllerSpec(name, open_loop_init, _nan_grad_step, _OneGain,
+                                                     default_gains=_OneGain.default, tunable=("k",)))
+    try:
+        run = Run(TINY.replace(controller=name, iters=5), str(tmp_path), progress=False)
+        with pytest.raises(RuntimeError, match="non-finite gradients in a row"):
+            run.run()
+        hist = json.load(open(tmp_path / "history.json"))
+        tune = [h for h in hist if h["phase"] == "tune"]
+        assert len(tune) == 3 and not any(h["finite"] for h in tune) and tune[-1]["nonfinite_total"] == 3
+        assert not os.path.exists(tmp_path / "tuned_gains.json")
+    finally:
+        ftcjax.unregister_controller(name)
+
+
+def test_summary_says_higher_when_higher():
+    s = TINY
+    hist = [dict(phase="initial", iter=-1, val_rmse=0.2434, val_cvar95=0.4),
+            dict(phase="tune", iter=1, val_rmse=0.2705, val_cvar95=0.5, smallest=0.02)]
+
+    class St:
+        refused, nonfinite = 0, 0
+
+    line = summary_line(hist, s, St())
+    assert "11.1 % higher" in line and "lower" not in line
+
+
+def test_cli_refusals(tmp_path, capsys):
     with pytest.raises(SystemExit):
-        main(["--samples", "0"])
-    assert "--samples" in capsys.readouterr().err
+        main(["--samples", "0", "--out", str(tmp_path / "x")])
+    assert "samples" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["--resume", "/nonexistent/dir"])
+    assert "--resume" in capsys.readouterr().err
+    d = tmp_path / "run"
+    d.mkdir()
+    (d / "settings.json").write_text(json.dumps(dict(settings=TINY.to_dict())))
+    (d / "checkpoint.npz").write_bytes(b"")
+    with pytest.raises(SystemExit):
+        main(["--resume", str(d), "--lr", "0.5"])
+    err = capsys.readouterr().err
+    assert "--lr" in err and "may not change" in err
+    f = tmp_path / "file"
+    f.write_text("x")
+    with pytest.raises(SystemExit):
+        main(["--out", str(f)])
+    assert "not a folder" in capsys.readouterr().err
 
 
-def test_tuner_takes_a_baseline_by_name(tmp_path):
-    """The tuner takes any registered controller: for the PX4-style cascade it tunes exactly its
-    TUNABLE gains (log-parametrised: theta <-> gains round-trips), builds PX4Gains, and has no
-    stability margins to keep (the conditions are the paper's law's). Compilation-free: the
-    baselines' gain gradients are checked against finite differences in test_baselines.py."""
-    c = dict(SETTINGS, controller="px4", iters=2, duration=0.25)
-    tuner = Tuner(c, str(tmp_path))
-    assert tuner.par.names == ftcjax.PX4Gains.TUNABLE
-    th = tuner.par.to_theta(tuner.g0) + 0.1
-    g = tuner.par.to_gains(th)
+def test_tuner_takes_a_baseline_by_name():
+    """Any registered controller: for the PX4-style cascade the tuner changes exactly its tunable
+    gains (log-parametrised: theta <-> gains round-trips), builds PX4Gains, and has no constraint
+    (the stability conditions are the paper's law's). Compilation-free: the baselines' gain
+    gradients are checked against finite differences in test_baselines.py."""
+    s = TINY.replace(controller="px4")
+    g0 = ftcjax.PX4Gains.default()
+    par = core.parametrization(s, g0)
+    assert par.names == ftcjax.PX4Gains.TUNABLE == ftcjax.get_controller("px4").tunable
+    th = par.to_theta(g0) + 0.1
+    g = par.to_gains(th)
     assert isinstance(g, ftcjax.PX4Gains)
-    np.testing.assert_allclose(float(g.xy_p), float(ftcjax.PX4Gains.default().xy_p) * np.exp(0.1), rtol=1e-12)
-    np.testing.assert_allclose(np.asarray(tuner.par.to_theta(g)), np.asarray(th), rtol=1e-12)
-    assert tuner.cfg.controller == "px4" and not tuner.paper_like
+    np.testing.assert_allclose(float(g.xy_p), float(g0.xy_p) * np.exp(0.1), rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(par.to_theta(g)), np.asarray(th), rtol=1e-12)
+    assert core.constraint_fn(s, g0) is None
+    assert core.constraint_fn(s.replace(controller="bs"), ftcjax.Gains.paper()) is not None

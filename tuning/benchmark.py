@@ -2,12 +2,12 @@
 
     python -m tuning.benchmark --out results/tune_bench
 
-For each batch size B (default 64, 256, 1024) a fresh process builds the tuner
-(``tuning.tune.Tuner``: the proposed controller on Case 2 samples, the tuning loss, the log-barrier
-on the stability margins, reverse mode through ``lax.scan`` with ``jax.checkpoint`` per logged
-block) for ``--duration`` s at ``--dt`` (default 20 s at 1 ms: 20,000 steps), and measures the
-first call (compile + one gradient), then the median of ``--repeats`` further iterations
-(gradient + Adam update + feasibility check), and the process's peak resident memory. Writes
+For each batch size B (default 64, 256, 1024) a fresh process runs the tuner's own step
+(``tuning.core.init`` and ``tuning.core.step``: the proposed controller on Case 2 samples, the
+surrogate training loss, reverse mode through ``lax.scan`` with ``jax.checkpoint`` per logged
+block, the Adam update and the projection onto the stability constraint) for ``--duration`` s at
+``--dt`` (default 20 s at 1 ms: 20,000 steps), and measures the first call (compile + one step),
+then the median of ``--repeats`` further steps, and the process's peak resident memory. Writes
 DIR/bench_tuning.json and DIR/bench_tuning.png and prints a table. Default float64 (the tuner's
 default); ``--float32`` for single precision.
 """
@@ -25,38 +25,39 @@ import tempfile
 def worker(a):
     import resource
     import time
-    from experiments.common import patient_cpu_collectives
+    from ftcjax.devices import patient_cpu_collectives
     patient_cpu_collectives()
     import jax
     jax.config.update("jax_enable_x64", not a.float32)
     import numpy as np
-    from tuning.tune import DEFAULTS, Tuner
-    c = dict(DEFAULTS, samples=a.batch, val_samples=2, duration=a.duration, dt=a.dt, val_dt=a.dt,
-             float32=a.float32)
-    with tempfile.TemporaryDirectory() as out:
-        tuner = Tuner(c, out)
-        theta = tuner.par.to_theta(tuner.g0).astype(tuner.dtype)
-        state = tuner.opt.init(theta)
+    import ftcjax
+    from ftcjax.sampling import sample_scenarios
+    from tuning import core
+    from tuning.settings import TuneSettings
+    s = TuneSettings(samples=a.batch, duration=a.duration, dt=a.dt, val_dt=a.dt, float32=a.float32)
+    dtype = jax.numpy.float32 if a.float32 else jax.numpy.float64
+    batch, _ = sample_scenarios(s.seed, a.batch, ftcjax.Scenario.case2(dtype))
+    if jax.device_count() > 1 and a.batch % jax.device_count() == 0:
+        batch = ftcjax.shard_samples(batch)
+    state = core.init(s, ftcjax.Gains.paper(dtype), batch)
+    t0 = time.time()
+    state, info = core.step(state, batch)
+    jax.block_until_ready(state.theta)
+    first = time.time() - t0
+    times = []
+    for _ in range(a.repeats):
         t0 = time.time()
-        (obj, aux), g = tuner.vg(theta, tuner.train)
-        jax.block_until_ready(g)
-        first = time.time() - t0
-        times = []
-        for _ in range(a.repeats):
-            t0 = time.time()
-            (obj, aux), g = tuner.vg(theta, tuner.train)
-            upd, state = tuner.opt.update(g, state, theta)
-            cand = theta + upd
-            float(tuner.smallest(cand))
-            jax.block_until_ready(cand)
-            times.append(time.time() - t0)
+        state, info = core.step(state, batch)
+        jax.block_until_ready(state.theta)
+        times.append(time.time() - t0)
+    g = info["grad_norm"]
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024    # Linux: kB
     steps = int(round(a.duration / a.dt))
     res = dict(batch=a.batch, steps=steps, duration=a.duration, dt=a.dt,
                precision="float32" if a.float32 else "float64", devices=jax.device_count(),
                first_call_s=first, iteration_s=float(np.median(times)), iteration_all_s=times,
                sample_steps_per_s=a.batch * steps / float(np.median(times)), peak_rss_bytes=int(rss),
-               grad_finite=bool(np.all(np.isfinite(np.asarray(g)))), loss=float(aux["loss"]))
+               grad_finite=bool(np.isfinite(float(g))), loss=float(info["loss"]))
     print(json.dumps(res))
 
 

@@ -70,10 +70,9 @@ def batch_loss(cfg, gains, scenarios, lc: LossConfig = LossConfig()):
     if lc.cvar is None:
         loss = jnp.sum(J) / n_ok
     else:
-        B = J.shape[0]
-        k = max(1, int(round((1 - lc.cvar) * B)))
-        loss = jnp.mean(jax.lax.top_k(jnp.where(ok, J, -jnp.inf), k)[0].clip(0.0))
-    rmse = jnp.sqrt(jnp.mean(jnp.sum(log.pos_error ** 2, -1), -1))
+        # CVaR over the samples that did not diverge (a diverged sample's J is masked to 0 < any J)
+        loss = ftcjax.metrics.cvar(jnp.where(ok, J, 0.0), lc.cvar)
+    rmse = ftcjax.metrics.rmse_norm(log)
     aux = dict(n_diverged=jnp.sum(~ok), track=jnp.sum(jnp.where(ok, parts["track"], 0.0)) / n_ok,
                rmse=jnp.sum(jnp.where(ok, rmse, 0.0)) / n_ok)
     return loss, aux

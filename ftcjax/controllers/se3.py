@@ -25,11 +25,11 @@ import jax
 import jax.numpy as jnp
 
 from .. import quaternion as quat
-from ..controllers import ControllerSpec, register_controller
+from .registry import ControllerSpec, register_controller
 from ..numerics import safe_norm
 from ..params import _arr
 from ..types import pytree
-from .common import GainsIO, initial_yaw
+from .cascade import GainsIO, initial_yaw
 
 __all__ = ["SE3Gains", "SE3State", "se3_init", "se3_step", "desired_rotation", "vee"]
 
@@ -83,28 +83,28 @@ def desired_rotation(A, psi, b3_min, g):
     return jnp.stack([b1, b2, b3], -1), A
 
 
-def _force(g, plant, x, ref):
+def _force(g, info, x, ref):
     """A of Lee et al. per unit mass (earth frame)."""
     e3 = jnp.array([0.0, 0.0, 1.0], x.vel_w.dtype)
-    return -g.k_x * (x.pos_w - ref.pos) - g.k_v * (x.vel_w - ref.vel) - plant.g * e3 + ref.acc
+    return -g.k_x * (x.pos_w - ref.pos) - g.k_v * (x.vel_w - ref.vel) - info.g * e3 + ref.acc
 
 
-def se3_init(cfg, gains: SE3Gains, coeffs, plant, x0, ref0) -> SE3State:
+def se3_init(cfg, gains: SE3Gains, info, x0, ref0) -> SE3State:
     psi = initial_yaw(x0.quat)
-    A = _force(gains, plant, x0, ref0)
-    R_d, _ = desired_rotation(A, psi, gains.b3_min, plant.g)
+    A = _force(gains, info, x0, ref0)
+    R_d, _ = desired_rotation(A, psi, gains.b3_min, info.g)
     return SE3State(psi_d=psi, R_d=R_d, W_d=jnp.zeros_like(x0.omega_b))
 
 
-def se3_step(cfg, g: SE3Gains, coeffs, plant, s: SE3State, x, ref, t):
+def se3_step(cfg, g: SE3Gains, info, s: SE3State, x, ref, t):
     dt = cfg.dt
     dtype = x.vel_w.dtype
     e3 = jnp.array([0.0, 0.0, 1.0], dtype)
-    A = _force(g, plant, x, ref)
-    R_d, A = desired_rotation(A, s.psi_d, g.b3_min, plant.g)
+    A = _force(g, info, x, ref)
+    R_d, A = desired_rotation(A, s.psi_d, g.b3_min, info.g)
     R = quat.to_rotmat(x.quat)
     f_m = -jnp.dot(A, R[:, 2])
-    u_t = f_m / coeffs.kt0
+    u_t = f_m / info.kt0
 
     # Desired body rate and its derivative by finite differences of R_d.
     D = s.R_d.T @ R_d
@@ -117,12 +117,12 @@ def se3_step(cfg, g: SE3Gains, coeffs, plant, s: SE3State, x, ref, t):
     kR = jnp.stack([g.k_R, g.k_R, g.k_R_yaw])
     kW = jnp.stack([g.k_W, g.k_W, g.k_W_yaw])
     dW = -kR * e_R - kW * e_W - (jnp.cross(W, RtRd @ W_d) - RtRd @ dW_d)
-    u = jnp.concatenate([u_t[None], dW / coeffs.K_omega0])
+    u = jnp.concatenate([u_t[None], dW / info.K_omega0])
 
     nxt = SE3State(psi_d=s.psi_d + dt * ref.yaw_rate, R_d=R_d, W_d=W_d)
-    diag = {"R_d": R_d, "omega_d": W_d, "e_R": e_R, "a_cmd": A + plant.g * e3}
+    diag = {"R_d": R_d, "omega_d": W_d, "e_R": e_R, "a_cmd": A + info.g * e3}
     return u, nxt, diag
 
 
-register_controller(ControllerSpec("se3", se3_init, se3_step, SE3Gains,
-                                   "geometric tracking on SE(3) (Lee, Leok & McClamroch 2010)"))
+register_controller(ControllerSpec("se3", se3_init, se3_step, SE3Gains, default_gains=SE3Gains.default,
+                                   tunable=SE3Gains.TUNABLE, description="geometric tracking on SE(3) (Lee, Leok & McClamroch 2010)"))

@@ -1,6 +1,7 @@
 """The paper's finite-time backstepping controller (Section III-IV, Eq. 24-43) and its variants.
 
-One implementation serves four variants, chosen by the static ``SimConfig.controller``:
+One implementation serves four variants, each a static ``PaperVariant`` bound to the functions
+(``functools.partial``), registered under its name:
 
 * ``proposed``: everything.
 * ``bs``: alpha1 = 1 (so alpha2 = alpha_c2 = alpha3 = 1), the traditional backstepping / DSC special
@@ -8,9 +9,9 @@ One implementation serves four variants, chosen by the static ``SimConfig.contro
 * ``no_do``: observers off, Delta_F_hat = Delta_M_hat = 0 (their states stay at zero).
 * ``no_aux``: auxiliary (anti-windup) systems off, xi_t = xi_M = 0.
 
-The controller sees the full plant state (the paper's VICON + IMU setup) and knows only the
-nominal coefficients (``NominalCoeffs``) and the input limits. Its internal states (observers,
-filters, auxiliary systems) advance by one forward-Euler step per sample dt.
+The controller sees the measured plant state (the paper's VICON + IMU setup) and knows only what
+``ControllerInfo`` holds (nominal coefficients, input limits, gravity). Its internal states
+(observers, filters, auxiliary systems) advance by one forward-Euler step per sample dt.
 
 The auxiliary systems are integrated in their cubic coordinates chi = xi^3/3 (Eq. 30, 43; the
 xi-form of Eq. 34 is singular at xi = 0), and xi = cbrt(3 chi).
@@ -18,20 +19,48 @@ xi-form of Eq. 34 is singular at xi = 0), and xi = cbrt(3 chi).
 
 from __future__ import annotations
 
+import dataclasses
+import functools
+from typing import Optional
+
 import jax
 import jax.numpy as jnp
 
-from . import quaternion as quat
-from .filters import ft_filter_update, quat_filter_update, thrust_direction_rate
-from .numerics import clip_cotangent, dot_last, norm_pow, real_cbrt, safe_norm, sig, sign_pm, vsig
-from .observer import ObserverState, observer_init, observer_update
-from .params import Gains, NominalCoeffs, PlantParams
-from .references import RefSample
-from .types import PlantState, pytree
+from .. import quaternion as quat
+from ..filters import ft_filter_update, quat_filter_update, thrust_direction_rate
+from ..numerics import clip_cotangent, dot_last, norm_pow, real_cbrt, safe_norm, sig, sign_pm, smooth_cbrt, vsig
+from ..observer import ObserverState, observer_init, observer_update
+from ..params import Gains
+from ..references import RefSample
+from ..types import PlantState, pytree
+from .registry import ControllerInfo, ControllerSpec, register_controller
 
-__all__ = ["PaperState", "exponents", "paper_init", "paper_step", "PAPER_VARIANTS", "safe_cbrt"]
+__all__ = ["PaperState", "PaperVariant", "VARIANTS", "exponents", "paper_init", "paper_step", "PAPER_VARIANTS",
+           "safe_cbrt", "aux_root", "aux_chi", "stability_constraint", "PAPER_TUNED"]
 
-PAPER_VARIANTS = ("proposed", "bs", "no_do", "no_aux")
+
+@dataclasses.dataclass(frozen=True)
+class PaperVariant:
+    """Static switches of the paper's law. alpha1: a fixed exponent (1.0 for BS) or None (the
+    gains' alpha1); observers: use the disturbance observers (Eq. 21-22); anti_windup: use the
+    auxiliary systems (Eq. 30, 43)."""
+
+    alpha1: Optional[float] = None
+    observers: bool = True
+    anti_windup: bool = True
+
+
+VARIANTS = {
+    "proposed": PaperVariant(),
+    "bs": PaperVariant(alpha1=1.0),
+    "no_do": PaperVariant(observers=False),
+    "no_aux": PaperVariant(anti_windup=False),
+}
+PAPER_VARIANTS = tuple(VARIANTS)
+
+# The gains the tuner may change (T_bar and the initial auxiliary states are settings, not gains).
+PAPER_TUNED = ("alpha1", "K_P", "K_V", "K_q", "K_omega", "K_Vf", "K_gamma", "K_omegaf", "K_1d", "K_2d",
+               "K_3d", "K_4d", "K_chit", "K_chitf", "K_chiM", "K_chiMf")
 
 
 @pytree
@@ -78,52 +107,63 @@ def _safe_cbrt_jvp(primals, tangents):
     return y, jnp.where(big, dx / (3.0 * safe_y * safe_y), jnp.zeros_like(dx))
 
 
-def _alpha1(cfg, gains):
-    return 1.0 if cfg.controller == "bs" else gains.alpha1
+def aux_root(cfg, chi):
+    """xi from the cubic coordinate chi (Eq. 30, 43): ``cbrt(3 chi)`` (``safe_cbrt``), or with
+    ``cfg.aux_eps > 0`` the training surrogate: the root of xi^3 + eps^2 xi = 3 chi
+    (``numerics.smooth_cbrt``), whose slope d xi/d chi <= 3/eps^2 is bounded where cbrt's
+    1/xi^2 is not (docs/tuning.md)."""
+    if cfg.aux_eps > 0:
+        return smooth_cbrt(3.0 * chi, cfg.aux_eps)
+    return safe_cbrt(3.0 * chi)
 
 
-def paper_init(cfg, gains: Gains, coeffs: NominalCoeffs, plant: PlantParams, x0: PlantState,
-               ref0: RefSample) -> PaperState:
-    """Initial controller state (equations.md section 10): filters start at the measured state
-    (V_t = V, q_t = q, omega_tf = 0), observers at x_hat = x and zero disturbance estimates, and
-    xi(0) = ``gains.xi_t0``, ``gains.xi_M0`` (0 for ``no_aux``)."""
+def aux_chi(cfg, xi):
+    """The inverse of ``aux_root``: chi = (xi^3 + eps^2 xi)/3 (eps = 0: xi^3/3)."""
+    return (xi ** 3 + cfg.aux_eps ** 2 * xi) / 3.0
+
+
+def paper_init(cfg, gains: Gains, info: ControllerInfo, x0: PlantState, ref0: RefSample, *,
+               variant: PaperVariant = PaperVariant()) -> PaperState:
+    """Initial controller state (docs/readings.md, unspecified initial states): filters start at
+    the measured state (V_t = V, q_t = q, omega_tf = 0), observers at x_hat = x and zero
+    disturbance estimates, and xi(0) = ``gains.xi_t0``, ``gains.xi_M0`` (0 without anti-windup)."""
     dtype = x0.vel_w.dtype
-    aux = cfg.controller != "no_aux"
-    chi_t = gains.xi_t0 ** 3 / 3.0 if aux else jnp.zeros((), dtype)
-    chi_M = gains.xi_M0 ** 3 / 3.0 if aux else jnp.zeros(3, dtype)
+    aux = variant.anti_windup
+    chi_t = aux_chi(cfg, gains.xi_t0) if aux else jnp.zeros((), dtype)
+    chi_M = aux_chi(cfg, gains.xi_M0) if aux else jnp.zeros(3, dtype)
     return PaperState(obs_V=observer_init(x0.vel_w), obs_w=observer_init(x0.omega_b),
                       V_t=x0.vel_w, q_t=x0.quat, omega_tf=jnp.zeros_like(x0.omega_b),
                       chi_t=jnp.asarray(chi_t, dtype), chi_M=jnp.asarray(chi_M, dtype))
 
 
-def paper_step(cfg, gains: Gains, coeffs: NominalCoeffs, plant: PlantParams, cs: PaperState,
-               x: PlantState, ref: RefSample, t):
+def paper_step(cfg, gains: Gains, info: ControllerInfo, cs: PaperState, x: PlantState, ref: RefSample, t, *,
+               variant: PaperVariant = PaperVariant()):
     """One controller sample: the channel commands and the next controller state.
 
     Args:
-      cfg: SimConfig (static): variant, dt, f_chi_t_sign, sign_eps, aux_grad_clip.
-      gains: Gains.  coeffs: nominal coefficients.  plant: only its input limits are read.
+      cfg: SimConfig (static): dt, f_chi_t_sign, sign_eps, aux_eps, aux_grad_clip.
+      gains: Gains.  info: what the controller knows (nominal coefficients, limits, gravity).
       cs: controller state.  x: measured plant state.  ref: reference sample.  t: time (unused).
+      variant: static PaperVariant.
     Returns:
       (u_c (4,) commands before saturation, next PaperState, diagnostics dict).
     """
-    variant = cfg.controller
-    use_do = variant != "no_do"
-    use_aux = variant != "no_aux"
+    use_do = variant.observers
+    use_aux = variant.anti_windup
     dt = cfg.dt
-    g = plant.g
+    g = info.g
     dtype = x.vel_w.dtype
     e3 = jnp.array([0.0, 0.0, 1.0], dtype)
-    a1 = _alpha1(cfg, gains)
+    a1 = gains.alpha1 if variant.alpha1 is None else variant.alpha1
     a2, ac2, a3 = exponents(a1)
-    kt0, Kw0 = coeffs.kt0, coeffs.K_omega0
+    kt0, Kw0 = info.kt0, info.K_omega0
     DF_hat = cs.obs_V.d_hat if use_do else jnp.zeros(3, dtype)
     DM_hat = cs.obs_w.d_hat if use_do else jnp.zeros(3, dtype)
     if cfg.aux_grad_clip > 0:     # training only: bounded reverse-mode sensitivities (SimConfig)
         c = jnp.asarray(cfg.aux_grad_clip, dtype)
         cs = cs.replace(chi_t=clip_cotangent(cs.chi_t, c), chi_M=clip_cotangent(cs.chi_M, c))
-    xi_t = safe_cbrt(3.0 * cs.chi_t)
-    xi_M = safe_cbrt(3.0 * cs.chi_M)
+    xi_t = aux_root(cfg, cs.chi_t)
+    xi_M = aux_root(cfg, cs.chi_M)
 
     # Step 1: position loop.
     P_e = x.pos_w - ref.pos                                                # Eq. (24)
@@ -157,7 +197,7 @@ def paper_step(cfg, gains: Gains, coeffs: NominalCoeffs, plant: PlantParams, cs:
     u_c = jnp.concatenate([u_tc[None], u_Mc])
 
     # Saturation as the plant applies it (Eq. 10): the observers and the auxiliary systems see it.
-    u = jnp.clip(u_c, plant.u_min, plant.u_max)
+    u = jnp.clip(u_c, info.u_min, info.u_max)
     U_t1 = kt0 * (u[0] - u_tc)                                             # Eq. (30)
     U_M1 = Kw0 * (u[1:] - u_Mc)                                            # Eq. (43)
 
@@ -194,3 +234,33 @@ def paper_step(cfg, gains: Gains, coeffs: NominalCoeffs, plant: PlantParams, cs:
             "gamma": gamma, "q_e_w": q_ew, "omega_d": omega_d, "omega_tf": cs.omega_tf,
             "V_t": cs.V_t, "q_t": cs.q_t}
     return u_c, nxt, diag
+
+
+# --------------------------------------------------------------------------------------------
+# Registration: the four variants, with the stability conditions as the constraint of the two
+# the theorems cover (the proposed law, and BS = the same law at alpha1 = 1).
+
+def stability_constraint(gains, bounds=None, state="unsaturated", *, variant: PaperVariant = PaperVariant()):
+    """(6,) relative margins the tuner keeps above its floor: each loop's max-min (Eq. 52, 62) and
+    the four observer conditions (Eq. 17), at the variant's alpha1 (``ftcjax.stability``)."""
+    from .. import stability
+    g = gains if variant.alpha1 is None else gains.replace(alpha1=jnp.asarray(variant.alpha1, jnp.result_type(gains.alpha1)))
+    b = stability.StabilityBounds.full_envelope(g) if bounds is None else bounds
+    m = stability.margin_fn(g, b, state)
+    return jnp.stack([m["inner_smallest"], m["outer_smallest"]] + [m[k] for k in stability.OBSERVER])
+
+
+_DESCRIPTIONS = {
+    "proposed": "finite-time backstepping with observers and anti-windup (Eq. 24-43)",
+    "bs": "the same law with alpha1 = 1 (traditional backstepping / DSC, Remark 8)",
+    "no_do": "proposed without disturbance observers (Delta_hat = 0)",
+    "no_aux": "proposed without auxiliary anti-windup systems (xi = 0)",
+}
+_UNUSED = {"proposed": (), "bs": ("alpha1",), "no_do": ("K_1d", "K_2d", "K_3d", "K_4d"),
+           "no_aux": ("K_chit", "K_chitf", "K_chiM", "K_chiMf")}
+for _name, _v in VARIANTS.items():
+    register_controller(ControllerSpec(
+        _name, functools.partial(paper_init, variant=_v), functools.partial(paper_step, variant=_v), Gains,
+        default_gains=Gains.paper, tunable=tuple(n for n in PAPER_TUNED if n not in _UNUSED[_name]),
+        constraint=(functools.partial(stability_constraint, variant=_v) if _name in ("proposed", "bs") else None),
+        description=_DESCRIPTIONS[_name]))

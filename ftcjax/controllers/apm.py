@@ -25,10 +25,10 @@ import jax
 import jax.numpy as jnp
 
 from .. import quaternion as quat
-from ..controllers import ControllerSpec, register_controller
+from .registry import ControllerSpec, register_controller
 from ..params import _arr
 from ..types import pytree
-from .common import (GainsIO, initial_yaw, limit_norm, lowpass, pid_integrate, rotation_vector,
+from .cascade import (GainsIO, initial_yaw, limit_norm, lowpass, pid_integrate, rotation_vector,
                      sqrt_controller, sqrt_controller_vec, thrust_priority_mix, thrust_to_quat)
 
 __all__ = ["APMGains", "APMState", "apm_init", "apm_step"]
@@ -115,17 +115,17 @@ class APMState:
     d_vel: jax.Array
 
 
-def apm_init(cfg, gains: APMGains, coeffs, plant, x0, ref0) -> APMState:
+def apm_init(cfg, gains: APMGains, info, x0, ref0) -> APMState:
     z3 = jnp.zeros_like(x0.vel_w)
     return APMState(psi_d=initial_yaw(x0.quat), i_vel=z3, i_rate=z3, w_prev=x0.omega_b, d_rate=z3,
                     v_prev=x0.vel_w, d_vel=z3)
 
 
-def apm_step(cfg, g: APMGains, coeffs, plant, s: APMState, x, ref, t):
+def apm_step(cfg, g: APMGains, info, s: APMState, x, ref, t):
     dt = cfg.dt
     dtype = x.vel_w.dtype
     e3 = jnp.array([0.0, 0.0, 1.0], dtype)
-    grav = plant.g
+    grav = info.g
 
     # AC_PosControl: position -> velocity target (sqrt_controller, xy as a vector, z apart).
     pe = ref.pos - x.pos_w
@@ -148,7 +148,7 @@ def apm_step(cfg, g: APMGains, coeffs, plant, s: APMState, x, ref, t):
     t_vec = jnp.concatenate([t_xy, t_z[None]])
     b3_des = t_vec / jnp.linalg.norm(t_vec)                     # |t| >= t_z > 0
     cos_tilt = jnp.maximum(jnp.dot(quat.rotate(x.quat, e3), e3), 0.5)
-    u_t = t_z / cos_tilt / coeffs.kt0                           # angle boost
+    u_t = t_z / cos_tilt / info.kt0                           # angle boost
 
     # Heading target follows the reference yaw rate.
     psi_next = s.psi_d + dt * ref.yaw_rate
@@ -165,11 +165,11 @@ def apm_step(cfg, g: APMGains, coeffs, plant, s: APMState, x, ref, t):
     rp = jnp.stack([g.rat_rp_p, g.rat_rp_p, g.rat_y_p])
     rd = jnp.stack([g.rat_rp_d, g.rat_rp_d, g.rat_y_d])
     out = rp * e_w + s.i_rate + rd * d_rate
-    u_att = out * plant.u_max[1:]
+    u_att = out * info.u_max[1:]
 
-    u, k_rp, k_y = thrust_priority_mix(u_t, u_att, plant.u_min, plant.u_max)
+    u, k_rp, k_y = thrust_priority_mix(u_t, u_att, info.u_min, info.u_max)
     sat_att = jnp.stack([k_rp < 1, k_rp < 1, k_y < 1])
-    sat_thr = (u_t > plant.u_max[0]) | (u_t < plant.u_min[0])
+    sat_thr = (u_t > info.u_max[0]) | (u_t < info.u_min[0])
 
     ri = jnp.stack([g.rat_rp_i, g.rat_rp_i, g.rat_y_i])
     rimax = jnp.stack([g.rat_rp_imax, g.rat_rp_imax, g.rat_y_imax])
@@ -184,6 +184,6 @@ def apm_step(cfg, g: APMGains, coeffs, plant, s: APMState, x, ref, t):
     return u, nxt, diag
 
 
-register_controller(ControllerSpec("apm", apm_init, apm_step, APMGains,
-                                   "ArduPilot-style cascade: sqrt_controller, PIDs, tilt limit, "
+register_controller(ControllerSpec("apm", apm_init, apm_step, APMGains, default_gains=APMGains.default,
+                                   tunable=APMGains.TUNABLE, description="ArduPilot-style cascade: sqrt_controller, PIDs, tilt limit, "
                                    "thrust-priority mixer"))

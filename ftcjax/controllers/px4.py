@@ -18,11 +18,11 @@ import jax
 import jax.numpy as jnp
 
 from .. import quaternion as quat
-from ..controllers import ControllerSpec, register_controller
+from .registry import ControllerSpec, register_controller
 from ..numerics import safe_norm
 from ..params import _arr
 from ..types import pytree
-from .common import (GainsIO, initial_yaw, limit_norm, lowpass, pid_integrate,
+from .cascade import (GainsIO, initial_yaw, limit_norm, lowpass, pid_integrate,
                      reduced_attitude_target, thrust_priority_mix, thrust_to_quat)
 
 __all__ = ["PX4Gains", "PX4State", "px4_init", "px4_step"]
@@ -101,17 +101,17 @@ class PX4State:
     dw_filt: jax.Array
 
 
-def px4_init(cfg, gains: PX4Gains, coeffs, plant, x0, ref0) -> PX4State:
+def px4_init(cfg, gains: PX4Gains, info, x0, ref0) -> PX4State:
     z3 = jnp.zeros_like(x0.vel_w)
     return PX4State(psi_d=initial_yaw(x0.quat), i_vel=z3, i_rate=z3, v_prev=x0.vel_w, a_filt=z3,
                     w_prev=x0.omega_b, dw_filt=z3)
 
 
-def px4_step(cfg, g: PX4Gains, coeffs, plant, s: PX4State, x, ref, t):
+def px4_step(cfg, g: PX4Gains, info, s: PX4State, x, ref, t):
     dt = cfg.dt
     dtype = x.vel_w.dtype
     e3 = jnp.array([0.0, 0.0, 1.0], dtype)
-    grav = plant.g
+    grav = info.g
 
     # PositionControl::_positionControl: P on position, feed-forward velocity, limits.
     pe = ref.pos - x.pos_w
@@ -128,7 +128,7 @@ def px4_step(cfg, g: PX4Gains, coeffs, plant, s: PX4State, x, ref, t):
     a_sp = ref.acc + kp * ve + s.i_vel - kd * a_filt
 
     # Normalised thrust vector (NED, up is -z): thr = (a_sp - g e3) hover / g.
-    hover = grav / (coeffs.kt0 * plant.u_max[0])
+    hover = grav / (info.kt0 * info.u_max[0])
     thr = (a_sp - grav * e3) * (hover / grav)
     # Vertical thrust priority, then the tilt and the total-thrust limits on the horizontal part.
     thr_z = jnp.clip(thr[2], -g.thr_max, -g.thr_min)
@@ -151,7 +151,7 @@ def px4_step(cfg, g: PX4Gains, coeffs, plant, s: PX4State, x, ref, t):
     b3_des = -thr_l / n_thr
     q_des = thrust_to_quat(b3_des, s.psi_d)
     psi_next = s.psi_d + dt * ref.yaw_rate
-    u_t = n_thr * plant.u_max[0]
+    u_t = n_thr * info.u_max[0]
 
     # AttitudeControl::update: reduced attitude, yaw weight, P on 2 sign(q_w) q_v.
     qd = reduced_attitude_target(x.quat, q_des, g.yaw_weight)
@@ -170,7 +170,7 @@ def px4_step(cfg, g: PX4Gains, coeffs, plant, s: PX4State, x, ref, t):
     rp = jnp.stack([g.rr_p, g.rr_p, g.yr_p])
     rd = jnp.stack([g.rr_d, g.rr_d, 0.0 * g.yr_p])
     torque = rp * ew + s.i_rate - rd * dw
-    u, k_rp, k_y = thrust_priority_mix(u_t, torque * plant.u_max[1:], plant.u_min, plant.u_max)
+    u, k_rp, k_y = thrust_priority_mix(u_t, torque * info.u_max[1:], info.u_min, info.u_max)
     sat = jnp.stack([k_rp < 1, k_rp < 1, k_y < 1])
     ri = jnp.stack([g.rr_i, g.rr_i, g.yr_i])
     rimax = jnp.stack([g.rr_imax, g.rr_imax, g.yr_imax])
@@ -182,6 +182,6 @@ def px4_step(cfg, g: PX4Gains, coeffs, plant, s: PX4State, x, ref, t):
     return u, nxt, diag
 
 
-register_controller(ControllerSpec("px4", px4_init, px4_step, PX4Gains,
-                                   "PX4-style cascade: P-PID position/velocity, reduced attitude, "
+register_controller(ControllerSpec("px4", px4_init, px4_step, PX4Gains, default_gains=PX4Gains.default,
+                                   tunable=PX4Gains.TUNABLE, description="PX4-style cascade: P-PID position/velocity, reduced attitude, "
                                    "rate PID"))

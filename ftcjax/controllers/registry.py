@@ -1,0 +1,115 @@
+"""The registry of controllers the engine can run, by name, and what a controller is told.
+
+A controller is data, a ``ControllerSpec``: two pure functions over its own state pytree,
+
+    init(cfg, gains, info, x0, ref0) -> state
+    step(cfg, gains, info, state, x, ref, t) -> (u_c (4,), next state, diagnostics dict)
+
+the class of its gains, its default gains, the names the tuner may change, and optionally a
+constraint the tuner must keep (the stability margins of the paper's law). ``u_c`` are the
+channel commands (u_t, u_phi, u_theta, u_psi) before the saturation of Eq. (10), which the engine
+applies. ``x`` is the measured plant state (``PlantState``), ``ref`` the reference sample
+(``RefSample``), ``t`` the time.
+
+``info`` (``ControllerInfo``) is everything a real controller knows of the vehicle: the nominal
+coefficients of Eq. (12)-(14), the channel input limits of Eq. (10) and gravity. The true
+plant's parameters (mass, inertia, thrust coefficient, motor lag) never reach a controller: they
+act only through the measured state.
+
+Variants of one law are different specs over the same functions (``functools.partial`` with a
+static variant), never checks of the controller's name.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable, Optional
+
+import jax
+import jax.numpy as jnp
+
+from ..types import pytree
+
+__all__ = ["ControllerSpec", "ControllerInfo", "CONTROLLERS", "register_controller", "unregister_controller",
+           "get_controller"]
+
+
+@pytree
+class ControllerInfo:
+    """What a controller is told (dynamic leaves: vmapped with the scenarios).
+
+    kt0: nominal thrust coefficient k_t0 (Eq. 12).  K_omega0: (3,) nominal (k_phi0, k_theta0,
+    k_psi0) (Eq. 13-14).  u_min, u_max: (4,) channel limits (Eq. 10).  g: gravity, m/s^2."""
+
+    kt0: jax.Array
+    K_omega0: jax.Array
+    u_min: jax.Array
+    u_max: jax.Array
+    g: jax.Array
+
+    @classmethod
+    def from_scenario(cls, sc):
+        """The controller's view of a (single-sample) ``Scenario``: its nominal coefficients,
+        its plant's input limits and gravity."""
+        return cls(kt0=jnp.asarray(sc.coeffs.kt0), K_omega0=sc.coeffs.K_omega0, u_min=sc.plant.u_min,
+                   u_max=sc.plant.u_max, g=jnp.asarray(sc.plant.g))
+
+
+@dataclasses.dataclass(frozen=True)
+class ControllerSpec:
+    """A controller, by name.
+
+    name: the ``SimConfig.controller`` value.  init, step: see the module docstring.
+    gains_cls: the class of its gains pytree.  default_gains: ``dtype -> gains``.
+    tunable: the (scalar, positive unless ``alpha1``) gain fields the tuner changes.
+    constraint: ``None``, or ``(gains, bounds, state) -> (k,)`` relative margins that must stay
+      >= the tuner's floor (``bounds``: ``stability.StabilityBounds`` or None for the full
+      envelope; ``state``: "unsaturated" or "saturating"). description: one line.
+    """
+
+    name: str
+    init: Callable
+    step: Callable
+    gains_cls: type
+    default_gains: Callable
+    tunable: tuple
+    constraint: Optional[Callable] = None
+    description: str = ""
+
+    def __post_init__(self):
+        if not (isinstance(self.name, str) and self.name):
+            raise ValueError(f"ControllerSpec.name must be a non-empty string, got {self.name!r}")
+        for f in ("init", "step", "default_gains"):
+            if not callable(getattr(self, f)):
+                raise ValueError(f"ControllerSpec.{f} must be callable, got {getattr(self, f)!r}")
+        names = {f.name for f in dataclasses.fields(self.gains_cls)} if dataclasses.is_dataclass(self.gains_cls) else set()
+        bad = [n for n in self.tunable if n not in names]
+        if bad:
+            raise ValueError(f"ControllerSpec.tunable names {bad} are not fields of {self.gains_cls.__name__}")
+
+
+CONTROLLERS: dict[str, ControllerSpec] = {}
+
+
+def register_controller(spec: ControllerSpec) -> ControllerSpec:
+    """Add ``spec`` to the registry; a name already taken is refused (ValueError)."""
+    if not isinstance(spec, ControllerSpec):
+        raise TypeError(f"register_controller takes a ControllerSpec, got {type(spec).__name__}")
+    if spec.name in CONTROLLERS:
+        raise ValueError(f"a controller named {spec.name!r} is already registered; choose another name "
+                         "(or unregister_controller it first)")
+    CONTROLLERS[spec.name] = spec
+    return spec
+
+
+def unregister_controller(name: str) -> ControllerSpec:
+    """Remove a registered controller (e.g. one a test or notebook registered); returns it."""
+    if name not in CONTROLLERS:
+        raise ValueError(f"no controller named {name!r}; registered: {sorted(CONTROLLERS)}")
+    return CONTROLLERS.pop(name)
+
+
+def get_controller(name: str) -> ControllerSpec:
+    if name not in CONTROLLERS:
+        raise ValueError(f"controller must be one of {sorted(CONTROLLERS)}, got {name!r}")
+    return CONTROLLERS[name]

@@ -1,0 +1,63 @@
+"""Devices for the batch axis: one XLA device per CPU core, and patient CPU collectives.
+
+On a CPU, XLA runs a closed-loop program on one core per device, so the sample axis is split
+over several host devices to use every core (``XLA_FLAGS=--xla_force_host_platform_device_count``).
+``use_all_cores()`` sets that up before JAX starts, unless the user already chose (the flag is
+set, or ``JAX_PLATFORMS`` names an accelerator). The command-line tools call it first.
+"""
+
+from __future__ import annotations
+
+import os
+
+__all__ = ["use_all_cores", "patient_cpu_collectives", "device_summary", "CPU_COLLECTIVE_FLAGS"]
+
+CPU_COLLECTIVE_FLAGS = ("--xla_cpu_collective_timeout_seconds=86400",
+                        "--xla_cpu_collective_call_terminate_timeout_seconds=86400")
+
+
+def _backend_started():
+    try:
+        from jax._src import xla_bridge
+        return bool(xla_bridge._backends)
+    except Exception:  # pragma: no cover - private API moved: assume not started
+        return False
+
+
+def patient_cpu_collectives():
+    """Lift XLA's CPU collective timeouts (40 s by default) before the backend starts.
+
+    With several host devices on few cores, one device's thread can reach a cross-device
+    collective long after the other (it was descheduled, or its chunk is long); XLA then aborts
+    the process ("Termination timeout for all gather"). A flag already in XLA_FLAGS is kept."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    for f in CPU_COLLECTIVE_FLAGS:
+        if f.split("=")[0] not in flags:
+            flags = f"{flags} {f}".strip()
+    os.environ["XLA_FLAGS"] = flags
+
+
+def use_all_cores(n: int | None = None) -> int | None:
+    """Split the host CPU into ``n`` XLA devices (default: one per core) before JAX starts, and
+    lift the CPU collective timeouts. Does nothing if the user already set
+    ``--xla_force_host_platform_device_count``, if ``JAX_PLATFORMS`` names something other than
+    the CPU, or if JAX's backend has already started (then the device count can no longer
+    change). Returns the count it set, or None."""
+    patient_cpu_collectives()
+    flags = os.environ.get("XLA_FLAGS", "")
+    platforms = os.environ.get("JAX_PLATFORMS", "")
+    if "xla_force_host_platform_device_count" in flags or _backend_started():
+        return None
+    if platforms and platforms.strip().lower() not in ("cpu",):
+        return None
+    n = n if n is not None else (len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count())
+    n = max(1, int(n or 1))
+    os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n}".strip()
+    return n
+
+
+def device_summary() -> dict:
+    """What the results ran on: platform, device count, process count (for every output JSON)."""
+    import jax
+    return dict(platform=jax.devices()[0].platform, devices=jax.device_count(), local_devices=jax.local_device_count(),
+                processes=jax.process_count(), device_kind=jax.devices()[0].device_kind)

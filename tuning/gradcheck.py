@@ -1,0 +1,169 @@
+"""Check the tuner's reverse-mode gradient against central finite differences of the same loss.
+
+    python -m tuning.gradcheck --horizon 20 --directions 6 --seed 0 --out results/gradcheck
+
+The loss is the tuner's training loss (``tuning.loss.batch_loss``: the Case 2 scenarios of the
+tuner's sampler, the smooth training surrogates ``--sign-eps`` and ``--aux-eps``, no cotangent
+clip unless ``--aux-grad-clip``), float64. Gains are drawn at +-``--spread`` in log around the
+paper's (seed ``--seed``); directions are random unit vectors in the tuner's parameters theta
+(log-gains, and the logit of alpha1). For each direction d: the reverse-mode directional
+derivative grad(L) . d, and (L(theta + h d) - L(theta - h d)) / 2h for each ``--h``.
+
+Writes DIR/gradcheck.json (per direction: the reverse value, the differences at each h, the
+relative errors |rev - fd|/|fd|, and the settings) and DIR/gradcheck.png. With ``--growth``, also
+the gradient norm at a list of horizons (is the surrogate's sensitivity growing exponentially?).
+Exits with status 1 if the best relative error of some direction exceeds ``--tol``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+
+def _parser():
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    a = p.add_argument
+    a("--out", default="results/gradcheck", help="output folder (default results/gradcheck)")
+    a("--horizon", type=float, default=20.0, help="simulated seconds (default 20, the tuner's)")
+    a("--dt", type=float, default=2e-3, help="step, s (default 2e-3, the tuner's)")
+    a("--log-every", type=int, default=50)
+    a("--samples", type=int, default=8, help="training scenarios in the loss (default 8)")
+    a("--directions", type=int, default=6, help="random directions (default 6)")
+    a("--seed", type=int, default=0, help="seed of the gains, the directions and the scenarios")
+    a("--spread", type=float, default=0.3, help="gains drawn at +-spread in log around the paper's (default 0.3)")
+    a("--h", default="1e-4,1e-5,1e-6", help="finite-difference steps in theta (default 1e-4,1e-5,1e-6)")
+    a("--sign-eps", type=float, default=0.05, help="observer sign surrogate (default 0.05)")
+    a("--aux-eps", type=float, default=0.01, help="anti-windup cube-root surrogate (default 0.01)")
+    a("--aux-grad-clip", type=float, default=0.0, help="cotangent clip (default 0: off)")
+    a("--tol", type=float, default=1e-4, help="relative error to pass (default 1e-4)")
+    a("--growth", default="", help="also the gradient norm at these horizons, e.g. 2,5,10,20")
+    a("--controller", default="proposed")
+    return p
+
+
+def main(argv=None):
+    p = _parser()
+    args = p.parse_args(argv)
+    try:
+        hs = [float(x) for x in args.h.split(",") if x]
+        growth = [float(x) for x in args.growth.split(",") if x]
+    except ValueError:
+        p.error("--h and --growth take comma-separated numbers")
+    if not hs or any(h <= 0 for h in hs):
+        p.error("--h must be numbers > 0")
+    for name in ("horizon", "dt", "spread", "tol"):
+        if not getattr(args, name) > 0:
+            p.error(f"--{name} must be > 0")
+    for name in ("samples", "directions", "log_every"):
+        if getattr(args, name) < 1:
+            p.error(f"--{name.replace('_', '-')} must be >= 1")
+    if args.seed < 0:
+        p.error("--seed must be >= 0")
+    from ftcjax.devices import use_all_cores
+    use_all_cores()
+    import jax
+    jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+    import numpy as np
+    import ftcjax
+    from ftcjax.sampling import sample_scenarios
+    from tuning.loss import batch_loss
+    from ftcjax.simulate import validate_config
+    from tuning.parametrize import Parametrization
+
+    def cfg_for(T):
+        try:
+            return validate_config(ftcjax.SimConfig(
+                dt=args.dt, duration=T, log_every=args.log_every, controller=args.controller, remat=True,
+                sign_eps=args.sign_eps, aux_eps=args.aux_eps, aux_grad_clip=args.aux_grad_clip))
+        except ValueError as e:
+            p.error(str(e))
+
+    cfg = cfg_for(args.horizon)
+    os.makedirs(args.out, exist_ok=True)
+    spec = ftcjax.get_controller(args.controller)
+    g0 = spec.default_gains()
+    par = Parametrization(g0, spec.tunable)
+    rng = np.random.default_rng(args.seed)
+    theta0 = np.asarray(par.to_theta(g0))
+    theta = jnp.asarray(theta0 + args.spread * rng.uniform(-1, 1, theta0.shape))
+    dirs = rng.standard_normal((args.directions, theta0.size))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    scs, _ = sample_scenarios(args.seed, args.samples, ftcjax.Scenario.case2())
+
+    def loss(th, c):
+        return batch_loss(c, par.to_gains(th), scs)[0]
+
+    f = jax.jit(lambda th: loss(th, cfg))
+    vg = jax.jit(jax.value_and_grad(lambda th: loss(th, cfg)))
+    t0 = time.time()
+    value, grad = vg(theta)
+    grad = np.asarray(grad)
+    t_grad = time.time() - t0
+    print(f"loss {float(value):.6g}, |grad| {np.linalg.norm(grad):.4g} ({t_grad:.0f} s, horizon {args.horizon} s, "
+          f"{args.samples} samples)", flush=True)
+    rows = []
+    for i, d in enumerate(dirs):
+        rev = float(grad @ d)
+        fds = {}
+        for h in hs:
+            dj = jnp.asarray(d * h)
+            fds[h] = (float(f(theta + dj)) - float(f(theta - dj))) / (2 * h)
+        rel = {h: abs(rev - v) / max(abs(v), 1e-300) for h, v in fds.items()}
+        best = min(rel.values())
+        rows.append(dict(direction=i, reverse=rev, fd={f"{h:g}": v for h, v in fds.items()},
+                         rel_error={f"{h:g}": v for h, v in rel.items()}, best_rel_error=best,
+                         fd_spread=(max(fds.values()) - min(fds.values())) / max(abs(np.median(list(fds.values()))), 1e-300)))
+        print(f"direction {i}: reverse {rev:+.8e}  " + "  ".join(f"fd(h={h:g}) {v:+.8e} (rel {rel[h]:.1e})"
+                                                             for h, v in fds.items()), flush=True)
+    norms = []
+    for T in growth:
+        c = cfg_for(T)
+        gT = np.asarray(jax.jit(jax.grad(lambda th, c=c: loss(th, c)))(theta))
+        norms.append(dict(horizon=T, grad_norm=float(np.linalg.norm(gT)), finite=bool(np.all(np.isfinite(gT)))))
+        print(f"horizon {T:g} s: |grad| {norms[-1]['grad_norm']:.4g}", flush=True)
+    worst = max(r["best_rel_error"] for r in rows)
+    out = dict(settings=dict(vars(args), precision="float64", devices=jax.device_count(), names=list(par.names)),
+               loss=float(value), grad_norm=float(np.linalg.norm(grad)), grad_finite=bool(np.all(np.isfinite(grad))),
+               grad_seconds=t_grad, theta=np.asarray(theta).tolist(), directions=rows, worst_best_rel_error=worst,
+               passed=bool(worst <= args.tol and np.all(np.isfinite(grad))), growth=norms)
+    with open(os.path.join(args.out, "gradcheck.json"), "w") as fh:
+        json.dump(out, fh, indent=1)
+    _figure(out, os.path.join(args.out, "gradcheck.png"))
+    print(f"worst relative error (best h per direction) {worst:.2e} -> {'PASS' if out['passed'] else 'FAIL'} "
+          f"(tol {args.tol:g}); wrote {args.out}/gradcheck.json, gradcheck.png")
+    return 0 if out["passed"] else 1
+
+
+def _figure(out, path):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(1, 2 if out["growth"] else 1, figsize=(11 if out["growth"] else 6, 4), squeeze=False)
+    a = ax[0, 0]
+    for r in out["directions"]:
+        hs = [float(h) for h in r["rel_error"]]
+        a.loglog(hs, [max(v, 1e-17) for v in r["rel_error"].values()], "o-", label=f"direction {r['direction']}")
+    a.axhline(out["settings"]["tol"], color="k", ls="--", lw=0.8, label="tolerance")
+    a.set_xlabel("finite-difference step h (theta units)")
+    a.set_ylabel("|reverse - central FD| / |FD|")
+    s = out["settings"]
+    a.set_title(f"reverse mode vs FD: {s['horizon']:g} s, dt {s['dt']:g}, {s['samples']} samples,\n"
+                f"sign_eps {s['sign_eps']:g}, aux_eps {s['aux_eps']:g}, clip {s['aux_grad_clip']:g}, float64", fontsize=9)
+    a.legend(fontsize=7)
+    if out["growth"]:
+        b = ax[0, 1]
+        b.semilogy([g["horizon"] for g in out["growth"]], [g["grad_norm"] for g in out["growth"]], "o-")
+        b.set_xlabel("horizon (s)"), b.set_ylabel("|grad L|"), b.set_title("gradient norm against horizon", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

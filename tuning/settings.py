@@ -1,0 +1,131 @@
+"""The tuner's settings: one frozen, hashable dataclass (static under jit), validated by name."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Optional
+
+__all__ = ["TuneSettings", "RESUMABLE", "SCENARIOS"]
+
+from ftcjax.scenarios import SCENARIO_NAMES as SCENARIOS  # noqa: E402
+
+# Settings that may differ when a run is resumed (they change the budget and the reporting, not
+# the optimisation already done); every other setting must be the saved one.
+RESUMABLE = ("iters", "val_every", "ckpt_every")
+
+
+@dataclasses.dataclass(frozen=True)
+class TuneSettings:
+    """Everything a tuning run depends on.
+
+    controller: registered controller name; its ``tunable`` gains are tuned and its
+      ``constraint`` (the stability margins for the paper's law) is kept above ``margin_floor``.
+    scenario: base scenario of the sampler (``case2``, ``case1``, ``circle``); samples: training
+      scenarios (seed ``seed``); val_samples: held-out scenarios (seed ``seed + 1``).
+    iters: budget in gradient evaluations (``adam``) or batch rollouts (``es``: a population of
+      ``population`` costs ``population``).
+    lr: Adam step size in theta (log-gain); clip: global-norm gradient clip.
+    duration, dt, log_every: the training simulation; val_dt: the validation step (the exact
+      controller, no surrogate).
+    sign_eps, aux_eps: the smooth training surrogates of the observers' sign and of the
+      anti-windup cube root (``SimConfig``); aux_grad_clip: opt-in cotangent clip (0: off).
+    cvar: optimise CVaR at this level (e.g. 0.9) instead of the mean; w_sat, w_effort: loss weights.
+    bounds, state: bound set (``near_hover``, ``band20``, ``full_envelope``) and anti-windup state
+      of the constraint. margin_floor: every iterate keeps every constraint >= this.
+    projection_iters: Gauss-Newton steps of the projection onto {constraints >= floor}.
+    method: ``adam`` (reverse- or forward-mode gradients, ``grad_mode``) or ``es`` (antithetic
+      evolution strategy, perturbation ``es_sigma`` in theta).
+    float32: train in float32 (default float64). gains: starting gains file (default: the
+      controller's defaults). val_every, ckpt_every: iterations between validations, checkpoints.
+    """
+
+    controller: str = "proposed"
+    scenario: str = "case2"
+    samples: int = 64
+    val_samples: int = 1024
+    iters: int = 50
+    lr: float = 0.08
+    clip: float = 1.0
+    seed: int = 0
+    duration: float = 20.0
+    dt: float = 2e-3
+    val_dt: float = 1e-3
+    log_every: int = 50
+    sign_eps: float = 0.05
+    aux_eps: float = 0.01
+    aux_grad_clip: float = 0.0
+    cvar: Optional[float] = None
+    w_sat: float = 0.01
+    w_effort: float = 1e-3
+    bounds: str = "near_hover"
+    state: str = "unsaturated"
+    margin_floor: float = 0.01
+    projection_iters: int = 8
+    method: str = "adam"
+    grad_mode: str = "reverse"
+    population: int = 8
+    es_sigma: float = 0.1
+    float32: bool = False
+    gains: Optional[str] = None
+    val_every: int = 10
+    ckpt_every: int = 5
+
+    def validate(self):
+        """Raise ValueError naming the first setting outside its valid range."""
+        from ftcjax.stability import BOUND_SETS, STATES
+
+        def need(cond, name, rng):
+            if not cond:
+                raise ValueError(f"{name} must be {rng}, got {getattr(self, name)!r}")
+
+        for name in ("samples", "val_samples", "iters", "log_every", "population", "val_every", "ckpt_every",
+                     "projection_iters"):
+            v = getattr(self, name)
+            need(isinstance(v, int) and not isinstance(v, bool) and v >= 1, name, "an int >= 1")
+        need(isinstance(self.seed, int) and 0 <= self.seed < 2 ** 31 - 1, "seed", "an int in [0, 2**31 - 1)")
+        for name in ("lr", "clip", "duration", "dt", "val_dt", "es_sigma"):
+            v = getattr(self, name)
+            need(isinstance(v, (int, float)) and math.isfinite(v) and v > 0, name, "a finite number > 0")
+        for name in ("sign_eps", "aux_eps", "aux_grad_clip", "w_sat", "w_effort"):
+            v = getattr(self, name)
+            need(isinstance(v, (int, float)) and math.isfinite(v) and v >= 0, name, "a finite number >= 0")
+        need(0 <= self.margin_floor < 1, "margin_floor", "in [0, 1)")
+        need(self.cvar is None or 0 < self.cvar < 1, "cvar", "None or in (0, 1)")
+        need(self.scenario in SCENARIOS, "scenario", f"one of {SCENARIOS}")
+        need(self.bounds in BOUND_SETS, "bounds", f"one of {BOUND_SETS}")
+        need(self.state in STATES, "state", f"one of {STATES}")
+        need(self.method in ("adam", "es"), "method", "'adam' or 'es'")
+        need(self.grad_mode in ("reverse", "forward"), "grad_mode", "'reverse' or 'forward'")
+        need(self.method != "es" or self.population % 2 == 0, "population", "even (antithetic pairs)")
+        for dt_name in ("dt", "val_dt"):
+            dt = getattr(self, dt_name)
+            n = self.duration / dt
+            if abs(n - round(n)) > 1e-6 * max(1.0, n) or round(n) % self.log_every:
+                raise ValueError(f"duration must be a whole multiple of {dt_name} x log_every; got duration="
+                                 f"{self.duration}, {dt_name}={dt}, log_every={self.log_every}")
+        import ftcjax
+        need(self.controller in ftcjax.CONTROLLERS, "controller", f"one of {sorted(ftcjax.CONTROLLERS)}")
+        return self
+
+    def compute_key(self):
+        """These settings with every field that only the host loop reads (budget, validation,
+        checkpoints, the sampler's seed and sizes, the starting-gains path) set to a fixed value:
+        what ``TuneState`` keeps as its static part, so that runs differing only in those fields
+        share one compiled step."""
+        return self.replace(iters=1, val_samples=1, val_dt=self.dt, val_every=1, ckpt_every=1, gains=None,
+                            scenario="case2", samples=1, seed=0)
+
+    def replace(self, **changes):
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self):
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d):
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ValueError(f"unknown tuning settings {unknown}; valid: {sorted(names)}")
+        return cls(**d)
