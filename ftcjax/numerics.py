@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 
 __all__ = ["sig", "vsig", "safe_norm", "norm_pow", "safe_div", "unit", "sign_pm", "clip_cotangent",
-           "pos_pow", "sum_last", "dot_last", "max_last", "real_cbrt", "smooth_cbrt"]
+           "pos_pow", "sum_last", "dot_last", "max_last", "real_cbrt", "smooth_cbrt", "smooth_sig", "smooth_vsig"]
 
 
 # --------------------------------------------------------------------------------------------
@@ -125,6 +125,25 @@ def smooth_cbrt(x, eps):
     eps = jnp.asarray(eps, x.dtype)
     r3 = jnp.sqrt(jnp.asarray(3.0, x.dtype))
     return (2.0 * eps / r3) * jnp.sinh(jnp.arcsinh(x * (1.5 * r3 / eps ** 3)) / 3.0)
+
+
+def smooth_vsig(x, a, eps: float):
+    """``vsig(x, a)`` (eps = 0, exact) or its smooth surrogate ``(||x||^2 + eps^2)^((a-1)/2) x``
+    (a static choice; for gradient-based tuning only, reported results use eps = 0)."""
+    if eps == 0.0:
+        return vsig(x, a)
+    n2 = sum_last(x * x, keepdims=True) + eps * eps
+    return n2 ** ((a - 1.0) / 2.0) * x
+
+
+def smooth_sig(x, a, eps: float):
+    """``sig(x, a)`` (eps = 0, exact) or its smooth elementwise surrogate
+    ``x (x^2 + eps^2)^((a-1)/2)``: infinitely differentiable, slope eps^(a-1) at 0, within a
+    relative (1 + eps^2/x^2)^((a-1)/2) - 1 of sig(x, a) (a static choice, for tuning)."""
+    if eps == 0.0:
+        return sig(x, a)
+    x = jnp.asarray(x)
+    return x * (x * x + eps * eps) ** ((a - 1.0) / 2.0)
 
 
 def _scaled_polar(x):

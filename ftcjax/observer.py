@@ -19,10 +19,10 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from .numerics import vsig
+from .numerics import smooth_vsig
 from .types import pytree
 
-__all__ = ["ObserverState", "observer_init", "observer_derivative", "observer_update", "smooth_vsig"]
+__all__ = ["ObserverState", "observer_init", "observer_derivative", "observer_update"]
 
 
 @pytree
@@ -31,18 +31,6 @@ class ObserverState:
 
     x_hat: jax.Array
     d_hat: jax.Array
-
-
-def smooth_vsig(x, a, eps: float):
-    """``vsig(x, a)`` (eps = 0, exact) or its smooth surrogate ``(||x||^2 + eps^2)^((a-1)/2) x``.
-
-    The surrogate is for gradient-based tuning only (a static choice); reported results use
-    eps = 0.
-    """
-    if eps == 0.0:
-        return vsig(x, a)
-    n2 = jnp.sum(x * x, -1, keepdims=True) + eps * eps
-    return n2 ** ((a - 1.0) / 2.0) * x
 
 
 def observer_init(x0) -> ObserverState:

@@ -1,6 +1,15 @@
-"""Reference trajectories P_d(t) of Section V and VI, with exact time derivatives.
+"""Reference trajectories P_d(t): the paper's (Section V and VI), user-defined ones, and timed
+waypoints, each with exact time derivatives.
 
-Each reference is a closed-form, piecewise-smooth function of time. Its derivatives
+* Built in: ``Reference.step`` (Case 1), ``.figure8`` (Case 2, Eq. 69), ``.circle`` (Eq. 70).
+* ``Reference.from_fn(fn, params)``: any jittable ``fn(params, t) -> P_d (3,)``, with a params
+  pytree that can differ per sample (vmapped like every other leaf); velocity, acceleration and
+  jerk by nested forward-mode autodiff (exact), or supplied by the user; the yaw rate a constant
+  or a function of (params, t).
+* ``Reference.waypoints(times, points)``: the minimum-snap piecewise polynomial through timed
+  waypoints (degree 7, continuous up to the 6th derivative, at rest at both ends).
+
+The paper's references are closed-form, piecewise-smooth functions of time. Their derivatives
 (velocity, acceleration, jerk) are exact: written out by hand in ``ref_eval`` (one sine, cosine
 or exponential per axis and time, shared by every derivative), and checked against forward-mode
 autodiff of ``ref_position`` (``ref_eval_autodiff``, nested ``jax.jvp``) in the tests. At the switching times (Case 2 at
@@ -12,14 +21,18 @@ The kind of reference is static (part of the pytree structure); its numbers are 
 
 from __future__ import annotations
 
+from typing import Any, Callable
+
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-from .types import pytree, static_field
+from .types import is_concrete, pytree, static_field
 
-__all__ = ["Reference", "RefSample", "ref_position", "ref_eval", "ref_eval_autodiff", "REFERENCE_KINDS"]
+__all__ = ["Reference", "RefSample", "ref_position", "ref_eval", "ref_eval_autodiff", "REFERENCE_KINDS",
+           "min_snap_coefficients", "waypoint_position", "waypoint_derivatives"]
 
-REFERENCE_KINDS = ("step", "figure8", "circle")
+REFERENCE_KINDS = ("step", "figure8", "circle", "fn")
 
 
 def _f(x, dtype):
@@ -41,12 +54,19 @@ class Reference:
                 period T_c, unused...): z = -c t^2 (t <= t_1), -c t_1^2 after;
                 x = rad (1 - cos(2 pi (t - t_2)/T_c)), y = rad sin(2 pi (t - t_2)/T_c) for t > t_2.
     yaw_rate: omega_3d, the externally supplied yaw rate of Eq. (33), rad/s.
+    params, fn, derivatives, yaw_fn: a user-defined reference (kind ``"fn"``, ``from_fn``): the
+      params pytree (dynamic), ``fn(params, t) -> (3,)``, optional ``derivatives(params, t) ->
+      (pos, vel, acc, jerk)``, optional ``yaw_fn(params, t) -> ()`` (static callables).
     """
 
     target: jax.Array
     p: jax.Array
     yaw_rate: jax.Array
     kind: str = static_field("step")
+    params: Any = None
+    fn: Callable = static_field(None)
+    derivatives: Callable = static_field(None)
+    yaw_fn: Callable = static_field(None)
 
     @classmethod
     def step(cls, target=(10.0, 10.0, -5.0), dtype=None):
@@ -69,19 +89,83 @@ class Reference:
                    p=_f([0.2, 2.0, 6.0, 0.75, 5.0, 0.0, 0.0, 0.0], dtype), yaw_rate=_f(0.0, dtype),
                    kind="circle")
 
+    @classmethod
+    def from_fn(cls, fn, params=None, yaw_rate=0.0, derivatives=None, dtype=None):
+        """A user-defined reference: ``fn(params, t) -> P_d(t)``, shape (3,), any jittable function
+        of a params pytree (dynamic leaves: vmapped over samples, differentiable) and a scalar time.
+
+        Velocity, acceleration and jerk come from nested forward-mode autodiff of ``fn`` (exact),
+        or from ``derivatives(params, t) -> (pos, vel, acc, jerk)`` if given. ``yaw_rate``: a
+        number (rad/s) or a function ``(params, t) -> ()``. ``fn``, ``derivatives`` and a yaw
+        function are static (jit compiles once per function, not per params value): pass the
+        same function object for every sample of a batch. Checked here: the shapes ``fn`` and
+        ``yaw_rate`` return (``jax.eval_shape``)."""
+        if not callable(fn):
+            raise TypeError(f"Reference.from_fn: fn must be callable (params, t) -> (3,), got {fn!r}")
+        if derivatives is not None and not callable(derivatives):
+            raise TypeError("Reference.from_fn: derivatives must be None or callable (params, t) -> 4 arrays (3,)")
+        params = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype) if dtype is not None or not hasattr(x, "dtype")
+                                        else jnp.asarray(x), params)
+        leaves = [l for l in jax.tree_util.tree_leaves(params) if jnp.issubdtype(jnp.asarray(l).dtype, jnp.floating)]
+        fdtype = jnp.asarray(leaves[0]).dtype if leaves else _f(0, dtype).dtype
+        yaw_fn = yaw_rate if callable(yaw_rate) else None
+        ref = cls(target=jnp.zeros(3, fdtype), p=jnp.zeros(8, fdtype),
+                  yaw_rate=jnp.asarray(0.0 if yaw_fn else yaw_rate, fdtype), kind="fn", params=params, fn=fn,
+                  derivatives=derivatives, yaw_fn=yaw_fn)
+        ref._check_fn_shapes(params, fdtype)
+        return ref
+
+    @classmethod
+    def waypoints(cls, times, points, yaw_rate=0.0, dtype=None):
+        """The minimum-snap trajectory through timed waypoints: ``times`` (n,) increasing (s),
+        ``points`` (n, 3) (m, earth frame, z down); at rest (velocity, acceleration, jerk zero) at
+        the first and last waypoint, held before and after. Per axis, degree-7 polynomials on each
+        segment, continuous up to the 6th derivative at interior waypoints: the unique minimiser
+        of the integrated squared snap (``min_snap_coefficients``). Derivatives are exact (the
+        polynomials differentiated)."""
+        knots, coef = min_snap_coefficients(times, points)
+        params = dict(knots=jnp.asarray(knots, dtype if dtype is not None else jnp.result_type(float)),
+                      coef=jnp.asarray(coef, dtype if dtype is not None else jnp.result_type(float)))
+        return cls.from_fn(waypoint_position, params, yaw_rate=yaw_rate, derivatives=waypoint_derivatives)
+
+    def _check_fn_shapes(self, params, dtype):
+        t = jax.ShapeDtypeStruct((), dtype)
+        try:
+            out = jax.eval_shape(self.fn, params, t)
+        except Exception as e:  # the user's function does not trace: say so at the boundary
+            raise ValueError(f"Reference.from_fn: fn(params, t) failed on a scalar time: {e}") from e
+        if getattr(out, "shape", None) != (3,):
+            raise ValueError(f"Reference.from_fn: fn(params, t) must return shape (3,), got {getattr(out, 'shape', out)}")
+        if self.yaw_fn is not None:
+            y = jax.eval_shape(self.yaw_fn, params, t)
+            if getattr(y, "shape", None) != ():
+                raise ValueError(f"Reference.from_fn: yaw_rate(params, t) must return a scalar, got {getattr(y, 'shape', y)}")
+        if self.derivatives is not None:
+            d = jax.eval_shape(self.derivatives, params, t)
+            if not (isinstance(d, (tuple, list)) and len(d) == 4 and all(getattr(x, "shape", None) == (3,) for x in d)):
+                raise ValueError("Reference.from_fn: derivatives(params, t) must return (pos, vel, acc, jerk), each (3,)")
+
     def validate(self, nb=0):
-        import numpy as np
         if self.kind not in REFERENCE_KINDS:
             raise ValueError(f"Reference.kind must be one of {REFERENCE_KINDS}, got {self.kind!r}")
         for name, shape in (("target", (3,)), ("p", (8,)), ("yaw_rate", ())):
             if tuple(np.shape(getattr(self, name)))[nb:] != shape:
                 raise ValueError(f"Reference.{name} must have shape {shape}, "
                                  f"got {tuple(np.shape(getattr(self, name)))}")
+        if self.kind == "fn":
+            if not callable(self.fn):
+                raise ValueError("Reference.fn must be callable for kind 'fn' (use Reference.from_fn)")
+        for path, leaf in jax.tree_util.tree_leaves_with_path((self.target, self.p, self.yaw_rate, self.params)):
+            if is_concrete(leaf) and jnp.issubdtype(jnp.asarray(leaf).dtype, jnp.floating) \
+                    and not np.all(np.isfinite(np.asarray(leaf))):
+                raise ValueError(f"Reference{jax.tree_util.keystr(path)} must be finite")
         return self
 
 
 def ref_position(ref: Reference, t):
-    """P_d(t), (3,), for a scalar time t (Eq. 69, 70, or the Case 1 step)."""
+    """P_d(t), (3,), for a scalar time t (Eq. 69, 70, the Case 1 step, or a user function)."""
+    if ref.kind == "fn":
+        return ref.fn(ref.params, t)
     if ref.kind == "step":
         return ref.target + 0.0 * t
     p = ref.p
@@ -133,7 +217,12 @@ def ref_eval(ref: Reference, t) -> RefSample:
     switching time the branch active at t, as in ``ref_position``)."""
     t = jnp.asarray(t, dtype=ref.target.dtype)
     zero = jnp.zeros_like(t)
-    yaw = ref.yaw_rate + zero
+    yaw = ref.yaw_rate + zero if ref.yaw_fn is None else jnp.asarray(ref.yaw_fn(ref.params, t), t.dtype)
+    if ref.kind == "fn":
+        if ref.derivatives is not None:
+            pos, vel, acc, jerk = ref.derivatives(ref.params, t)
+            return RefSample(pos=pos, vel=vel, acc=acc, jerk=jerk, yaw_rate=yaw)
+        return ref_eval_autodiff(ref, t)
     if ref.kind == "step":
         z3 = jnp.zeros_like(ref.target) + zero
         return RefSample(pos=ref.target + zero, vel=z3, acc=z3, jerk=z3, yaw_rate=yaw)
@@ -174,4 +263,79 @@ def ref_eval_autodiff(ref: Reference, t) -> RefSample:
 
     (pos, vel), (_, acc) = d2(t)
     jerk = jax.jvp(lambda s: d2(s)[1][1], (t,), (one,))[1]
-    return RefSample(pos=pos, vel=vel, acc=acc, jerk=jerk, yaw_rate=ref.yaw_rate + 0.0 * t)
+    yaw = ref.yaw_rate + 0.0 * t if ref.yaw_fn is None else jnp.asarray(ref.yaw_fn(ref.params, t), t.dtype)
+    return RefSample(pos=pos, vel=vel, acc=acc, jerk=jerk, yaw_rate=yaw)
+
+
+# --------------------------------------------------------------------------------------------
+# Minimum-snap waypoints.
+
+def min_snap_coefficients(times, points):
+    """Per segment and axis, the coefficients of the minimum-snap polynomial in the normalised
+    segment time s = (t - t_i)/(t_{i+1} - t_i) in [0, 1]: returns (knots (n,), coef (n-1, 8, 3)),
+    p_i(s) = sum_j coef[i, j] s^j.
+
+    The minimiser of the integrated squared snap through the waypoints, at rest (derivatives 1-3
+    zero) at both ends: by the Euler-Lagrange equation p^(8) = 0 on each segment, so each piece
+    has degree 7, and the natural conditions at interior waypoints make it continuous up to the
+    6th derivative. Interpolation (2 per segment), the end conditions (6) and continuity (6 per
+    interior waypoint) are 8 per segment: one square linear system per axis, solved exactly."""
+    t = np.asarray(times, np.float64)
+    P = np.asarray(points, np.float64)
+    if t.ndim != 1 or t.size < 2:
+        raise ValueError(f"Reference.waypoints: times must be a 1-D array of >= 2 values, got shape {t.shape}")
+    if P.shape != (t.size, 3):
+        raise ValueError(f"Reference.waypoints: points must have shape ({t.size}, 3), got {P.shape}")
+    if not (np.all(np.isfinite(t)) and np.all(np.isfinite(P))):
+        raise ValueError("Reference.waypoints: times and points must be finite")
+    if not np.all(np.diff(t) > 0):
+        raise ValueError(f"Reference.waypoints: times must be strictly increasing, got {t.tolist()}")
+    S = t.size - 1
+    T = np.diff(t)
+    n = 8 * S
+    fact = lambda j, k: np.prod(np.arange(j - k + 1, j + 1)) if k <= j else 0.0  # noqa: E731  j!/(j-k)!
+
+    def row(i, s, k):
+        """The k-th time derivative of segment i at normalised time s, as a row over coefficients."""
+        r = np.zeros(n)
+        for j in range(k, 8):
+            r[8 * i + j] = fact(j, k) * s ** (j - k) / T[i] ** k
+        return r
+
+    A, rows_b = [], []
+    for i in range(S):
+        A.append(row(i, 0.0, 0)), rows_b.append(P[i])
+        A.append(row(i, 1.0, 0)), rows_b.append(P[i + 1])
+    for k in (1, 2, 3):
+        A.append(row(0, 0.0, k)), rows_b.append(np.zeros(3))
+        A.append(row(S - 1, 1.0, k)), rows_b.append(np.zeros(3))
+    for i in range(S - 1):
+        for k in range(1, 7):
+            A.append(row(i, 1.0, k) - row(i + 1, 0.0, k)), rows_b.append(np.zeros(3))
+    coef = np.linalg.solve(np.asarray(A), np.asarray(rows_b))
+    return t, coef.reshape(S, 8, 3)
+
+
+def _segment(params, t):
+    knots, coef = params["knots"], params["coef"]
+    tc = jnp.clip(t, knots[0], knots[-1])
+    i = jnp.clip(jnp.searchsorted(knots, tc, side="right") - 1, 0, coef.shape[0] - 1)
+    T = knots[i + 1] - knots[i]
+    return (tc - knots[i]) / T, T, coef[i], (t >= knots[0]) & (t <= knots[-1])
+
+
+def waypoint_position(params, t):
+    """P_d(t) of a ``Reference.waypoints`` trajectory (held at the ends outside the knots)."""
+    s, _, c, _ = _segment(params, t)
+    return sum(c[j] * s ** j for j in range(8))
+
+
+def waypoint_derivatives(params, t):
+    """(pos, vel, acc, jerk) of a ``Reference.waypoints`` trajectory: the segment polynomial
+    differentiated (derivatives zero outside the knots, where the trajectory is at rest)."""
+    s, T, c, inside = _segment(params, t)
+    out = []
+    for k in range(4):
+        v = sum(c[j] * (np.prod(np.arange(j - k + 1, j + 1)) if k else 1.0) * s ** (j - k) for j in range(k, 8)) / T ** k
+        out.append(v if k == 0 else jnp.where(inside, v, jnp.zeros_like(v)))
+    return tuple(out)

@@ -179,6 +179,7 @@ class Run:
         else:
             t0 = time.time()
             history = [dict(phase="initial", iter=-1, elapsed=0.0, **self.validate(self.g0))]
+            self.t_val0 = time.time() - t0
             state = core.init(s, self.g0, self.train)
             if not bool(state.feasible):
                 raise RuntimeError("the starting gains violate the constraint and the projection could not "
@@ -193,12 +194,13 @@ class Run:
                 start.update(self.validate(g_start))
             history.append(start)
             self.save(state, history)
-        first_iter_t = None
+        step_times, t_val = [], getattr(self, "t_val0", 0.0)
         run_nonfinite = 0
         while int(state.evals) < s.iters:
             t_it = time.time()
             state, info = self.step(state, self.train)
             rec = self._record(state, info, t0)
+            step_times.append(time.time() - t_it)
             if not rec["finite"]:
                 run_nonfinite += 1
                 sys.stderr.write(f"\nstep {rec['step']}: non-finite gradient, step skipped "
@@ -214,24 +216,24 @@ class Run:
                 run_nonfinite = 0
             last = int(state.evals) >= s.iters
             if rec["step"] % s.val_every == 0 or last:
+                tv = time.time()
                 v = self.validate(core.gains_of(state))
+                t_val = time.time() - tv
                 prev = [h["val_rmse"] for h in history if h.get("val_rmse") is not None and h["phase"] in ("tune", "es", "start")]
                 if v["val_rmse"] is not None and (not prev or v["val_rmse"] < min(prev)):
                     core.gains_of(state).to_json(os.path.join(self.out, "best_gains.json"))
                     rec["best"] = True
                 rec.update(v)
             history.append(rec)
-            if first_iter_t is None:
-                first_iter_t = time.time() - t_it
-                if self.progress:
-                    n_left = -(-(s.iters - int(state.evals)) // (s.population if s.method == "es" else 1))
-                    sys.stderr.write(f"first iteration (compilation included) {first_iter_t:.0f} s; about "
-                                     f"{n_left} more steps: expect roughly {n_left * first_iter_t / 60:.0f} min or less "
-                                     "(later steps are not recompiled)\n")
+            # time left: steps at the median uncompiled step time, plus the validations still due
+            per = float(np.median(step_times[1:])) if len(step_times) > 1 else step_times[0]
+            n_left = -(-(s.iters - int(state.evals)) // (s.population if s.method == "es" else 1))
+            eta = n_left * per + (n_left // s.val_every + (n_left > 0)) * t_val
+            if len(step_times) == 2 and self.progress:
+                sys.stderr.write(f"\nfirst step {step_times[0]:.0f} s (compilation), then {per:.1f} s per step, "
+                                 f"{t_val:.0f} s per validation: about {eta / 60:.0f} min left for {n_left} steps\n")
             if self.progress:
                 el = rec["elapsed"]
-                done = max(rec["step"], 1)
-                eta = el / done * max(0, (s.iters - int(state.evals)) / (s.population if s.method == "es" else 1))
                 sys.stderr.write(f"\r{s.method} {int(state.evals)}/{s.iters} loss {rec['train_loss']:.4g} "
                                  f"val {_fmt(next((h['val_rmse'] for h in reversed(history) if h.get('val_rmse') is not None), None))} m "
                                  f"margin {_fmt(rec['smallest'], '+.3f')} refused {rec['refused_total']} "

@@ -28,7 +28,7 @@ import jax.numpy as jnp
 
 from .. import quaternion as quat
 from ..filters import ft_filter_update, quat_filter_update, thrust_direction_rate
-from ..numerics import clip_cotangent, dot_last, norm_pow, real_cbrt, safe_norm, sig, sign_pm, smooth_cbrt, vsig
+from ..numerics import clip_cotangent, dot_last, norm_pow, real_cbrt, safe_norm, sig, sign_pm, smooth_cbrt, smooth_sig, vsig
 from ..observer import ObserverState, observer_init, observer_update
 from ..params import Gains
 from ..references import RefSample
@@ -111,7 +111,9 @@ def aux_root(cfg, chi):
     """xi from the cubic coordinate chi (Eq. 30, 43): ``cbrt(3 chi)`` (``safe_cbrt``), or with
     ``cfg.aux_eps > 0`` the training surrogate: the root of xi^3 + eps^2 xi = 3 chi
     (``numerics.smooth_cbrt``), whose slope d xi/d chi <= 3/eps^2 is bounded where cbrt's
-    1/xi^2 is not (docs/tuning.md)."""
+    1/xi^2 is not. With the surrogate the commands' xi^(2 alpha1 - 1) (Eq. 29, 42) is smoothed
+    too (``numerics.smooth_sig``): the composition chi -> sig(cbrt(3 chi), 2 alpha1 - 1) has slope
+    ~|chi|^((2 alpha1 - 4)/3), the term that made long-horizon gradients overflow (docs/tuning.md)."""
     if cfg.aux_eps > 0:
         return smooth_cbrt(3.0 * chi, cfg.aux_eps)
     return safe_cbrt(3.0 * chi)
@@ -175,7 +177,7 @@ def paper_step(cfg, gains: Gains, info: ControllerInfo, cs: PaperState, x: Plant
     U_vc = -g * e3 + dV_t - DF_hat - gains.K_V * vsig(V_e, a2)             # Eq. (28)
     U_vd = U_vc.at[2].set(jnp.minimum(U_vc[2], -gains.T_bar))              # Eq. (31)
     n_U = safe_norm(U_vd)                                                  # >= T_bar by (31)
-    u_tc = (n_U + sig(xi_t, 2.0 * a1 - 1.0)) / kt0                         # Eq. (29)
+    u_tc = (n_U + smooth_sig(xi_t, 2.0 * a1 - 1.0, cfg.aux_eps)) / kt0     # Eq. (29)
     R3d = -U_vd / n_U                                                      # Eq. (29)
 
     # Quaternion filter of the thrust direction.
@@ -192,7 +194,7 @@ def paper_step(cfg, gains: Gains, info: ControllerInfo, cs: PaperState, x: Plant
     # Step 4: angular-rate loop.
     omega_e = x.omega_b - cs.omega_tf                                      # Eq. (41)
     U_Mc = (-gains.K_omega * vsig(omega_e, a2) - DM_hat + domega_tf
-            + sig(xi_M, 2.0 * a1 - 1.0))                                   # Eq. (42)
+            + smooth_sig(xi_M, 2.0 * a1 - 1.0, cfg.aux_eps))               # Eq. (42)
     u_Mc = U_Mc / Kw0                                                      # Eq. (42)
     u_c = jnp.concatenate([u_tc[None], u_Mc])
 
