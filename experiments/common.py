@@ -1,4 +1,5 @@
-"""Shared command-line plumbing for the experiment scripts (precision, output folder, gains)."""
+"""Shared command-line plumbing for the experiment scripts: precision and devices, output folders,
+gains files, simulation settings and scenario names, progress."""
 
 from __future__ import annotations
 
@@ -13,12 +14,56 @@ def add_common_args(p: argparse.ArgumentParser, default_out: str):
     p.add_argument("--out", default=default_out, help=f"output folder (default {default_out})")
     p.add_argument("--float32", action="store_true",
                    help="run in float32 (default float64: the sliding-mode observers and the stiff "
-                        "anti-windup states are sensitive to precision, equations.md H16)")
+                        "anti-windup states are sensitive to precision, docs/readings.md)")
     p.add_argument("--gains", default=None,
-                   help="JSON file of tuned gains (to_json format, e.g. tuning.tune's tuned_gains.json); "
+                   help="JSON file of gains (to_json format, e.g. tuning.tune's tuned_gains.json); "
                         "with several controllers, NAME=FILE[,NAME=FILE...]; a plain FILE applies to every "
-                        "controller whose gains class it holds")
+                        "controller whose gains class it holds, and must fit at least one")
     return p
+
+
+def add_sim_args(p: argparse.ArgumentParser, duration=20.0, dt=1e-3, log_every=100):
+    """--duration, --dt, --log-every with these defaults (``sim_config`` checks them)."""
+    p.add_argument("--duration", type=float, default=duration, help=f"simulated seconds (default {duration:g})")
+    p.add_argument("--dt", type=float, default=dt, help=f"step, s (default {dt:g})")
+    p.add_argument("--log-every", type=int, default=log_every, help=f"log decimation (default {log_every})")
+    return p
+
+
+def sim_config(p: argparse.ArgumentParser, args, **kw):
+    """``SimConfig`` from --duration/--dt/--log-every (and ``kw``), its ValueError turned into one
+    usage line naming the flag (exit 2)."""
+    import ftcjax
+    from ftcjax.simulate import validate_config
+    try:
+        return validate_config(ftcjax.SimConfig(dt=args.dt, duration=args.duration, log_every=args.log_every, **kw))
+    except ValueError as e:
+        msg = str(e)
+        for field, flag in (("duration", "--duration"), ("dt", "--dt"), ("log_every", "--log-every")):
+            msg = msg.replace(f"SimConfig.{field}", flag)
+        p.error(msg)
+
+
+def scenario_help():
+    return ("base scenario: case1, case2, circle, slalom (built in), or FILE.json with "
+            '{"times": [...], "points": [[x, y, z], ...]} (a minimum-snap waypoint trajectory flown on '
+            "the case2 plant and disturbances)")
+
+
+def scenario_from_arg(p: argparse.ArgumentParser, name: str, dtype):
+    """The scenario a --scenario value names (``Scenario.named``, or a waypoint JSON file)."""
+    import ftcjax
+    if name in ftcjax.scenarios.SCENARIO_NAMES:
+        return ftcjax.Scenario.named(name, dtype)
+    if name.endswith(".json"):
+        try:
+            with open(name) as fh:
+                d = json.load(fh)
+            ref = ftcjax.Reference.waypoints(d["times"], d["points"], dtype=dtype)
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            p.error(f"--scenario {name}: {e}")
+        return ftcjax.Scenario.case2(dtype).replace(ref=ref)
+    p.error(f"--scenario must be one of {', '.join(ftcjax.scenarios.SCENARIO_NAMES)} or a FILE.json, got {name!r}")
 
 
 def setup_precision(args):
@@ -33,30 +78,79 @@ def setup_precision(args):
     return jnp.float32 if args.float32 else jnp.float64
 
 
-def load_gains(ftcjax, controller, spec, dtype):
-    """Gains for ``controller`` from the --gains argument ``spec`` (None, FILE or NAME=FILE,...):
-    the file's gains when it names this controller (or holds its gains class), else the
-    controller's defaults (the paper's Section V gains for the paper's variants)."""
-    spec = ftcjax.get_controller(controller)
-    cls = spec.gains_cls
-    default = spec.default_gains(dtype)
+def prepare_out(p: argparse.ArgumentParser, out: str, files=()):
+    """Create the output folder and check, before any computation, that it and the named files
+    in it can be written (an existing folder where a file will go is refused)."""
+    if os.path.exists(out) and not os.path.isdir(out):
+        p.error(f"--out {out}: exists and is not a folder")
+    try:
+        os.makedirs(out, exist_ok=True)
+        probe = os.path.join(out, f".write_test_{os.getpid()}")
+        with open(probe, "w"):
+            pass
+        os.remove(probe)
+    except OSError as e:
+        p.error(f"--out {out}: not writable ({e.strerror or e})")
+    for f in files:
+        path = os.path.join(out, f)
+        if os.path.isdir(path):
+            p.error(f"--out {out}: {f} is a folder, so the results could not be written there")
+
+
+def resolve_gains(p: argparse.ArgumentParser, spec: str | None, controllers, dtype):
+    """{controller: gains} for the --gains argument, every file read and checked now.
+
+    None: each controller's defaults. FILE: the file's gains for every listed controller whose
+    gains class it holds (defaults for the others); a file that fits none of them is refused.
+    NAME=FILE,...: NAME must be a listed controller and FILE must hold its gains class."""
+    import ftcjax
+    out = {c: ftcjax.get_controller(c).default_gains(dtype) for c in controllers}
     if not spec:
-        return default
+        return out
+
+    def load(path, cls):
+        try:
+            return cls.from_json(path, dtype)
+        except FileNotFoundError:
+            p.error(f"--gains {path}: no such file")
+        except (OSError, ValueError, TypeError) as e:
+            p.error(f"--gains {path}: {e}")
+
     if "=" in spec:
-        files = dict(item.split("=", 1) for item in spec.split(",") if item)
-        bad = [k for k in files if k not in ftcjax.CONTROLLERS]
+        items = [it for it in spec.split(",") if it]
+        if not all("=" in it for it in items):
+            p.error(f"--gains {spec}: give either one FILE or NAME=FILE,NAME=FILE,...")
+        files = dict(it.split("=", 1) for it in items)
+        bad = [k for k in files if k not in controllers]
         if bad:
-            raise SystemExit(f"--gains: unknown controller(s) {bad}; valid: {', '.join(sorted(ftcjax.CONTROLLERS))}")
-        return cls.from_json(files[controller], dtype) if controller in files else default
-    with open(spec) as fh:
-        kind = json.load(fh).get("controller_gains", "Gains")
-    return cls.from_json(spec, dtype) if kind == cls.__name__ else default
+            p.error(f"--gains: {bad} not among the controllers run here ({', '.join(controllers)})")
+        for c, path in files.items():
+            out[c] = load(path, ftcjax.get_controller(c).gains_cls)
+        return out
+    try:
+        with open(spec) as fh:
+            d = json.load(fh)
+    except FileNotFoundError:
+        p.error(f"--gains {spec}: no such file")
+    except (OSError, json.JSONDecodeError) as e:
+        p.error(f"--gains {spec}: {e}")
+    kind = d.get("controller_gains") if isinstance(d, dict) else None
+    fits = [c for c in controllers if ftcjax.get_controller(c).gains_cls.__name__ == (kind or "Gains")]
+    if not fits:
+        p.error(f"--gains {spec} holds {kind or 'Gains'} gains, which fit none of the controllers run here "
+                f"({', '.join(controllers)}); use NAME=FILE")
+    for c in fits:
+        out[c] = load(spec, ftcjax.get_controller(c).gains_cls)
+    return out
 
 
 def write_json(path, obj):
+    """Write JSON atomically (a temporary file, then a rename)."""
     os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    with open(path, "w") as fh:
+    tmp = f"{path}.tmp"
+    with open(tmp, "w") as fh:
         json.dump(obj, fh, indent=2, sort_keys=False)
+    os.replace(tmp, path)
 
 
 class Progress:

@@ -17,105 +17,157 @@ samples), and PNGs: the error envelope over time, metric histograms, and a robus
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 import time
 
-from experiments.common import Progress, add_common_args, load_gains, setup_precision, write_json
+from experiments.common import (Progress, add_common_args, add_sim_args, prepare_out, resolve_gains, scenario_from_arg,
+                                scenario_help, setup_precision, sim_config, write_json)
 
 
 def parse(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     add_common_args(p, "results/monte_carlo")
+    p.add_argument("--resume", default=None, metavar="DIR",
+                   help="continue the sweep saved in DIR (its settings.json; finished chunks are reused, "
+                        "the result equals an uninterrupted run); no other flag may be given")
     p.add_argument("--controllers", default="proposed,bs,no_do",
                    help="comma-separated controller names (ftcjax.CONTROLLERS; default proposed,bs,no_do)")
     p.add_argument("--samples", type=int, default=10000, help="number of sampled scenarios (default 10000)")
-    p.add_argument("--scenario", choices=("case2", "case1"), default="case2", help="base scenario (default case2)")
-    p.add_argument("--duration", type=float, default=20.0, help="simulated seconds (default 20)")
-    p.add_argument("--dt", type=float, default=1e-3, help="step, s (default 1e-3)")
-    p.add_argument("--log-every", type=int, default=100, help="log decimation (default 100: 0.1 s at dt 1 ms)")
+    p.add_argument("--scenario", default="case2", help=scenario_help() + " (default case2)")
+    add_sim_args(p, duration=20.0, dt=1e-3, log_every=100)
     p.add_argument("--chunk", type=int, default=2048, help="samples per rollout call (default 2048)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="sample stream seed, >= 0 (default 0)")
     p.add_argument("--tol", type=float, default=0.5, help="success: final position error below this, m (default 0.5)")
     p.add_argument("--keep-worst", type=int, default=8, help="full trajectories kept for the k worst samples (default 8)")
     p.add_argument("--no-turbulence", action="store_true", help="sample without Dryden turbulence")
     p.add_argument("--n-turb", type=int, default=None,
-                   help="cosines per axis of the Dryden synthesis (default: ScenarioRanges.paper(), 16)")
+                   help="cosines per axis of the Dryden synthesis, 0..512 (default: ScenarioRanges.paper(), 16)")
     args = p.parse_args(argv)
-    for name in ("samples", "chunk", "log_every"):
-        if getattr(args, name) < 1:
-            p.error(f"--{name.replace('_', '-')} must be >= 1")
+    if args.resume:
+        folder = args.resume
+        given = [a for a in (argv if argv is not None else sys.argv[1:]) if a.startswith("--") and a != "--resume"]
+        if given:
+            p.error(f"--resume takes the saved settings; remove {', '.join(given)}")
+        path = os.path.join(folder, "settings.json")
+        if not os.path.isfile(path):
+            p.error(f"--resume {folder}: no settings.json there")
+        with open(path) as fh:
+            saved = json.load(fh)["settings"]
+        args = argparse.Namespace(**{**vars(args), **saved})
+        args.out, args.resume = folder, True
+    else:
+        args.resume = False
+    for name in ("samples", "chunk", "log_every", "keep_worst"):
+        if getattr(args, name) < (0 if name == "keep_worst" else 1):
+            p.error(f"--{name.replace('_', '-')} must be >= {0 if name == 'keep_worst' else 1}")
+    if args.seed < 0:
+        p.error("--seed must be >= 0")
+    if args.n_turb is not None and not 0 <= args.n_turb <= 512:
+        p.error("--n-turb must be in 0..512")
     if not (0 < args.dt <= 0.01):
         p.error("--dt must be in (0, 0.01] s")
-    if args.duration <= 0:
-        p.error("--duration must be > 0")
-    if args.tol <= 0:
+    if not args.tol > 0:
         p.error("--tol must be > 0")
-    steps = round(args.duration / args.dt)
-    if abs(steps * args.dt - args.duration) > 1e-9 * args.duration or steps % args.log_every:
-        p.error(f"--duration must be a multiple of --dt x --log-every ({args.dt * args.log_every} s)")
-    return p, args
+    names = [c.strip() for c in args.controllers.split(",") if c.strip()]
+    if not names:
+        p.error("--controllers: give at least one controller name")
+    return p, args, names
+
+
+def _stats_line(name, stats, wall=None, sps=None):
+    r = stats["rmse"]
+    return (f"{name}: success {stats['success_rate']:.4f}, diverged {stats['n_diverged']}, RMSE mean "
+            f"{r['mean'] if r else float('nan'):.4f} m p95 {r['p95'] if r else float('nan'):.4f} m"
+            + (f"; {wall:.1f} s, {sps:.1f} samples/s" if wall is not None else ""))
 
 
 def main(argv=None):
-    p, args = parse(argv)
+    p, args, names = parse(argv)
+    prepare_out(p, args.out, files=("summary.json", "samples.npz", "settings.json"))
     dtype = setup_precision(args)
     import dataclasses
     import jax
     import numpy as np
     import ftcjax
     from ftcjax import sweep
+    from ftcjax.devices import device_summary
     from ftcjax.sampling import PARAM_NAMES, ScenarioRanges
 
-    names = [c.strip() for c in args.controllers.split(",") if c.strip()]
     bad = [c for c in names if c not in ftcjax.CONTROLLERS]
     if bad:
-        p.error(f"unknown controller(s) {bad}; valid: {', '.join(sorted(ftcjax.CONTROLLERS))}")
-    base = (ftcjax.Scenario.case2 if args.scenario == "case2" else ftcjax.Scenario.case1)(dtype)
+        p.error(f"--controllers: unknown {bad}; valid: {', '.join(sorted(ftcjax.CONTROLLERS))}")
+    gains_of = resolve_gains(p, args.gains, names, dtype)          # every input read before computing
+    base = scenario_from_arg(p, args.scenario, dtype)
     ranges = ScenarioRanges.paper()
     if args.n_turb is not None:
         ranges = dataclasses.replace(ranges, n_turb=args.n_turb)
     if args.no_turbulence:
         ranges = dataclasses.replace(ranges, n_turb=0)
-    os.makedirs(args.out, exist_ok=True)
-    results, summary = {}, {"settings": dict(vars(args), precision="float32" if args.float32 else "float64",
-                                             devices=jax.device_count(), platform=jax.default_backend(),
-                                             ranges=dataclasses.asdict(ranges)), "controllers": {}}
-    for name in names:
-        spec = ftcjax.get_controller(name)
-        gains = load_gains(ftcjax, name, args.gains, dtype)
-        cfg = ftcjax.SimConfig(dt=args.dt, duration=args.duration, controller=name, log_every=args.log_every)
-        prog = Progress(args.samples, f"{name:>10}")
-        t0 = time.time()
-        res = sweep.run_sweep(cfg, gains, args.samples, args.seed, base, ranges, chunk=args.chunk,
-                              success_tol=args.tol, progress=lambda d, n, note: prog.update(d - prog.n, note))
-        stats = sweep.statistics(res)
-        stats.update(wall_s=time.time() - t0, samples_per_s=res.info["samples_per_s"],
-                     sample_steps_per_s=res.info["sample_steps_per_s"])
-        summary["controllers"][name] = stats
-        results[name] = res
-        print(f"{name}: success {stats['success_rate']:.4f}, diverged {stats['n_diverged']}, "
-              f"RMSE mean {stats['rmse']['mean'] if stats['rmse'] else float('nan'):.4f} m "
-              f"p95 {stats['rmse']['p95'] if stats['rmse'] else float('nan'):.4f} m; "
-              f"{res.info['wall_s']:.1f} s, {res.info['samples_per_s']:.1f} samples/s", flush=True)
-        worst, quant = list(res.worst(args.keep_worst)), res.quantile_samples()
-        idx = worst + list(quant.values())
-        if idx:
-            logs = sweep.resimulate(cfg, gains, idx, args.seed, base, ranges)
-            np.savez_compressed(os.path.join(args.out, f"worst_{name}.npz"), index=np.asarray(idx),
-                                t=np.asarray(logs.t[0]), pos=np.asarray(logs.state.pos_w),
-                                ref=np.asarray(logs.ref_pos), u_sat=np.asarray(logs.u_sat),
-                                diverged=np.asarray(logs.diverged),
-                                labels=np.asarray([f"worst{i}" for i in range(len(worst))]
-                                                  + [f"p{q}" for q in quant]))
-    write_json(os.path.join(args.out, "summary.json"), summary)
+    cfgs = {c: sim_config(p, args, controller=c) for c in names}
+    settings = {k: v for k, v in vars(args).items() if k != "resume"}
+    if not args.resume:
+        write_json(os.path.join(args.out, "settings.json"), dict(settings=settings))
+    summary = {"complete": False, "settings": dict(settings, precision="float32" if args.float32 else "float64",
+                                                   ranges=dataclasses.asdict(ranges), **device_summary()),
+               "controllers": {}}
+    results = {}
+    kw = dict(n=args.samples, seed=args.seed, base=base, ranges=ranges, chunk=args.chunk, success_tol=args.tol)
+    current = None
+    try:
+        for name in names:
+            current = name
+            gains, cfg = gains_of[name], cfgs[name]
+            prog = Progress(args.samples, f"{name:>10}")
+            t0 = time.time()
+            res = sweep.run_sweep(cfg, gains, **kw, progress=lambda d, n, note: prog.update(d - prog.n, note),
+                                  out_dir=os.path.join(args.out, "chunks", name), resume=args.resume)
+            stats = sweep.statistics(res)
+            stats.update(wall_s=time.time() - t0, samples_per_s=res.info["samples_per_s"],
+                         sample_steps_per_s=res.info["sample_steps_per_s"], complete=True,
+                         resumed_chunks=res.info["resumed_chunks"])
+            summary["controllers"][name] = stats
+            results[name] = res
+            print(_stats_line(name, stats, res.info["wall_s"], res.info["samples_per_s"]), flush=True)
+            _save_worst(args, name, res, cfg, gains, base, ranges, np, sweep)
+        current = None
+    except KeyboardInterrupt:
+        sys.stderr.write("\ninterrupted: writing the partial summary of the finished chunks\n")
+    finally:
+        if current is not None:       # interrupted in this controller: what its finished chunks say
+            part = sweep.load_partial(os.path.join(args.out, "chunks", current), cfgs[current], gains_of[current], **kw)
+            if part is not None:
+                stats = sweep.statistics(part)
+                stats.update(complete=False, n_done=part.info["n_done"])
+                summary["controllers"][current] = stats
+        summary["complete"] = current is None and len(results) == len(names)
+        write_json(os.path.join(args.out, "summary.json"), summary)
+    if not summary["complete"]:
+        print(f"wrote the partial {args.out}/summary.json (complete: false); continue with "
+              f"python -m experiments.monte_carlo --resume {args.out}")
+        return 130
     np.savez_compressed(os.path.join(args.out, "samples.npz"), param_names=np.asarray(PARAM_NAMES),
                         params=results[names[0]].params,
                         **{f"{c}_{k}": v for c, r in results.items() for k, v in r.metrics.items()},
                         **{f"{c}_success": r.success for c, r in results.items()})
     figures(results, args)
     print(f"wrote {args.out}/summary.json, samples.npz, worst_*.npz, mc_*.png")
+    return 0
+
+
+def _save_worst(args, name, res, cfg, gains, base, ranges, np, sweep):
+    worst, quant = list(res.worst(args.keep_worst)), res.quantile_samples()
+    idx = worst + list(quant.values())
+    if not idx:
+        return
+    logs = sweep.resimulate(cfg, gains, idx, args.seed, base, ranges)
+    np.savez_compressed(os.path.join(args.out, f"worst_{name}.npz"), index=np.asarray(idx),
+                        t=np.asarray(logs.t[0]), pos=np.asarray(logs.state.pos_w),
+                        ref=np.asarray(logs.ref_pos), u_sat=np.asarray(logs.u_sat),
+                        diverged=np.asarray(logs.diverged),
+                        labels=np.asarray([f"worst{i}" for i in range(len(worst))] + [f"p{q}" for q in quant]))
 
 
 def figures(results, args):
@@ -141,7 +193,7 @@ def figures(results, args):
     plt.close(fig)
     # histograms
     fig, axs = plt.subplots(1, 4, figsize=(14, 3.4))
-    for ax, metric in zip(axs, ("rmse", "max_error", "final_error", "sat_fraction")):
+    for ax, metric in zip(axs, ("rmse", "max_error", "final_error", "sat_any_fraction")):
         for i, (name, r) in enumerate(results.items()):
             v = r.metrics[metric][~r.metrics["diverged"]]
             if v.size:

@@ -21,7 +21,7 @@ import time
 
 import numpy as np
 
-from experiments.common import Progress, add_common_args, load_gains, setup_precision, write_json
+from experiments.common import Progress, add_common_args, prepare_out, resolve_gains, setup_precision, write_json
 
 CASES = {
     "case1": dict(duration=20.0, controllers=("proposed", "no_do", "bs", "no_aux", "apm", "px4", "se3")),
@@ -32,11 +32,12 @@ PAPER = ("proposed", "no_do", "bs", "no_aux")
 
 
 def run_case(ftcjax, case, controllers, dt, dtype, gains, log_every, progress=None):
-    sc = getattr(ftcjax.Scenario, case)(dtype)
+    """Roll out ``controllers`` on ``case``; ``gains``: {controller: gains}."""
+    sc = ftcjax.Scenario.named(case, dtype)
     out = {}
     for c in controllers:
         cfg = ftcjax.SimConfig(dt=dt, duration=CASES[case]["duration"], controller=c, log_every=log_every)
-        log = ftcjax.rollout(cfg, load_gains(ftcjax, c, gains, dtype), sc)
+        log = ftcjax.rollout(cfg, gains[c], sc)
         out[c] = log
         if progress:
             progress.update(note=f"{case}/{c} dt={dt}")
@@ -233,10 +234,21 @@ def main(argv=None):
     p.add_argument("--no-dt-check", action="store_true", help="skip the rerun of the claims at dt/2")
     p.add_argument("--no-figures", action="store_true")
     args = p.parse_args(argv)
+    if not (0 < args.dt <= 0.01):
+        p.error(f"--dt must be in (0, 0.01] s, got {args.dt}")
+    if args.log_every < 1:
+        p.error(f"--log-every must be >= 1, got {args.log_every}")
+    for case, c in CASES.items():
+        for dt in (args.dt, args.dt / 2):
+            n = c["duration"] / dt
+            if abs(n - round(n)) > 1e-6 * n or round(n) % args.log_every:
+                p.error(f"--dt {args.dt} and --log-every {args.log_every}: the {case} duration ({c['duration']} s) "
+                        "must be a whole number of logged blocks at dt and dt/2")
+    prepare_out(p, args.out, files=("results.json", "trajectories.npz"))
     dtype = setup_precision(args)
     import ftcjax
-    gains = args.gains
-    os.makedirs(args.out, exist_ok=True)
+    every = sorted({c for case in CASES.values() for c in case["controllers"]})
+    gains = resolve_gains(p, args.gains, every, dtype)                  # every input read before computing
     t0 = time.time()
     n_runs = sum(len(c["controllers"]) for c in CASES.values())
     n_runs += 0 if args.no_dt_check else sum(c in PAPER for k in ("case1", "case2") for c in CASES[k]["controllers"])
@@ -259,8 +271,8 @@ def main(argv=None):
                                "case1": half["case1"], "case2": half["case2"]}
     results["settings"] = {"dt": args.dt, "dtype": "float32" if args.float32 else "float64",
                            "integrator": "rk4", "log_every": args.log_every,
-                           "gains": load_gains(ftcjax, "proposed", gains, dtype).to_dict(), "gains_file": args.gains,
-                           "baseline_gains": {c: load_gains(ftcjax, c, gains, dtype).to_dict()
+                           "gains": gains["proposed"].to_dict(), "gains_file": args.gains,
+                           "baseline_gains": {c: gains[c].to_dict()
                                               for case in CASES.values() for c in case["controllers"] if c not in PAPER},
                            "durations_s": {k: v["duration"] for k, v in CASES.items()},
                            "wall_time_s": None}
@@ -269,8 +281,8 @@ def main(argv=None):
         for f, v in (("t", log.t), ("pos", log.state.pos_w), ("ref", log.ref_pos), ("quat", log.state.quat),
                      ("u_cmd", log.u_cmd), ("u_sat", log.u_sat))})
     if not args.no_figures:
-        lim = {case: (np.asarray(getattr(ftcjax.Scenario, case)(dtype).plant.u_min),
-                      np.asarray(getattr(ftcjax.Scenario, case)(dtype).plant.u_max)) for case in CASES}
+        lim = {case: (np.asarray(ftcjax.Scenario.named(case, dtype).plant.u_min),
+                      np.asarray(ftcjax.Scenario.named(case, dtype).plant.u_max)) for case in CASES}
         results["figures"] = figures(ftcjax, logs, args.out, lim)
     results["settings"]["wall_time_s"] = round(time.time() - t0, 1)
     write_json(os.path.join(args.out, "results.json"), results)

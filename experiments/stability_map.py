@@ -21,7 +21,7 @@ import argparse
 import os
 import time
 
-from experiments.common import Progress, add_common_args, setup_precision, write_json
+from experiments.common import Progress, add_common_args, prepare_out, setup_precision, write_json
 
 from ftcjax.stability.bounds import BOUND_SETS  # noqa: E402  (no jax computation at import)
 
@@ -260,6 +260,13 @@ def main(argv=None):
         p.error("--n must be >= 2")
     if args.span <= 1:
         p.error("--span must be > 1")
+    if args.random < 0 or args.seed < 0 or not args.tol > 0:
+        p.error("--random and --seed must be >= 0 and --tol > 0")
+    from ftcjax.stability import TUNABLE
+    pairs = [tuple(s.split(":")) for s in args.pairs.split(",") if s]
+    if not pairs or any(len(pr) != 2 or not all(n in TUNABLE for n in pr) for pr in pairs):
+        p.error(f"--pairs must be x:y gain pairs, comma-separated, of {', '.join(TUNABLE)}; got {args.pairs!r}")
+    prepare_out(p, args.out, files=("stability_map.json",))
     dtype = setup_precision(args)
     import jax.numpy as jnp
     import numpy as np
@@ -269,8 +276,8 @@ def main(argv=None):
     import ftcjax
     from ftcjax import stability as st
 
-    base = ftcjax.Gains.from_json(args.gains, dtype) if args.gains else None   # read inputs first
-    os.makedirs(args.out, exist_ok=True)
+    from experiments.common import resolve_gains
+    base = resolve_gains(p, args.gains, ["proposed"], dtype)["proposed"] if args.gains else None   # inputs first
     paper = ftcjax.Gains.paper(dtype)
     out = {"precision": "float32" if args.float32 else "float64", "dt": 5e-4, "state": args.state,
            "constants": constants(paper), "paper": {}}
@@ -285,11 +292,6 @@ def main(argv=None):
     if base is None:  # centre the maps and the random draw on a feasible point near the paper's gains
         base, _ = st.nearest_feasible(paper, bounds_for(args.bounds, paper), target=0.05, state=args.state)
     out["base_gains"] = base.to_dict()
-    pairs = [tuple(s.split(":")) for s in args.pairs.split(",")]
-    for xn, yn in pairs:
-        for nme in (xn, yn):
-            if nme not in st.TUNABLE:
-                p.error(f"unknown gain {nme!r}; valid: {', '.join(st.TUNABLE)}")
     out["maps"] = []
     for xn, yn in pairs:
         t0 = time.time()

@@ -11,8 +11,9 @@ import jax.numpy as jnp
 
 from .types import Log
 
-__all__ = ["position_rmse", "rmse_norm", "max_abs_error", "final_abs_error", "steady_abs_error",
-           "sat_fraction", "desaturation_time", "settling_time", "summary", "CHANNELS", "tail_count", "cvar"]
+__all__ = ["position_rmse", "rmse_norm", "error_norm", "max_error", "final_error", "max_abs_error",
+           "final_abs_error", "steady_abs_error", "sat_fraction", "sat_any_fraction", "sat_excess", "effort",
+           "desaturation_time", "settling_time", "summary", "CHANNELS", "tail_count", "cvar"]
 
 CHANNELS = ("ut", "uphi", "utheta", "upsi")
 
@@ -39,6 +40,22 @@ def rmse_norm(log: Log, t_from=None):
     """(...) RMS of ||P - P_d||."""
     e = log.pos_error
     return jnp.sqrt(_wmean(jnp.sum(e * e, -1, keepdims=True), _window(log, t_from))[..., 0])
+
+
+def error_norm(log: Log):
+    """(..., N) ||P - P_d|| at each logged row."""
+    e = log.pos_error
+    return jnp.sqrt(jnp.sum(e * e, -1))
+
+
+def max_error(log: Log, t_from=None):
+    """(...) max of ||P - P_d|| over rows with t >= t_from."""
+    return jnp.max(error_norm(log) * _window(log, t_from), -1)
+
+
+def final_error(log: Log):
+    """(...) ||P - P_d|| at the last row (t = duration)."""
+    return error_norm(log)[..., -1]
 
 
 def max_abs_error(log: Log, t_from=None):
@@ -69,6 +86,30 @@ def sat_fraction(log: Log):
     return jnp.mean(_saturated(log).astype(log.t.dtype), -2)
 
 
+def sat_any_fraction(log: Log):
+    """(...) fraction of logged rows in which at least one channel is saturated (the Monte Carlo
+    sweeps' figure; ``sat_fraction`` is per channel)."""
+    return jnp.mean(jnp.any(_saturated(log), -1).astype(log.t.dtype), -1)
+
+
+def sat_excess(log: Log, u_min, u_max):
+    """(...) time-mean over rows of sum_i relu(|u_c,i - mid_i| - half_i)^2, the squared excess of
+    each command over its limits (mid/half: centre and half-width of [u_min, u_max], (..., 4)): a
+    smooth stand-in for the time in saturation (whose gradient is zero almost everywhere)."""
+    lo, hi = jnp.asarray(u_min)[..., None, :], jnp.asarray(u_max)[..., None, :]
+    mid, half = 0.5 * (hi + lo), 0.5 * (hi - lo)
+    ex = jnp.maximum(jnp.abs(log.u_cmd - mid) - half, 0.0)
+    return jnp.mean(jnp.sum(ex * ex, -1), -1)
+
+
+def effort(log: Log, u_hover, commanded: bool = False):
+    """(...) time-mean over rows of ||u - u_hover||^2, u the saturated inputs (or the commands,
+    ``commanded=True``) and u_hover (..., 4) the hover input (u_t = m g / k_f, no moments)."""
+    u = log.u_cmd if commanded else log.u_sat
+    d = u - jnp.asarray(u_hover)[..., None, :]
+    return jnp.mean(jnp.sum(d * d, -1), -1)
+
+
 def _time_after_last(flag, t):
     """(...) the logged time right after the last row where ``flag`` holds (0 if it never holds;
     the final time if it holds at the end)."""
@@ -86,7 +127,7 @@ def desaturation_time(log: Log, channel: int = 0):
 
 def settling_time(log: Log, tol: float = 0.05):
     """(...) first time after which ||P - P_d|| stays below ``tol`` m (the final time if never)."""
-    return _time_after_last(jnp.linalg.norm(log.pos_error, axis=-1) > tol, log.t)
+    return _time_after_last(error_norm(log) > tol, log.t)
 
 
 def tail_count(n: int, level: float) -> int:

@@ -228,38 +228,67 @@ class DisturbanceParams:
 
 class GainsJSON:
     """Dict and JSON I/O for a gains pytree; the class supplies ``_defaults(dtype)`` (the values
-    of the fields a dict or file leaves out) and ``validate()``."""
+    a ``partial=True`` load fills in) and ``validate()``."""
 
     def to_dict(self):
         """Plain-Python dict (lists and floats), for JSON."""
         return {f.name: np.asarray(getattr(self, f.name)).tolist() for f in dataclasses.fields(self)}
 
     @classmethod
-    def from_dict(cls, d, dtype=None):
+    def from_dict(cls, d, dtype=None, partial=False, source=None):
+        """Gains from a {name: value} dict. Every field is required unless ``partial=True`` (then
+        the missing ones come from the defaults: the paper's gains for ``Gains``). Values must be
+        numbers or lists of numbers. ``source`` names the origin in error messages."""
+        where = f"{source}: " if source else ""
+        if not isinstance(d, dict):
+            raise ValueError(f"{where}{cls.__name__} must be a JSON object {{name: value}}, got {type(d).__name__}")
         names = [f.name for f in dataclasses.fields(cls)]
         unknown = set(d) - set(names)
         if unknown:
-            raise ValueError(f"unknown gain names {sorted(unknown)} for {cls.__name__}; valid names: {names}")
-        base = cls._defaults(dtype).to_dict()
+            raise ValueError(f"{where}unknown gain names {sorted(unknown)} for {cls.__name__}; valid names: {names}")
+        for k, v in d.items():
+            flat = v if isinstance(v, list) else [v]
+            if not flat or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in flat):
+                raise ValueError(f"{where}{cls.__name__}.{k} must be a number or a list of numbers, got {v!r}")
+        missing = [k for k in names if k not in d]
+        if missing and not partial:
+            raise ValueError(f"{where}{cls.__name__} is missing {missing}; give every field, or load with "
+                             "partial=True to take the missing ones from the defaults")
+        base = cls._defaults(dtype).to_dict() if missing else {}
         base.update(d)
-        return cls(**{k: _arr(base[k], dtype) for k in names}).validate()
+        try:
+            return cls(**{k: _arr(base[k], dtype) for k in names}).validate()
+        except ValueError as e:
+            raise ValueError(f"{where}{e}") from None
 
     def to_json(self, path):
         import json
-        with open(path, "w") as fh:
+        tmp = f"{path}.tmp"
+        with open(tmp, "w") as fh:
             json.dump({"controller_gains": type(self).__name__, "gains": self.to_dict()}, fh, indent=2)
+        import os
+        os.replace(tmp, path)
 
     @classmethod
-    def from_json(cls, path, dtype=None):
-        """Load gains written by ``to_json`` (or a plain {name: value} dict file); a file written
-        for another gains class is refused."""
+    def from_json(cls, path, dtype=None, partial=False):
+        """Load gains written by ``to_json`` (or a plain {name: value} file). A file written for
+        another gains class is refused, and so are missing fields unless ``partial=True``; every
+        error names the file."""
         import json
-        with open(path) as fh:
-            d = json.load(fh)
-        kind = d.get("controller_gains") if isinstance(d, dict) else None
+        try:
+            with open(path) as fh:
+                d = json.load(fh)
+        except json.JSONDecodeError as e:
+            raise ValueError(f"{path}: not valid JSON ({e.msg} at line {e.lineno})") from None
+        if not isinstance(d, dict):
+            raise ValueError(f"{path}: must hold a JSON object, got {type(d).__name__}")
+        kind = d.get("controller_gains")
         if kind is not None and kind != cls.__name__:
             raise ValueError(f"{path} holds {kind} gains, not {cls.__name__}")
-        return cls.from_dict(d.get("gains", d), dtype)
+        return cls.from_dict(d["gains"] if "gains" in d else d, dtype, partial, source=path)
+
+
+XI0_MAX = 1.0   # largest accepted initial anti-windup state xi(0) (the paper's reading uses 0.01)
 
 
 @pytree
@@ -330,6 +359,12 @@ class Gains(GainsJSON):
             _check_positive(f"Gains.{name}", getattr(self, name))
         for name in self.NONNEG:
             _check_nonneg(f"Gains.{name}", getattr(self, name))
+        for name in ("xi_t0", "xi_M0"):
+            x = getattr(self, name)
+            if is_concrete(x) and not np.all((np.asarray(x) >= 0) & (np.asarray(x) <= XI0_MAX)):
+                raise ValueError(f"Gains.{name} must be in [0, {XI0_MAX:g}] (the seed of the anti-windup state; its "
+                                 f"sign is set by the dynamics, and xi^(2 alpha1 - 1) enters the commands), "
+                                 f"got {np.asarray(x)}")
         check_finite_leaves("Gains", self)
         return self
 

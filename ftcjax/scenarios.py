@@ -14,11 +14,18 @@ import numpy as np
 from .model import hover_state
 from .params import DisturbanceParams, NominalCoeffs, PlantParams
 from .references import Reference
-from .types import PlantState, pytree
+from .types import PlantState, is_concrete, pytree
+
+QUAT_NORM_TOL = 1e-6   # |norm - 1| accepted for x0.quat (from_euler gives ~1e-16)
 
 __all__ = ["Scenario", "stack", "batch_size", "index", "SCENARIO_NAMES"]
 
-SCENARIO_NAMES = ("case1", "case2", "circle")
+SCENARIO_NAMES = ("case1", "case2", "circle", "slalom")
+
+# Timed waypoints of the slalom (s; m, earth frame z down): in no figure of the paper.
+SLALOM_TIMES = (0.0, 3.0, 5.5, 8.0, 10.5, 13.0, 15.5, 18.0, 20.0)
+SLALOM_POINTS = ((0.0, 0.0, 0.0), (4.0, 3.0, -2.0), (8.0, -3.0, -3.0), (12.0, 3.0, -4.0), (16.0, -3.0, -5.0),
+                 (12.0, -6.0, -4.0), (6.0, -2.0, -3.0), (2.0, 2.0, -2.5), (0.0, 0.0, -2.0))
 
 
 @pytree
@@ -57,8 +64,19 @@ class Scenario:
                    coeffs=NominalCoeffs.experiment(dtype))
 
     @classmethod
+    def slalom(cls, dtype=None):
+        """A minimum-snap slalom through 9 timed waypoints over 20 s (``Reference.waypoints``; peak
+        speed 4.2 m/s, peak acceleration 4.3 m/s^2, climbing to 5 m and back to 2 m) under the
+        Case 1/2 plant and disturbances: a trajectory nobody tuned on."""
+        plant = PlantParams.paper(dtype)
+        ref = Reference.waypoints(SLALOM_TIMES, SLALOM_POINTS, dtype=dtype)
+        return cls(plant=plant, dist=DisturbanceParams.paper(dtype), ref=ref, x0=hover_state(plant),
+                   coeffs=NominalCoeffs.paper(dtype))
+
+    @classmethod
     def named(cls, name, dtype=None):
-        """A built-in scenario by name (``SCENARIO_NAMES``): ``case1``, ``case2``, ``circle``."""
+        """A built-in scenario by name (``SCENARIO_NAMES``): ``case1``, ``case2``, ``circle``,
+        ``slalom``."""
         if name not in SCENARIO_NAMES:
             raise ValueError(f"scenario must be one of {SCENARIO_NAMES}, got {name!r}")
         return getattr(cls, name)(dtype)
@@ -76,6 +94,17 @@ class Scenario:
             if tuple(np.shape(getattr(self.x0, name)))[nb:] != shape:
                 raise ValueError(f"Scenario.x0.{name} must have shape {shape}, "
                                  f"got {tuple(np.shape(getattr(self.x0, name)))}")
+        from .params import check_finite_leaves
+        check_finite_leaves("Scenario.x0", self.x0)
+        if is_concrete(self.x0.quat):
+            n = np.linalg.norm(np.asarray(self.x0.quat, np.float64), axis=-1)
+            if not np.all(np.abs(n - 1.0) <= QUAT_NORM_TOL):
+                raise ValueError(f"Scenario.x0.quat must be a unit quaternion (norm within {QUAT_NORM_TOL:g} of 1), "
+                                 f"got norm {n.min() if n.size > 1 else float(n):.6g}; normalise it "
+                                 "(ftcjax.quaternion.normalize)")
+        if is_concrete(self.x0.u_a) and not np.all(np.asarray(self.x0.u_a) >= 0):
+            raise ValueError(f"Scenario.x0.u_a (motor throttles after the lag, Eq. 68) must be >= 0, "
+                             f"got {np.asarray(self.x0.u_a)}")
         return self
 
     @property
@@ -85,6 +114,14 @@ class Scenario:
 
 def stack(items):
     """Stack pytrees (scenarios, gains) along a new leading sample axis."""
+    items = list(items)
+    if not items:
+        raise ValueError("stack([]): give at least one scenario (or gains set) to stack")
+    t0 = jax.tree_util.tree_structure(items[0])
+    for i, it in enumerate(items[1:], 1):
+        if jax.tree_util.tree_structure(it) != t0:
+            raise ValueError(f"stack: item {i} has another structure than item 0 (a different reference kind or "
+                             "function, controller gains class, or turbulence size?); every item must match")
     return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *items)
 
 

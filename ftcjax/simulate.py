@@ -47,7 +47,7 @@ def validate_config(cfg: SimConfig) -> SimConfig:
     """Raise ValueError naming the offending field and its valid range."""
     if not isinstance(cfg, SimConfig):
         raise ValueError(f"cfg must be a SimConfig, got {type(cfg).__name__}")
-    if not (isinstance(cfg.dt, (int, float)) and math.isfinite(cfg.dt) and cfg.dt > 0):
+    if not (isinstance(cfg.dt, (int, float)) and not isinstance(cfg.dt, bool) and math.isfinite(cfg.dt) and cfg.dt > 0):
         raise ValueError(f"SimConfig.dt must be a finite number > 0 (seconds), got {cfg.dt!r}")
     if not (isinstance(cfg.duration, (int, float)) and math.isfinite(cfg.duration) and cfg.duration > 0):
         raise ValueError(f"SimConfig.duration must be a finite number > 0 (seconds), got {cfg.duration!r}")
@@ -381,6 +381,13 @@ def rollout_batch(cfg: SimConfig, gains, scenarios: Scenario, *, gains_batched: 
       Log with every field of shape (B, n_log, ...).
     """
     validate_config(cfg)
+    if gains_batched:
+        try:
+            batch_size(gains)
+        except ValueError:
+            raise ValueError("gains_batched=True needs one gain set per sample: a leading sample axis on every "
+                             "gains leaf (ftcjax.stack([gains, ...])); for one gain set shared by every "
+                             "sample, pass gains_batched=False") from None
     _validate_gains(cfg, gains, 1 if gains_batched else 0)
     scenarios.validate(1)
     gains, scenarios = _canonical(gains, scenarios)

@@ -14,11 +14,21 @@ over all global devices).
 
 Statistics (``statistics``) are over the samples that did not diverge; a diverged sample counts as
 a failure in the success rate and is reported separately, never as NaN.
+
+Durability: with ``out_dir``, each finished chunk's per-sample results are written there
+atomically (``<start>.npz``, with a hash of every setting that produced them); ``resume=True``
+loads the finished chunks whose hash matches and computes only the rest, so an interrupted sweep
+resumed gives the same arrays as an uninterrupted one (bitwise on the same devices). A chunk file
+written with other settings is refused, never mixed in. ``load_partial`` rebuilds the result of
+whatever chunks finished (``info["complete"]`` False) for a partial summary.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
+import os
 import time
 
 import jax
@@ -30,24 +40,29 @@ from .sampling import PARAM_NAMES, ScenarioRanges, sample_scenarios
 from .simulate import rollout_batch, validate_config
 from .types import SimConfig
 
-__all__ = ["METRICS", "SweepResult", "sample_metrics", "run_sweep", "statistics", "resimulate"]
+__all__ = ["METRICS", "SweepResult", "sample_metrics", "run_sweep", "statistics", "resimulate", "settings_key",
+           "load_partial"]
 
-METRICS = ("rmse", "max_error", "final_error", "settling_time", "sat_fraction")
+METRICS = ("rmse", "max_error", "final_error", "settling_time", "sat_any_fraction", "effort")
 QUANTILES = (50, 90, 95, 99)
 
 
-def sample_metrics(log, settle_tol=0.1, t_from=None):
-    """Per-sample metrics of a batched Log, numpy (B,): rmse = RMS of ||P - P_d|| (rows with
-    t >= t_from), max_error and final_error of ||P - P_d||, settling_time (tol ``settle_tol`` m),
-    sat_fraction (fraction of rows with any channel saturated), diverged (bool)."""
-    e = np.linalg.norm(np.asarray(log.pos_error), axis=-1)
-    t = np.asarray(log.t)
-    w = np.ones_like(t) if t_from is None else (t >= t_from).astype(t.dtype)
-    sat = np.any(np.asarray(log.u_cmd) != np.asarray(log.u_sat), axis=-1)
-    return dict(rmse=np.sqrt(np.sum(e ** 2 * w, -1) / np.maximum(np.sum(w, -1), 1)),
-                max_error=np.max(e * w, -1), final_error=e[..., -1],
-                settling_time=np.asarray(M.settling_time(log, settle_tol)),
-                sat_fraction=np.mean(sat, -1), diverged=np.asarray(log.diverged))
+def hover_inputs(scenarios):
+    """(B, 4) hover input of each sample's true plant: u_t = m g / k_f, no moments."""
+    h = jnp.asarray(scenarios.plant.hover_throttle)
+    z = jnp.zeros_like(h)
+    return jnp.stack([h, z, z, z], -1)
+
+
+def sample_metrics(log, scenarios, settle_tol=0.1, t_from=None):
+    """Per-sample metrics of a batched Log, numpy (B,), all from ``ftcjax.metrics``: rmse
+    (``rmse_norm``, rows with t >= t_from), max_error, final_error (of ||P - P_d||), settling_time
+    (tol ``settle_tol`` m), sat_any_fraction (fraction of rows with any channel saturated),
+    effort (``effort``: time-mean ||u_sat - u_hover||^2), diverged (bool)."""
+    return dict(rmse=np.asarray(M.rmse_norm(log, t_from)), max_error=np.asarray(M.max_error(log, t_from)),
+                final_error=np.asarray(M.final_error(log)), settling_time=np.asarray(M.settling_time(log, settle_tol)),
+                sat_any_fraction=np.asarray(M.sat_any_fraction(log)),
+                effort=np.asarray(M.effort(log, hover_inputs(scenarios))), diverged=np.asarray(log.diverged))
 
 
 @dataclasses.dataclass
@@ -113,46 +128,131 @@ def _check(cfg, n, chunk, seed, success_tol):
         raise ValueError(f"success_tol must be > 0 m, got {success_tol}")
 
 
+def _digest(h, tree):
+    for path, leaf in jax.tree_util.tree_leaves_with_path(tree):
+        a = np.asarray(leaf)
+        h.update(f"{jax.tree_util.keystr(path)}:{a.dtype}:{a.shape}".encode())
+        h.update(np.ascontiguousarray(a).tobytes())
+    h.update(str(jax.tree_util.tree_structure(tree)).encode())
+
+
+def settings_key(cfg, gains, seed, base, ranges, chunk, settle_tol, t_from, micro_batch):
+    """A hash of everything that determines a sweep's per-sample results (the simulation
+    settings, the gains, the sample stream and the chunking)."""
+    h = hashlib.sha256()
+    h.update(json.dumps(dict(cfg=dataclasses.asdict(cfg), seed=int(seed), ranges=dataclasses.asdict(ranges),
+                             chunk=int(chunk), settle_tol=float(settle_tol), t_from=t_from,
+                             micro_batch=micro_batch), sort_keys=True, default=str).encode())
+    _digest(h, gains)
+    _digest(h, base)
+    return h.hexdigest()[:32]
+
+
+def _chunk_path(out_dir, start):
+    return os.path.join(out_dir, f"{start:010d}.npz")
+
+
+def _save_chunk(out_dir, start, key, part):
+    tmp = os.path.join(out_dir, f".{start:010d}.tmp.npz")
+    np.savez(tmp, key=np.asarray(key), **part)
+    os.replace(tmp, _chunk_path(out_dir, start))
+
+
+def _load_chunk(out_dir, start, key):
+    """The saved chunk at ``start``, None if there is none; ValueError if it was written by a
+    sweep with other settings."""
+    path = _chunk_path(out_dir, start)
+    if not os.path.exists(path):
+        return None
+    with np.load(path) as d:
+        if str(d["key"]) != key:
+            raise ValueError(f"{path} was written by a sweep with other settings (hash {str(d['key'])}, "
+                             f"this sweep {key}); use another output folder or remove it")
+        return {k: d[k] for k in d.files if k != "key"}
+
+
+def _assemble(parts, cfg, gains, n, seed, chunk, success_tol, settle_tol, ranges, wall, resumed, complete):
+    metrics = {k: np.concatenate([p[k] for p in parts]) for k in METRICS + ("diverged",)}
+    success = (~metrics["diverged"]) & (metrics["final_error"] < success_tol)
+    done = int(metrics["rmse"].size)
+    info = dict(n=n, n_done=done, complete=complete, resumed_chunks=resumed, seed=seed, chunk=chunk,
+                controller=cfg.controller, dt=cfg.dt, duration=cfg.duration, log_every=cfg.log_every,
+                integrator=cfg.integrator, success_tol=success_tol, settle_tol=settle_tol,
+                dtype=str(jnp.asarray(jax.tree_util.tree_leaves(gains)[0]).dtype), wall_s=wall,
+                samples_per_s=done / max(wall, 1e-9), sample_steps_per_s=done * cfg.n_steps / max(wall, 1e-9),
+                devices=jax.device_count(), ranges=dataclasses.asdict(ranges), param_names=list(PARAM_NAMES))
+    return SweepResult(metrics=metrics, params=np.concatenate([p["params"] for p in parts]), t=parts[0]["t"],
+                       err=np.concatenate([p["err"] for p in parts]), success=success, info=info)
+
+
 def run_sweep(cfg: SimConfig, gains, n: int, seed: int = 0, base=None, ranges: ScenarioRanges | None = None,
               chunk: int = 2048, success_tol: float = 0.5, settle_tol: float = 0.1, t_from=None,
-              progress=None, micro_batch: int = 64) -> SweepResult:
+              progress=None, micro_batch: int = 64, out_dir: str | None = None, resume: bool = False) -> SweepResult:
     """Evaluate samples 0..n-1 of the (seed, base, ranges) stream with controller ``cfg.controller``.
 
     gains: one gain set for every sample. chunk: samples per rollout call (memory ~ chunk x
     n_log x 30 floats). success_tol: a sample succeeds when it did not diverge and its final error
-    is below this (m). progress: callable(done, total, note) or None."""
+    is below this (m). progress: callable(done, total, note) or None. out_dir: write each
+    finished chunk there (see the module docstring); resume: reuse the finished chunks found
+    there (without it, finding any is an error: nothing is overwritten silently)."""
     _check(cfg, n, chunk, seed, success_tol)
     ranges = ScenarioRanges.paper() if ranges is None else ranges
-    mets, params, errs = {k: [] for k in METRICS + ("diverged",)}, [], []
+    from .scenarios import Scenario
+    base_sc = Scenario.case2() if base is None else base
+    key = settings_key(cfg, gains, seed, base_sc, ranges, chunk, settle_tol, t_from, micro_batch) if out_dir else None
+    if out_dir:
+        os.makedirs(out_dir, exist_ok=True)
+        found = sorted(f for f in os.listdir(out_dir) if f.endswith(".npz") and not f.startswith("."))
+        if found and not resume:
+            raise ValueError(f"{out_dir} already holds {len(found)} finished chunk(s); pass resume=True to "
+                             "continue that sweep, or use another folder")
+    parts, resumed = [], 0
     t0 = time.time()
-    t_log = None
+    n_div = 0
     for start in range(0, n, chunk):
         m = min(chunk, n - start)
-        scs, P = sample_scenarios(seed, m, base, ranges, start=start)
-        log = rollout_batch(cfg, gains, scs, micro_batch=micro_batch)
-        # Bring the chunk to the host shard by shard before reducing it: a reduction on the
-        # sharded arrays would be a second multi-device program whose cross-device gather can
-        # stall on an oversubscribed CPU host (XLA's CPU collectives rendezvous with a timeout).
-        log = jax.device_get(log.replace(ctrl={}))
-        sm = sample_metrics(log, settle_tol, t_from)
-        for k in mets:
-            mets[k].append(sm[k])
-        params.append(np.asarray(P))
-        errs.append(np.linalg.norm(np.asarray(log.pos_error), axis=-1).astype(np.float32))
-        t_log = np.asarray(log.t)[0]
-        del log
+        part = _load_chunk(out_dir, start, key) if (out_dir and resume) else None
+        if part is not None:
+            resumed += 1
+        else:
+            scs, P = sample_scenarios(seed, m, base_sc, ranges, start=start)
+            log = rollout_batch(cfg, gains, scs, micro_batch=micro_batch)
+            # Bring the chunk to the host shard by shard before reducing it: a reduction on the
+            # sharded arrays would be a second multi-device program whose cross-device gather can
+            # stall on an oversubscribed CPU host (XLA's CPU collectives rendezvous with a timeout).
+            log = jax.device_get(log.replace(ctrl={}))
+            part = sample_metrics(log, scs, settle_tol, t_from)
+            part.update(params=np.asarray(P), err=np.asarray(M.error_norm(log)).astype(np.float32),
+                        t=np.asarray(log.t)[0])
+            del log
+            if out_dir:
+                _save_chunk(out_dir, start, key, part)
+        parts.append(part)
+        n_div += int(np.sum(part["diverged"]))
         if progress is not None:
-            progress(start + m, n, f"diverged {int(sum(x.sum() for x in mets['diverged']))}")
-    wall = time.time() - t0
-    metrics = {k: np.concatenate(v) for k, v in mets.items()}
-    success = (~metrics["diverged"]) & (metrics["final_error"] < success_tol)
-    info = dict(n=n, seed=seed, chunk=chunk, controller=cfg.controller, dt=cfg.dt, duration=cfg.duration,
-                log_every=cfg.log_every, integrator=cfg.integrator, success_tol=success_tol,
-                settle_tol=settle_tol, dtype=str(jnp.asarray(jax.tree_util.tree_leaves(gains)[0]).dtype), wall_s=wall,
-                samples_per_s=n / wall, sample_steps_per_s=n * cfg.n_steps / wall,
-                devices=jax.device_count(), ranges=dataclasses.asdict(ranges), param_names=list(PARAM_NAMES))
-    return SweepResult(metrics=metrics, params=np.concatenate(params), t=t_log, err=np.concatenate(errs),
-                       success=success, info=info)
+            progress(start + m, n, f"diverged {n_div}" + (f", {resumed} chunk(s) resumed" if resumed else ""))
+    return _assemble(parts, cfg, gains, n, seed, chunk, success_tol, settle_tol, ranges, time.time() - t0,
+                     resumed, True)
+
+
+def load_partial(out_dir, cfg: SimConfig, gains, n: int, seed: int = 0, base=None, ranges=None, chunk: int = 2048,
+                 success_tol: float = 0.5, settle_tol: float = 0.1, t_from=None, micro_batch: int = 64):
+    """The ``SweepResult`` of the chunks of this sweep that finished in ``out_dir`` (leading
+    chunks, in order), ``info["complete"]`` False if some are missing; None if none finished."""
+    ranges = ScenarioRanges.paper() if ranges is None else ranges
+    from .scenarios import Scenario
+    base_sc = Scenario.case2() if base is None else base
+    key = settings_key(cfg, gains, seed, base_sc, ranges, chunk, settle_tol, t_from, micro_batch)
+    parts = []
+    for start in range(0, n, chunk):
+        part = _load_chunk(out_dir, start, key) if os.path.isdir(out_dir) else None
+        if part is None:
+            break
+        parts.append(part)
+    if not parts:
+        return None
+    complete = sum(p["rmse"].size for p in parts) == n
+    return _assemble(parts, cfg, gains, n, seed, chunk, success_tol, settle_tol, ranges, 0.0, len(parts), complete)
 
 
 def resimulate(cfg: SimConfig, gains, indices, seed: int = 0, base=None, ranges=None):

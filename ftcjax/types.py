@@ -149,6 +149,19 @@ class SimConfig:
     diverge_rate: float = 500.0
     remat: bool = False
 
+    def __post_init__(self):
+        # NumPy scalars (np.float32(2e-3), np.int64(25)) become Python numbers, so that configs
+        # compare and hash as the numbers they hold (SimConfig is a static jit argument).
+        import numbers
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, bool) or not isinstance(v, numbers.Number) or type(v) in (int, float):
+                continue
+            if isinstance(v, numbers.Integral):
+                object.__setattr__(self, f.name, int(v))
+            elif isinstance(v, numbers.Real):
+                object.__setattr__(self, f.name, float(v))
+
     @property
     def n_steps(self) -> int:
         return int(round(self.duration / self.dt))

@@ -1,6 +1,8 @@
 """Dryden turbulence, the scenario sampler and the Monte Carlo sweep runner."""
 
 import dataclasses
+import json
+import os
 
 import jax
 import jax.numpy as jnp
@@ -151,7 +153,7 @@ def test_sweep_same_on_two_devices():
     two = run_on_two_devices(SHARD_SCRIPT)
     assert two["devices"] == 2
     one = sweep.run_sweep(CFG, ftcjax.Gains.paper(), 6, seed=2, chunk=6, micro_batch=2)
-    for k in ("rmse", "max_error", "final_error", "sat_fraction"):
+    for k in ("rmse", "max_error", "final_error", "sat_any_fraction"):
         np.testing.assert_allclose(two[k], one.metrics[k], rtol=1e-3, atol=1e-4)
     np.testing.assert_array_equal(two["diverged"], one.metrics["diverged"])
 
@@ -181,3 +183,101 @@ def test_sweep_bad_inputs():
         sweep.run_sweep(CFG, ftcjax.Gains.paper(), 4, chunk=0)
     with pytest.raises(ValueError, match="success_tol"):
         sweep.run_sweep(CFG, ftcjax.Gains.paper(), 4, success_tol=0.0)
+
+
+def test_sweep_metrics_are_ftcjax_metrics():
+    """The sweep's per-sample metrics are computed by ftcjax.metrics: equal on the same logs to the
+    metrics functions called directly, and to plain numpy formulas (RMSE of the error norm, the
+    any-channel saturation fraction)."""
+    from ftcjax import metrics as M
+    cfg = dataclasses.replace(CFG, duration=0.5)
+    res = sweep.run_sweep(cfg, ftcjax.Gains.paper(), 3, seed=4, chunk=3, micro_batch=3)
+    scs, _ = sample_scenarios(4, 3, ftcjax.Scenario.case2())
+    log = ftcjax.rollout_batch(cfg, ftcjax.Gains.paper(), scs, micro_batch=3)
+    e = np.linalg.norm(np.asarray(log.pos_error), axis=-1)
+    np.testing.assert_array_equal(res.metrics["rmse"], np.asarray(M.rmse_norm(log)))
+    np.testing.assert_allclose(res.metrics["rmse"], np.sqrt(np.mean(e ** 2, -1)), rtol=1e-14)
+    np.testing.assert_array_equal(res.metrics["max_error"], np.asarray(M.max_error(log)))
+    np.testing.assert_array_equal(res.metrics["final_error"], np.asarray(M.final_error(log)))
+    sat = np.mean(np.any(np.asarray(log.u_cmd) != np.asarray(log.u_sat), -1), -1)
+    np.testing.assert_allclose(res.metrics["sat_any_fraction"], sat, rtol=0, atol=0)
+    hover = np.asarray(scs.plant.hover_throttle)
+    u = np.asarray(log.u_sat) - np.stack([hover, 0 * hover, 0 * hover, 0 * hover], -1)[:, None, :]
+    np.testing.assert_allclose(res.metrics["effort"], np.mean(np.sum(u * u, -1), -1), rtol=1e-12)
+
+
+MC = ["--controllers", "proposed", "--samples", "5", "--chunk", "2", "--duration", "0.5", "--dt", "2.5e-3",
+      "--log-every", "10", "--keep-worst", "0", "--no-turbulence"]
+
+
+def _mc(args, **kw):
+    import subprocess
+    import sys
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1", JAX_ENABLE_X64="1")
+    return subprocess.Popen([sys.executable, "-m", "experiments.monte_carlo", *args], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
+
+
+def test_sweep_survives_sigkill_and_resumes(tmp_path):
+    """A sweep killed with SIGKILL after two of its three chunks (the third, of another size,
+    compiles anew: the kill lands there), resumed with --resume: the per-sample results equal an
+    uninterrupted run's bitwise (same device count, same chunks), and the finished chunks were
+    reused, not recomputed."""
+    import signal
+    import time
+    full, cut = tmp_path / "full", tmp_path / "cut"
+    a = _mc(MC + ["--out", str(full)])
+    b = _mc(MC + ["--out", str(cut)])
+    chunks = cut / "chunks" / "proposed"
+    t0 = time.time()
+    while not (chunks.is_dir() and len([f for f in os.listdir(chunks) if f.endswith(".npz") and f[0] != "."]) >= 2):
+        assert b.poll() is None and time.time() - t0 < 240, b.communicate()
+        time.sleep(0.02)
+    b.send_signal(signal.SIGKILL)
+    b.wait()
+    assert not (cut / "summary.json").exists()
+    c = _mc(["--resume", str(cut)])
+    out, err = c.communicate(timeout=300)
+    assert c.returncode == 0, err[-2000:]
+    assert a.wait(timeout=300) == 0
+    s = json.loads((cut / "summary.json").read_text())
+    assert s["complete"] and s["controllers"]["proposed"]["resumed_chunks"] == 2
+    fa, fc = np.load(full / "samples.npz"), np.load(cut / "samples.npz")
+    for k in fa.files:
+        np.testing.assert_array_equal(fa[k], fc[k])
+
+
+def test_interrupted_sweep_writes_a_partial_summary(tmp_path, monkeypatch):
+    """Ctrl-C during the second controller: summary.json is still written, marked incomplete, with
+    the first controller's statistics; the exit code is 130. An input file that is not there is
+    refused before any computation; so is an output folder where summary.json is a folder."""
+    from experiments import monte_carlo
+    calls = []
+    real = sweep.run_sweep
+
+    def run(*a, **kw):
+        calls.append(a[0].controller)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(*a, **kw)
+
+    monkeypatch.setattr(sweep, "run_sweep", run)
+    args = MC[:1] + ["proposed,se3"] + MC[2:]
+    assert monte_carlo.main(args + ["--out", str(tmp_path)]) == 130
+    s = json.loads((tmp_path / "summary.json").read_text())
+    assert s["complete"] is False and "proposed" in s["controllers"] and "se3" not in s["controllers"]
+    with pytest.raises(SystemExit):
+        monte_carlo.main(args + ["--out", str(tmp_path / "b"), "--gains", str(tmp_path / "missing.json")])
+    (tmp_path / "c" / "summary.json").mkdir(parents=True)
+    with pytest.raises(SystemExit):
+        monte_carlo.main(args + ["--out", str(tmp_path / "c")])
+
+
+def test_sweep_refuses_chunks_of_another_sweep(tmp_path):
+    cfg = dataclasses.replace(CFG, duration=0.2)
+    sweep.run_sweep(cfg, ftcjax.Gains.paper(), 2, seed=1, chunk=2, micro_batch=1, out_dir=str(tmp_path))
+    with pytest.raises(ValueError, match="already holds"):
+        sweep.run_sweep(cfg, ftcjax.Gains.paper(), 2, seed=1, chunk=2, micro_batch=1, out_dir=str(tmp_path))
+    with pytest.raises(ValueError, match="other settings"):
+        sweep.run_sweep(cfg, ftcjax.Gains.paper(), 2, seed=9, chunk=2, micro_batch=1, out_dir=str(tmp_path),
+                        resume=True)

@@ -101,6 +101,8 @@ def test_short_adam_run_keeps_every_iterate_feasible(adam_runs):
     assert [h["phase"] for h in hist][:2] == ["initial", "start"] and len(tune) == 4
     assert all(h["smallest"] >= TINY.margin_floor for h in tune)
     assert int(st.refused) == 0 and int(st.nonfinite) == 0
+    # monotone descent: every accepted step's loss is at most the previous one's (1 + descent_tol)
+    assert all(h["new_loss"] <= h["train_loss"] * (1 + TINY.descent_tol) for h in tune if not h["rejected"])
     assert tune[-1]["train_loss"] < tune[0]["train_loss"]
     g = ftcjax.Gains.from_json(os.path.join(full.out, "tuned_gains.json"))
     assert float(ftcjax.stability.smallest_margin(g, ftcjax.stability.StabilityBounds.near_hover())) > 0
@@ -177,7 +179,7 @@ def test_summary_says_higher_when_higher():
             dict(phase="tune", iter=1, val_rmse=0.2705, val_cvar95=0.5, smallest=0.02)]
 
     class St:
-        refused, nonfinite = 0, 0
+        refused, rejected, nonfinite = 0, 0, 0
 
     line = summary_line(hist, s, St())
     assert "11.1 % higher" in line and "lower" not in line

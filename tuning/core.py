@@ -19,7 +19,13 @@ One step:
    (a non-negative QP in the few constraints, projected Gauss-Seidel); stops as soon as every
    constraint holds. A candidate that is already feasible is kept unchanged;
 4. acceptance: if the projected point still violates a constraint (not seen in practice), the
-   step is refused and counted (``state.refused``): every iterate is feasible.
+   step is refused and counted (``state.refused``): every iterate is feasible;
+5. monotone descent (``descent_steps > 0``): the step is halved (and projected again) until the
+   training loss does not rise by more than ``descent_tol``; if no halving does, the step is
+   rejected and counted (``state.rejected``) and Adam's moments restart. This keeps the iterate
+   out of regions where the closed loop is chaotic and the gradient, though exact, says nothing
+   about a finite step (measured: after a gradient spike, an unguarded run climbed from a loss of
+   0.53 to 9; docs/tuning.md).
 
 Why a projection rather than a barrier or an augmented Lagrangian: the constraint is a few smooth
 functions (each loop's max-min margin, differentiable by Danskin's theorem) of ~16 parameters, so
@@ -57,8 +63,9 @@ _RESTORE_ITERS = 60
 class TuneState:
     """The tuner's state. theta: (n,) parameters (``parametrization``); base: the starting gains
     (the untuned fields and the dtype); opt: optax state; key: PRNG key (ES); evals: gradient
-    evaluations / batch rollouts spent; steps: steps taken; refused, nonfinite: counters; loss: the
-    training loss at theta before the last step; feasible: the current theta keeps the constraint."""
+    evaluations / batch rollouts spent; steps: steps taken; refused (the projection failed),
+    rejected (no backtracked step lowered the loss), nonfinite: counters; loss: the training loss
+    at theta before the last step (ES: at the new theta); feasible: the current theta keeps the constraint."""
 
     theta: jax.Array
     base: Any
@@ -67,6 +74,7 @@ class TuneState:
     evals: jax.Array
     steps: jax.Array
     refused: jax.Array
+    rejected: jax.Array
     nonfinite: jax.Array
     loss: jax.Array
     smallest: jax.Array
@@ -180,15 +188,59 @@ def _constrain(s, base, theta_old, theta_c, opt_old, opt_new, smallest_old):
     cons = constraint_fn(s, base)
     if cons is None:
         one = jnp.ones((), theta_c.dtype)
-        return theta_c, opt_new, dict(smallest=one, projected=jnp.asarray(False), proj_dist=0.0 * one,
-                                      proj_iters=jnp.asarray(0, jnp.int32), refused=jnp.asarray(False))
+        return theta_c, opt_new, dict(smallest=one, smallest_old=one, projected=jnp.asarray(False),
+                                      proj_dist=0.0 * one, proj_iters=jnp.asarray(0, jnp.int32),
+                                      refused=jnp.asarray(False))
     x, c, k = project(cons, theta_c, s.margin_floor, s.projection_iters)
     ok = jnp.all(jnp.isfinite(x)) & (jnp.min(c) >= s.margin_floor)
     theta = jnp.where(ok, x, theta_old)
     opt = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), opt_new, opt_old)
     smallest = jnp.where(ok, jnp.min(c), smallest_old)
-    return theta, opt, dict(smallest=smallest, projected=k > 0, proj_dist=jnp.linalg.norm(x - theta_c),
-                            proj_iters=k, refused=~ok)
+    return theta, opt, dict(smallest=smallest, smallest_old=smallest_old, projected=k > 0,
+                            proj_dist=jnp.linalg.norm(x - theta_c), proj_iters=k, refused=~ok)
+
+
+def _descend(s, base, f, batch, theta_old, opt_old, theta, opt, cinfo, loss_old):
+    """Monotone acceptance: the first alpha in 1, 1/2, ..., 2^-(descent_steps - 1) whose point
+    theta_old + alpha (theta - theta_old), projected again, has a training loss at most
+    loss_old (1 + descent_tol). None found: the step is rejected, theta stays and Adam's moments
+    restart (so the next step is a fresh, gradient-aligned one). Returns (theta, opt, info)."""
+    cons = constraint_fn(s, base)
+    bound = loss_old + s.descent_tol * jnp.abs(loss_old)
+
+    def trial(alpha):
+        x = theta_old + alpha * (theta - theta_old)
+        if cons is not None:
+            x, c, _ = project(cons, x, s.margin_floor, s.projection_iters)
+            ok = jnp.min(c) >= s.margin_floor
+            smallest = jnp.min(c)
+        else:
+            ok, smallest = jnp.asarray(True), jnp.ones((), x.dtype)
+        lx = f(x, batch)[0]
+        return x, lx, ok & jnp.isfinite(lx) & (lx <= bound), smallest
+
+    def cond(c):
+        k, _, _, done, _ = c
+        return (~done) & (k < s.descent_steps)
+
+    def body(c):
+        k, _, _, _, _ = c
+        x, lx, ok, sm = trial(jnp.asarray(0.5, theta.dtype) ** k)
+        return k + 1, x, lx, ok, sm
+
+    zero = jnp.zeros((), theta.dtype)
+    k, x, lx, ok, sm = jax.lax.while_loop(cond, body, (jnp.asarray(0, jnp.int32), theta_old, zero,
+                                                       jnp.asarray(False), cinfo["smallest"]))
+    moved = ~cinfo["refused"]
+    accepted = ok & moved
+    theta_out = jnp.where(accepted, x, theta_old)
+    fresh = _optimizer(s).init(theta_old)
+    opt_out = jax.tree_util.tree_map(lambda a, b, r: jnp.where(accepted, a, jnp.where(moved, r, b)),
+                                     opt, opt_old, fresh)
+    smallest = jnp.where(accepted, sm, cinfo["smallest_old"])     # not moved: theta_old's margin
+    info = dict(cinfo, smallest=smallest, rejected=moved & ~ok, backtracks=jnp.maximum(k - 1, 0),
+                new_loss=jnp.where(accepted, lx, loss_old))
+    return theta_out, opt_out, info
 
 
 # --------------------------------------------------------------------------------------------
@@ -208,7 +260,7 @@ def _init(s: TuneSettings, gains0, batch, seed):
     loss, _ = loss_fn(s, gains0)(theta, batch)
     i0 = jnp.asarray(0, jnp.int32)
     return TuneState(theta=theta, base=gains0, opt=_optimizer(s).init(theta), key=jax.random.PRNGKey(seed + 7),
-                     evals=i0, steps=i0, refused=i0, nonfinite=i0, loss=loss, smallest=smallest,
+                     evals=i0, steps=i0, refused=i0, rejected=i0, nonfinite=i0, loss=loss, smallest=smallest,
                      feasible=feasible, settings=s)
 
 
@@ -228,8 +280,10 @@ def init(settings: TuneSettings, gains0, batch) -> TuneState:
 
 def _advance(state, theta, opt, loss, finite, cinfo, key=None, evals=1):
     s = state.settings
+    rejected = cinfo.get("rejected", jnp.asarray(False))
     return state.replace(theta=theta, opt=opt, key=state.key if key is None else key, evals=state.evals + evals,
                          steps=state.steps + 1, refused=state.refused + cinfo["refused"].astype(jnp.int32),
+                         rejected=state.rejected + rejected.astype(jnp.int32),
                          nonfinite=state.nonfinite + (~finite).astype(jnp.int32), loss=loss,
                          smallest=cinfo["smallest"], feasible=cinfo["smallest"] >= s.margin_floor)
 
@@ -252,7 +306,10 @@ def step(state: TuneState, batch):
     cand = jnp.where(finite, state.theta + updates, state.theta)
     opt_new = jax.tree_util.tree_map(lambda a, b: jnp.where(finite, a, b), opt_new, state.opt)
     theta, opt, cinfo = _constrain(s, state.base, state.theta, cand, state.opt, opt_new, state.smallest)
+    if s.descent_steps > 0:
+        theta, opt, cinfo = _descend(s, state.base, f, batch, state.theta, state.opt, theta, opt, cinfo, loss)
     new = _advance(state, theta, opt, loss, finite, cinfo)
+    cinfo.pop("smallest_old")
     info = dict(loss=loss, rmse=aux["rmse"], n_diverged=aux["n_diverged"], grad_norm=jnp.linalg.norm(grad),
                 finite=finite, **cinfo)
     return new, info
@@ -285,8 +342,12 @@ def es_step(state: TuneState, batch):
     updates, opt_new = _optimizer(s).update(jnp.where(finite, grad, 0.0 * grad), state.opt, state.theta)
     cand = jnp.where(finite, state.theta + updates, state.theta)
     theta, opt, cinfo = _constrain(s, state.base, state.theta, cand, state.opt, opt_new, state.smallest)
+    if s.descent_steps > 0:
+        loss_here = jnp.where(jnp.isfinite(state.loss), state.loss, jnp.inf)
+        theta, opt, cinfo = _descend(s, state.base, f, batch, state.theta, state.opt, theta, opt, cinfo, loss_here)
+    cinfo.pop("smallest_old")
     best = jnp.min(fits)
-    new = _advance(state, theta, opt, best, finite, cinfo, key=key, evals=s.population)
+    new = _advance(state, theta, opt, cinfo.get("new_loss", best), finite, cinfo, key=key, evals=s.population)
     info = dict(loss=best, rmse=jnp.nan * best, n_diverged=jnp.sum(~jnp.isfinite(losses)), grad_norm=jnp.linalg.norm(grad),
                 finite=finite, infeasible=jnp.sum(~ok), **cinfo)
     return new, info

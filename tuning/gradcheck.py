@@ -36,6 +36,7 @@ def _parser():
     a("--directions", type=int, default=6, help="random directions (default 6)")
     a("--seed", type=int, default=0, help="seed of the gains, the directions and the scenarios")
     a("--spread", type=float, default=0.3, help="gains drawn at +-spread in log around the paper's (default 0.3)")
+    a("--gains", default=None, help="check at these gains (a gains JSON file) instead of random ones")
     a("--h", default="1e-4,1e-5,1e-6", help="finite-difference steps in theta (default 1e-4,1e-5,1e-6)")
     a("--sign-eps", type=float, default=0.05, help="observer sign surrogate (default 0.05)")
     a("--aux-eps", type=float, default=0.01, help="anti-windup cube-root surrogate (default 0.01)")
@@ -91,7 +92,14 @@ def main(argv=None):
     par = Parametrization(g0, spec.tunable)
     rng = np.random.default_rng(args.seed)
     theta0 = np.asarray(par.to_theta(g0))
-    theta = jnp.asarray(theta0 + args.spread * rng.uniform(-1, 1, theta0.shape))
+    if args.gains:
+        try:
+            theta = par.to_theta(spec.gains_cls.from_json(args.gains))
+        except (OSError, ValueError) as e:
+            p.error(f"--gains {args.gains}: {e}")
+        rng.uniform(-1, 1, theta0.shape)        # the same directions as a random-gains check
+    else:
+        theta = jnp.asarray(theta0 + args.spread * rng.uniform(-1, 1, theta0.shape))
     dirs = rng.standard_normal((args.directions, theta0.size))
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
     scs, _ = sample_scenarios(args.seed, args.samples, ftcjax.Scenario.case2())

@@ -34,6 +34,8 @@ class TuneSettings:
     bounds, state: bound set (``near_hover``, ``band20``, ``full_envelope``) and anti-windup state
       of the constraint. margin_floor: every iterate keeps every constraint >= this.
     projection_iters: Gauss-Newton steps of the projection onto {constraints >= floor}.
+    descent_steps, descent_tol: monotone descent: a step is halved up to ``descent_steps - 1`` times
+      until the training loss rises by at most ``descent_tol`` (relative), else rejected (0: off).
     method: ``adam`` (reverse- or forward-mode gradients, ``grad_mode``) or ``es`` (antithetic
       evolution strategy, perturbation ``es_sigma`` in theta).
     float32: train in float32 (default float64). gains: starting gains file (default: the
@@ -62,6 +64,8 @@ class TuneSettings:
     state: str = "unsaturated"
     margin_floor: float = 0.01
     projection_iters: int = 8
+    descent_steps: int = 5
+    descent_tol: float = 5e-3
     method: str = "adam"
     grad_mode: str = "reverse"
     population: int = 8
@@ -83,11 +87,12 @@ class TuneSettings:
                      "projection_iters"):
             v = getattr(self, name)
             need(isinstance(v, int) and not isinstance(v, bool) and v >= 1, name, "an int >= 1")
+        need(isinstance(self.descent_steps, int) and 0 <= self.descent_steps <= 20, "descent_steps", "an int in [0, 20]")
         need(isinstance(self.seed, int) and 0 <= self.seed < 2 ** 31 - 1, "seed", "an int in [0, 2**31 - 1)")
         for name in ("lr", "clip", "duration", "dt", "val_dt", "es_sigma"):
             v = getattr(self, name)
             need(isinstance(v, (int, float)) and math.isfinite(v) and v > 0, name, "a finite number > 0")
-        for name in ("sign_eps", "aux_eps", "aux_grad_clip", "w_sat", "w_effort"):
+        for name in ("sign_eps", "aux_eps", "aux_grad_clip", "w_sat", "w_effort", "descent_tol"):
             v = getattr(self, name)
             need(isinstance(v, (int, float)) and math.isfinite(v) and v >= 0, name, "a finite number >= 0")
         need(0 <= self.margin_floor < 1, "margin_floor", "in [0, 1)")

@@ -55,6 +55,8 @@ _HELP = dict(
     state="anti-windup state of the constraint (default unsaturated)",
     margin_floor="every iterate keeps every constraint >= this relative margin (default 0.01)",
     projection_iters="Gauss-Newton steps of the projection (default 8)",
+    descent_steps="monotone descent: halvings tried before a step that raises the loss is rejected (0: off; default 5)",
+    descent_tol="relative rise of the training loss a step may cause (default 5e-3)",
     method="adam (gradients) or es (evolution strategy, same rollout budget)",
     grad_mode="reverse (default) or forward-mode gradients", population="ES population, even (default 8)",
     es_sigma="ES perturbation in log-gain (default 0.1)", float32="train in float32 (default float64)",
@@ -166,7 +168,8 @@ class Run:
             rec["smallest"] = None
         if rec.get("rmse") is not None and not np.isfinite(rec["rmse"]):
             rec["rmse"] = None
-        rec.update(refused_total=int(state.refused), nonfinite_total=int(state.nonfinite))
+        rec.update(refused_total=int(state.refused), rejected_total=int(state.rejected),
+                   nonfinite_total=int(state.nonfinite))
         return rec
 
     def run(self, resume=False):
@@ -237,6 +240,7 @@ class Run:
                 sys.stderr.write(f"\r{s.method} {int(state.evals)}/{s.iters} loss {rec['train_loss']:.4g} "
                                  f"val {_fmt(next((h['val_rmse'] for h in reversed(history) if h.get('val_rmse') is not None), None))} m "
                                  f"margin {_fmt(rec['smallest'], '+.3f')} refused {rec['refused_total']} "
+                                 f"rejected {rec['rejected_total']} "
                                  f"elapsed {el:6.0f}s ETA {eta:6.0f}s   ")
                 sys.stderr.flush()
             if rec["step"] % s.ckpt_every == 0 or last:
@@ -264,7 +268,8 @@ def summary_line(history, s: TuneSettings, state):
         parts.append(f"validation mean RMSE (exact controller, {s.val_samples} held-out samples): {a:.4f} m -> "
                      f"{b:.4f} m ({abs(ch):.1f} % {'lower' if ch < 0 else 'higher'}); CVaR95 "
                      f"{_fmt(first.get('val_cvar95'))} -> {_fmt(vals[-1].get('val_cvar95'))} m")
-    parts.append(f"{len(tune)} steps, {int(state.refused)} refused, {int(state.nonfinite)} non-finite gradients")
+    parts.append(f"{len(tune)} steps, {int(state.refused)} refused by the constraint, {int(getattr(state, 'rejected', 0))} "
+                 f"rejected by the descent check, {int(state.nonfinite)} non-finite gradients")
     if margins:
         parts.append(f"smallest margin at every iterate >= {min(margins):.4f} (floor {s.margin_floor}); "
                      f"final {margins[-1]:.4f}")

@@ -1,0 +1,151 @@
+"""Refusals instead of silent substitutions, finite logs for every accepted input, clean command-line
+errors, and the initial-state gradients' agreement with finite differences on the smooth sign."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import ftcjax
+
+CFG = ftcjax.SimConfig(dt=2e-3, duration=0.5, log_every=25)
+
+
+@pytest.mark.parametrize("bad, match", [
+    (lambda sc: sc.replace(x0=sc.x0.replace(pos_w=jnp.asarray([jnp.nan, 0.0, 0.0]))), "x0.*finite"),
+    (lambda sc: sc.replace(x0=sc.x0.replace(quat=jnp.asarray([1.0, 0.1, 0.0, 0.0]))), "unit quaternion"),
+    (lambda sc: sc.replace(x0=sc.x0.replace(quat=jnp.zeros(4))), "unit quaternion"),
+    (lambda sc: sc.replace(x0=sc.x0.replace(u_a=jnp.asarray([-0.1, 0.2, 0.2, 0.2]))), "u_a"),
+    (lambda sc: sc.replace(ref=ftcjax.Reference.step((jnp.nan, 0.0, 0.0))), "Reference.*finite"),
+])
+def test_bad_scenarios_are_refused(bad, match):
+    with pytest.raises(ValueError, match=match):
+        ftcjax.rollout(CFG, ftcjax.Gains.paper(), bad(ftcjax.Scenario.case1()))
+
+
+@pytest.mark.parametrize("field, value", [("xi_t0", -0.01), ("xi_t0", 1e6), ("xi_M0", [0.01, jnp.nan, 0.01])])
+def test_bad_initial_anti_windup_states_are_refused(field, value):
+    with pytest.raises(ValueError, match=field):
+        ftcjax.Gains.paper().replace(**{field: jnp.asarray(value)}).validate()
+
+
+def test_accepted_extremes_give_finite_logs():
+    """Inputs at the edge of what is accepted (a 1e8 m/s wind, 1 km from the reference, the
+    largest xi(0)) never put NaN in a log: the samples are flagged diverged and frozen."""
+    sc = ftcjax.Scenario.case1()
+    cases = [sc.replace(dist=sc.dist.replace(wind_w=jnp.asarray([1e8, 0.0, 0.0]), t_wind=jnp.asarray(0.0))),
+             sc.replace(x0=sc.x0.replace(pos_w=jnp.asarray([1e3, -1e3, 0.0])))]
+    logs = ftcjax.rollout_batch(CFG, ftcjax.Gains.paper().replace(xi_t0=jnp.asarray(1.0)), ftcjax.stack(cases))
+    for leaf in jax.tree_util.tree_leaves(logs):
+        if jnp.issubdtype(leaf.dtype, jnp.floating):
+            assert np.all(np.isfinite(np.asarray(leaf)))
+    assert np.all(np.asarray(logs.diverged))
+    assert np.all(np.isfinite(np.asarray(ftcjax.metrics.rmse_norm(logs))))
+
+
+def test_simconfig_takes_numpy_scalars():
+    a = ftcjax.SimConfig(dt=np.float32(2e-3), duration=np.float64(0.5), log_every=np.int64(25))
+    assert type(a.dt) is float and type(a.log_every) is int and a.dt == float(np.float32(2e-3))
+    b = ftcjax.SimConfig(dt=float(np.float32(2e-3)), duration=0.5, log_every=25)
+    assert a == b and hash(a) == hash(b)
+    from ftcjax.simulate import validate_config
+    validate_config(a)
+
+
+def test_messages_that_say_what_to_do():
+    with pytest.raises(ValueError, match="at least one"):
+        ftcjax.stack([])
+    sc = ftcjax.stack([ftcjax.Scenario.case1()] * 2)
+    with pytest.raises(ValueError, match="gains_batched=True needs one gain set per sample"):
+        ftcjax.rollout_batch(CFG, ftcjax.Gains.paper(), sc, gains_batched=True)
+
+
+@pytest.mark.parametrize("content, match", [
+    ("[1, 2]", "JSON object"), ('{"gains": {"K_P": null}}', "number"), ('{"gains": {"K_P": "1"}}', "number"),
+    ("{not json", "not valid JSON"), ('{"controller_gains": "Gains", "gains": {"K_P": 1.0}}', "missing"),
+    ('{"controller_gains": "SE3Gains", "gains": {}}', "holds SE3Gains"),
+])
+def test_gains_files_are_refused_by_name(tmp_path, content, match):
+    f = tmp_path / "g.json"
+    f.write_text(content)
+    with pytest.raises(ValueError, match=match) as e:
+        ftcjax.Gains.from_json(f)
+    assert str(f) in str(e.value) or match.startswith("holds")
+
+
+def test_partial_gains_files_load_only_when_asked(tmp_path):
+    f = tmp_path / "g.json"
+    f.write_text(json.dumps({"controller_gains": "Gains", "gains": {"K_P": 2.0}}))
+    g = ftcjax.Gains.from_json(f, partial=True)
+    assert float(g.K_P) == 2.0 and float(g.K_V) == float(ftcjax.Gains.paper().K_V)
+
+
+def _cli_error(main, argv, capsys):
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "Traceback" not in err
+    return err.strip().splitlines()[-1]
+
+
+@pytest.mark.parametrize("argv, flag", [
+    (["--dt", "-1"], "--dt"), (["--seed", "-1"], "--seed"), (["--n-turb", "-1"], "--n-turb"),
+    (["--log-every", "0"], "--log-every"), (["--controllers", ","], "--controllers"),
+    (["--controllers", "nope"], "--controllers"), (["--gains", "/nonexistent.json"], "--gains"),
+    (["--scenario", "case9"], "--scenario"), (["--samples", "0"], "--samples"),
+])
+def test_monte_carlo_cli_errors(tmp_path, capsys, argv, flag):
+    from experiments.monte_carlo import main
+    line = _cli_error(main, argv + ["--out", str(tmp_path / "o")], capsys)
+    assert flag in line, line
+
+
+def test_cli_errors_of_every_command(tmp_path, capsys):
+    from experiments import paper, stability_map
+    from tuning import gradcheck, tune
+    f = tmp_path / "file"
+    f.write_text("x")
+    bad_json = tmp_path / "bad.json"
+    bad_json.write_text("{")
+    assert "--out" in _cli_error(paper.main, ["--out", str(f)], capsys)
+    assert "--dt" in _cli_error(paper.main, ["--dt", "0"], capsys)
+    assert "--gains" in _cli_error(paper.main, ["--gains", str(bad_json), "--out", str(tmp_path / "p")], capsys)
+    assert "--gains" in _cli_error(stability_map.main, ["--gains", "proposed=/none.json", "--out", str(tmp_path / "s")], capsys)
+    assert "--pairs" in _cli_error(stability_map.main, ["--pairs", "K_q", "--out", str(tmp_path / "s")], capsys)
+    assert "--h" in _cli_error(gradcheck.main, ["--h", "0"], capsys)
+    assert "lr" in _cli_error(tune.main, ["--lr", "-1", "--out", str(tmp_path / "t")], capsys)
+    assert "--gains" in _cli_error(tune.main, ["--gains", str(tmp_path / "none.json"), "--out", str(tmp_path / "t")], capsys)
+
+
+def test_initial_state_gradient_on_the_smooth_sign():
+    """d loss / d x0. At the exact equilibrium (x0 on the reference, every error of the controller
+    exactly 0) the loss is not differentiable in x0: each fractional power |e|^a sign e, a < 1, has
+    an infinite derivative at e = 0 (finite differences there change with h; reverse mode returns
+    the guarded powers' 0 derivative), and with the exact sign the chattering observers also make
+    the reverse pass sensitive to round-off (README, "Numerics"). Away from it (0.3 m off in x, y, z) and on
+    the smooth sign, remat and plain reverse mode agree to round-off and match central differences
+    (h = 1e-6 m: truncation ~1e-12, round-off ~1e-10) to 1e-6 relative."""
+    from tuning.loss import batch_loss
+    sc = ftcjax.Scenario.case1()
+    sc = sc.replace(ref=ftcjax.Reference.step((0.0, 0.0, 0.0)), dist=ftcjax.DisturbanceParams.none())
+    batch = ftcjax.stack([sc])
+
+    def loss(p, remat):
+        cfg = ftcjax.SimConfig(dt=2e-3, duration=0.5, log_every=25, sign_eps=0.05, aux_eps=0.01, remat=remat)
+        b = batch.replace(x0=batch.x0.replace(pos_w=batch.x0.pos_w + p))
+        return batch_loss(cfg, ftcjax.Gains.paper(), b)[0]
+
+    g_remat = jax.jit(jax.grad(lambda p: loss(p, True)))
+    g_plain = jax.jit(jax.grad(lambda p: loss(p, False)))
+    f = jax.jit(lambda p: loss(p, False))
+    for off in ((0.0, 0.0, 0.0), (0.3, -0.2, 0.1)):
+        p0 = jnp.asarray([off])
+        g1, g0 = np.asarray(g_remat(p0)), np.asarray(g_plain(p0))
+        np.testing.assert_allclose(g1, g0, rtol=1e-9, atol=1e-14)
+    h = 1e-6
+    for i in range(3):
+        e = jnp.zeros((1, 3)).at[0, i].set(h)
+        fd = (float(f(p0 + e)) - float(f(p0 - e))) / (2 * h)
+        assert abs(g0[0, i] - fd) <= 1e-6 * max(abs(fd), 1e-3), (i, g0[0, i], fd)
