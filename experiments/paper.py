@@ -56,7 +56,7 @@ def summarise(ftcjax, logs):
 
 
 def claims(r):
-    """The paper's claims as checks on the numbers (equations.md section 7); over the paper's
+    """The paper's claims as checks on the numbers (docs/readings.md, The simulations); over the paper's
     variants only (the baselines are reported beside them in results.json["baselines"])."""
     r = {case: {k: v for k, v in res.items() if k in PAPER} for case, res in r.items()}
     c1, c2 = r["case1"], r["case2"]

@@ -5,7 +5,7 @@ simulation" check.
     python -m experiments.stability_map --out results/stability
     python -m experiments.stability_map --pairs K_q:K_omegaf,K_gamma:K_Vf --n 21 --bounds near_hover
 
-Nominal closed loop: the paper's plant (equations.md section 9: motor lag, the coefficient
+Nominal closed loop: the paper's plant (docs/readings.md, the true plant: motor lag, the coefficient
 mismatch the observers absorb) with no wind and no CoM offset, input limits widened so that
 nothing saturates, a 1 m step on every axis from hover, the exact (non-smooth) controller.
 "Converged": no divergence flag, and the position error norm stays below --tol over the last

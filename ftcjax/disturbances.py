@@ -8,8 +8,8 @@ force, ``Delta_M_e`` as a moment (N m) added to the actuator moments.
 * Drag (Eq. 66): body-frame quadratic drag on the air-relative velocity
   ``v_b = R^T (V - V_w)``: ``Delta_F_w,i = -0.5 rho A_b,i v_b,i |v_b,i|`` (a force, body frame).
 * Centre-of-mass offset (Eq. 67), a moment in the body frame, ``Delta F_M = 0``:
-  ``"literal"`` (default, equations.md A17): the printed matrix, ``[kf P_Cy u_phi, kf P_Cx u_theta, 0]``
-  with the actual (lagged) channel throttles ``A_a u_a`` (A16);
+  ``"literal"`` (default, docs/readings.md, CoM offset): the printed matrix, ``[kf P_Cy u_phi, kf P_Cx u_theta, 0]``
+  with the actual (lagged) channel throttles ``A_a u_a``;
   ``"physical"``: the moment of the thrust about the shifted CoM, ``P_C x (0, 0, T) =
   [kf P_Cy u_t, -kf P_Cx u_t, 0]``.
 """

@@ -11,7 +11,7 @@ import jax.numpy as jnp
 
 from .types import Log
 
-__all__ = ["position_rmse", "rmse_norm", "error_norm", "max_error", "final_error", "max_abs_error",
+__all__ = ["position_rmse", "mse_norm", "rmse_norm", "error_norm", "max_error", "final_error", "max_abs_error",
            "final_abs_error", "steady_abs_error", "sat_fraction", "sat_any_fraction", "sat_excess", "effort",
            "desaturation_time", "settling_time", "summary", "CHANNELS", "tail_count", "cvar"]
 
@@ -36,10 +36,16 @@ def position_rmse(log: Log, t_from=None):
     return jnp.sqrt(_wmean(e * e, _window(log, t_from)))
 
 
+def mse_norm(log: Log, t_from=None):
+    """(...) mean of ||P - P_d||^2 over rows with t >= t_from (``rmse_norm`` squared, with a
+    finite gradient at zero error)."""
+    e = log.pos_error
+    return _wmean(jnp.sum(e * e, -1, keepdims=True), _window(log, t_from))[..., 0]
+
+
 def rmse_norm(log: Log, t_from=None):
     """(...) RMS of ||P - P_d||."""
-    e = log.pos_error
-    return jnp.sqrt(_wmean(jnp.sum(e * e, -1, keepdims=True), _window(log, t_from))[..., 0])
+    return jnp.sqrt(mse_norm(log, t_from))
 
 
 def error_norm(log: Log):

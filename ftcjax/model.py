@@ -2,7 +2,7 @@
 saturation (Eq. 10) and first-order motor lag (Eq. 68), plus the nominal model the controller
 assumes (Eq. 12-14).
 
-Frames (equations.md section 1): earth z down, body FRD (z down), thrust along -z_b. Motor 1
+Frames (docs/readings.md, Frames): earth z down, body FRD (z down), thrust along -z_b. Motor 1
 front-right, 2 front-left, 3 rear-left, 4 rear-right (inferred from A_a).
 """
 
@@ -28,7 +28,7 @@ def A_a(dtype=None):
 
 
 def channels_to_motors(u_ch):
-    """Motor throttles from channel inputs: A_a^-1 = A_a^T / 4 exactly (Eq. 11; hazard H17).
+    """Motor throttles from channel inputs: A_a^-1 = A_a^T / 4 exactly (Eq. 11; exact, docs/readings.md, Allocation).
     Written out (A_a's entries are +-1): a 4 x 4 product per sample would be a library call."""
     t, p, q, r = u_ch[..., 0], u_ch[..., 1], u_ch[..., 2], u_ch[..., 3]
     return 0.25 * jnp.stack([t - p + q + r, t + p + q - r, t + p - q + r, t - p - q - r], -1)
@@ -86,7 +86,7 @@ def plant_derivative(t, x: PlantState, u_sat, plant: PlantParams, dist: Disturba
 
 
 def hover_state(plant: PlantParams, pos_w=None):
-    """Level, at rest, motors at the true hover throttle m g / (4 kf) (equations.md section 10)."""
+    """Level, at rest, motors at the true hover throttle m g / (4 kf) (docs/readings.md, unspecified initial states)."""
     dtype = jnp.asarray(plant.m).dtype
     p = jnp.zeros(3, dtype) if pos_w is None else jnp.asarray(pos_w, dtype)
     return PlantState(pos_w=p, vel_w=jnp.zeros(3, dtype), quat=quat.identity(dtype),

@@ -271,7 +271,7 @@ def norm_pow(x, p):
     """``||x||^p`` over the last axis for p >= 0, with ``0^0 = 1`` and a finite gradient at 0.
 
     Used for the prefactors ``||V_e||^(2/alpha1 - 2)`` of Eq. (30) and (43), whose exponent is 0
-    for the BS variant (alpha1 = 1), where the value must be 1 (hazard H5).
+    for the BS variant (alpha1 = 1), where the value must be 1.
     """
     x = jnp.asarray(x)
     nz, n = _norm_parts(x)
@@ -288,7 +288,7 @@ def safe_div(num, den, floor):
 
 
 def sign_pm(x):
-    """Scalar sign with ``sign(0) := +1`` (anti-unwinding law, Eq. 39; hazard H11). No gradient."""
+    """Scalar sign with ``sign(0) := +1`` (anti-unwinding law, Eq. 39; docs/readings.md). No gradient."""
     x = jnp.asarray(x)
     return jnp.where(x >= 0, jnp.ones_like(x), -jnp.ones_like(x))
 

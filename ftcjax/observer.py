@@ -7,7 +7,7 @@ For ``dx/dt = f(x) + K_u u + d(t)`` with ``||dd/dt|| <= c_d`` the observer
 
 with ``e = x_hat - x`` and the multivariable ``sign(e) = e/||e||``, reaches ``x_hat = x`` and
 ``d_hat = d`` in finite time when ``K_1 > 3 c_d / sqrt(K_2 - c_d)`` and ``K_2 > 2 c_d``
-(Lemma 4, Eq. 17, reading A5). Note ``||dd_hat/dt|| = K_2`` away from e = 0: the estimate slews at
+(Lemma 4, Eq. 17; docs/readings.md). Note ``||dd_hat/dt|| = K_2`` away from e = 0: the estimate slews at
 most ``K_2`` per second.
 
 The observer is an init/update pair of pure functions over ``ObserverState``; ``update`` takes one
@@ -34,7 +34,7 @@ class ObserverState:
 
 
 def observer_init(x0) -> ObserverState:
-    """x_hat(0) = x(0), d_hat(0) = 0 (equations.md section 10)."""
+    """x_hat(0) = x(0), d_hat(0) = 0 (docs/readings.md, unspecified initial states)."""
     return ObserverState(x_hat=x0, d_hat=jnp.zeros_like(x0))
 
 

@@ -2,7 +2,7 @@
 the disturbance settings. All are pytrees whose leaves can be vmapped and differentiated.
 
 The paper's Table 1 (the simulated plant) is missing from its text; ``PlantParams.paper()`` is the
-proposed "true plant" of equations.md section 9, which makes the nominal coefficients a crude
+proposed "true plant" of docs/readings.md (the true plant), which makes the nominal coefficients a crude
 (about +-10 %) approximation as the paper intends.
 """
 
@@ -72,7 +72,7 @@ class PlantParams:
 
     @classmethod
     def paper(cls, dtype=None):
-        """equations.md section 9 plant, with the Section V input limits."""
+        """The proposed true plant (docs/readings.md: Table 1 is missing), with the Section V input limits."""
         return cls(m=_arr(0.55, dtype), g=_arr(9.81, dtype), J=_arr([1.15e-3, 1.55e-3, 2.4e-3], dtype),
                    kf=_arr(5.0, dtype), kq=_arr(0.80, dtype), l1=_arr(0.10, dtype), l2=_arr(0.11, dtype),
                    Tr=_arr(0.05, dtype), u_min=_arr([0.1, -1.0, -1.0, -1.0], dtype),
@@ -174,26 +174,17 @@ class DisturbanceParams:
     gust_amp: jax.Array
     gust_freq: jax.Array
     gust_phase: jax.Array
-    turb_amp: jax.Array = None
-    turb_freq: jax.Array = None
-    turb_phase: jax.Array = None
-    turb_dir: jax.Array = None
+    turb_amp: jax.Array
+    turb_freq: jax.Array
+    turb_phase: jax.Array
+    turb_dir: jax.Array
 
-    def __post_init__(self):
-        # Fill the turbulence defaults only for user construction: pytree unflattening passes
-        # every field, possibly as placeholders that are not arrays (tracers, ``jit(...).lower``'s
-        # argument descriptions), and must not touch them.
-        names = ("turb_amp", "turb_freq", "turb_phase", "turb_dir")
-        if all(getattr(self, n) is not None for n in names):
-            return
-        if not hasattr(self.wind_w, "shape") or not hasattr(self.wind_w, "dtype"):
-            return
-        ref = jnp.asarray(self.wind_w)
-        for name in ("turb_amp", "turb_freq", "turb_phase"):
-            if getattr(self, name) is None:
-                object.__setattr__(self, name, jnp.zeros(ref.shape[:-1] + (0, 3), ref.dtype))
-        if self.turb_dir is None:
-            object.__setattr__(self, "turb_dir", jnp.broadcast_to(jnp.eye(3, dtype=ref.dtype), ref.shape[:-1] + (3, 3)))
+    @staticmethod
+    def no_turbulence(dtype=None):
+        """The turbulence fields of "no turbulence": 0 cosines per axis, identity axes (a dict to
+        pass to the constructor or ``replace``)."""
+        z = jnp.zeros((0, 3), _arr(0.0, dtype).dtype)
+        return dict(turb_amp=z, turb_freq=z, turb_phase=z, turb_dir=jnp.eye(3, dtype=z.dtype))
 
     @classmethod
     def paper(cls, dtype=None):
@@ -202,14 +193,14 @@ class DisturbanceParams:
         z3 = _arr([0.0, 0.0, 0.0], dtype)
         return cls(wind_w=_arr([5.0, 5.0, 0.0], dtype), t_wind=_arr(8.0, dtype), rho=_arr(1.225, dtype),
                    A_b=_arr([0.02, 0.02, 0.04], dtype), P_C=_arr([0.03, 0.03, 0.0], dtype),
-                   gust_amp=z3, gust_freq=z3, gust_phase=z3)
+                   gust_amp=z3, gust_freq=z3, gust_phase=z3, **cls.no_turbulence(dtype))
 
     @classmethod
     def none(cls, dtype=None):
         """No wind, no drag, no CoM offset."""
         z3 = _arr([0.0, 0.0, 0.0], dtype)
         return cls(wind_w=z3, t_wind=_arr(0.0, dtype), rho=_arr(0.0, dtype), A_b=z3, P_C=z3,
-                   gust_amp=z3, gust_freq=z3, gust_phase=z3)
+                   gust_amp=z3, gust_freq=z3, gust_phase=z3, **cls.no_turbulence(dtype))
 
     def validate(self, nb=0):
         for name in ("t_wind", "rho"):
@@ -304,9 +295,9 @@ class Gains(GainsJSON):
     K_Vf, K_gamma, K_omegaf: finite-time filter gains (Eq. 26, 33, 40).
     K_1d, K_2d: velocity-loop observer gains (Eq. 21). K_3d, K_4d: rate-loop observer (Eq. 22).
     K_chit, K_chitf, K_chiM, K_chiMf: anti-windup auxiliary systems (Eq. 30, 43).
-    T_bar: the vertical guard of Eq. (31), m/s^2 (A9: 1 = k_t0 u_t,min).
+    T_bar: the vertical guard of Eq. (31), m/s^2 (docs/readings.md: 1 = k_t0 u_t,min).
     xi_t0, xi_M0 (3,): initial auxiliary states xi_t(0), xi_M(0). xi = 0 is an equilibrium of
-      Eq. (30)/(43) (hazard H9), so the default is 0.01, which lets the anti-windup act.
+      Eq. (30)/(43) (docs/readings.md), so the default is 0.01, which lets the anti-windup act.
     """
 
     alpha1: jax.Array

@@ -88,7 +88,7 @@ def kinematics(q, omega):
 
 
 def normalize(q):
-    """q / |q| (used after every integration step, hazard H15)."""
+    """q / |q| (used after every integration step)."""
     return q / safe_norm(q, keepdims=True)
 
 
@@ -102,7 +102,7 @@ def from_euler(euler, convention: str = "zyx"):
     """Quaternion from Euler angles (roll phi, pitch theta, yaw psi). (..., 3) -> (..., 4).
 
     convention:
-      ``"zyx"`` (default): aerospace yaw-pitch-roll, R = Rz(psi) Ry(theta) Rx(phi) (equations.md A1).
+      ``"zyx"`` (default): aerospace yaw-pitch-roll, R = Rz(psi) Ry(theta) Rx(phi) (docs/readings.md, Euler angles).
       ``"paper"``: Eq. (7) exactly as printed, which equals R = Ry(theta) Rz(psi) Rx(phi).
     """
     if convention not in ("zyx", "paper"):
@@ -114,8 +114,8 @@ def from_euler(euler, convention: str = "zyx"):
     cy, sy = jnp.cos(h[..., 2]), jnp.sin(h[..., 2])
     sgn = 1.0 if convention == "zyx" else -1.0
     return jnp.stack([
-        cp * ct * cy + sgn * sp * st * sy,          # Eq. (7) row 1 (sign: A1)
-        sp * ct * cy - sgn * cp * st * sy,          # Eq. (7) row 2 (sign: A1)
+        cp * ct * cy + sgn * sp * st * sy,          # Eq. (7) row 1 (sign: docs/readings.md)
+        sp * ct * cy - sgn * cp * st * sy,          # Eq. (7) row 2 (sign: docs/readings.md)
         cp * st * cy + sp * ct * sy,                # Eq. (7) row 3
         cp * ct * sy - sp * st * cy,                # Eq. (7) row 4
     ], -1)

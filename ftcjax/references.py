@@ -83,7 +83,7 @@ class Reference:
 
     @classmethod
     def circle(cls, dtype=None):
-        """Experiment (Eq. 70, reading A18): climb at 0.4 m/s^2 for 2 s, hover at -0.8 m until
+        """Experiment (Eq. 70, docs/readings.md): climb at 0.4 m/s^2 for 2 s, hover at -0.8 m until
         6 s, then a 0.75 m-radius circle of period 5 s."""
         return cls(target=jnp.zeros(3, _f(0, dtype).dtype),
                    p=_f([0.2, 2.0, 6.0, 0.75, 5.0, 0.0, 0.0, 0.0], dtype), yaw_rate=_f(0.0, dtype),

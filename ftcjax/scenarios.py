@@ -39,7 +39,7 @@ class Scenario:
     @classmethod
     def case1(cls, dtype=None):
         """Section V Case 1: step to [10, 10, -5] m from rest at the origin, wind step (5, 5, 0)
-        m/s at 8 s with drag, CoM offset (literal Eq. 67), plant of equations.md section 9."""
+        m/s at 8 s with drag, CoM offset (literal Eq. 67), the proposed true plant (docs/readings.md)."""
         plant = PlantParams.paper(dtype)
         return cls(plant=plant, dist=DisturbanceParams.paper(dtype), ref=Reference.step(dtype=dtype),
                    x0=hover_state(plant), coeffs=NominalCoeffs.paper(dtype))

@@ -115,9 +115,9 @@ class SimConfig:
       ``no_aux`` (the paper's law and its variants), ``open_loop``, and the baselines.
     integrator: ``rk4`` (default) or ``euler`` for the plant.
     log_every: record every this many steps (the Log has duration/(dt log_every) + 1 rows).
-    com_model: CoM-offset moment, ``literal`` (Eq. 67 as printed, A17), ``physical`` or ``none``.
+    com_model: CoM-offset moment, ``literal`` (Eq. 67 as printed, docs/readings.md), ``physical`` or ``none``.
     motor_clip: clip motor throttles to [0, 1] (not in the paper).
-    f_chi_t_sign: sign of the cross term of f_chi_t in Eq. (30): +1 printed (A8 default), -1
+    f_chi_t_sign: sign of the cross term of f_chi_t in Eq. (30): +1 printed (default), -1
       proof-consistent.
     sign_eps: smooth surrogate of the observers' sign (Eq. 21-22) for training: 0 = exact.
     aux_eps: smooth surrogate of the anti-windup states' cube root for training (xi solves

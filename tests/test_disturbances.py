@@ -31,6 +31,6 @@ def test_com_moment_literal_and_physical():
     p, d = PlantParams.paper(), DisturbanceParams.paper()
     u = jnp.asarray([1.0, 0.2, -0.1, 0.05])
     np.testing.assert_allclose(com_moment_b(u, p, d, "literal"), [5.0 * 0.03 * 0.2, 5.0 * 0.03 * -0.1, 0.0])
-    # physical: P_C x (0, 0, T) with T = kf u_t (equations.md A17)
+    # physical: P_C x (0, 0, T) with T = kf u_t (docs/readings.md, CoM offset)
     np.testing.assert_allclose(com_moment_b(u, p, d, "physical"), np.cross([0.03, 0.03, 0], [0, 0, 5.0]))
     np.testing.assert_array_equal(com_moment_b(u, p, d, "none"), 0.0)

@@ -29,7 +29,7 @@ def test_allocation_matrix_geometry():
     u = jnp.asarray([1.2, 0.1, -0.2, 0.05])
     np.testing.assert_allclose(motors_to_channels(channels_to_motors(u)), u, atol=1e-15)
     # Independent derivation: rotors at (x_i, y_i) in FRD (1 FR, 2 FL, 3 RL, 4 RR), thrust along
-    # -z_b; the moment r x F = (-y T, x T, 0) must match A_p A_a's signs (equations.md section 1).
+    # -z_b; the moment r x F = (-y T, x T, 0) must match A_p A_a's signs (docs/readings.md, Frames).
     pos = np.array([[1, 1], [1, -1], [-1, -1], [-1, 1]], float)  # (x, y) signs
     for i in range(4):
         Tm = np.zeros(4)

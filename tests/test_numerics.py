@@ -92,7 +92,7 @@ def test_safe_norm_and_unit():
 
 
 def test_norm_pow_zero_exponent_is_one():
-    # Hazard H5: the BS variant has exponent 0, where the value must be 1 even at x = 0.
+    # The BS variant has exponent 0, where the value must be 1 even at x = 0 (docs/readings.md, Numerics).
     assert float(norm_pow(jnp.zeros(3), 0.0)) == 1.0
     assert float(norm_pow(jnp.zeros(3), 2.0 / 9.0)) == 0.0
     g = jax.grad(lambda x: norm_pow(x, 2.0 / 9.0))(jnp.zeros(3))

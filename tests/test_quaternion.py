@@ -80,7 +80,7 @@ def test_from_euler_paper_is_yzx():
     rng = np.random.default_rng(7)
     e = rng.uniform(-np.pi, np.pi, (N, 3))
     q = Q.from_euler(jnp.asarray(e), convention="paper")
-    # Eq. (7) as printed equals R = Ry(theta) Rz(psi) Rx(phi) (equations.md A1)
+    # Eq. (7) as printed equals R = Ry(theta) Rz(psi) Rx(phi) (docs/readings.md, Euler angles)
     r = Rotation.from_euler("YZX", np.stack([e[:, 1], e[:, 2], e[:, 0]], -1))
     _same_rotation(q, _wxyz(r))
     with pytest.raises(ValueError, match="convention"):

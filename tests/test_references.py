@@ -22,7 +22,7 @@ def test_figure8_derivatives(t):
 def test_figure8_take_off_and_switch():
     r = ref_eval(Reference.figure8(), 2.0)
     np.testing.assert_allclose(r.vel[:2], 0.0)
-    # continuity of position at 4 s; the y velocity jumps from 0 to 4 * 4 pi / 12 (equations.md)
+    # continuity of position at 4 s; the y velocity jumps from 0 to 4 * 4 pi / 12 (docs/readings.md, the experiment's circle and Case 2)
     a, b = ref_position(Reference.figure8(), 4.0), ref_position(Reference.figure8(), 4.0 + 1e-9)
     np.testing.assert_allclose(a, b, atol=1e-8)
     np.testing.assert_allclose(ref_eval(Reference.figure8(), 4.0 + 1e-9).vel[1], 4 * 4 * np.pi / 12, rtol=1e-9)

@@ -47,7 +47,9 @@ import ftcjax
 from ftcjax.stability import StabilityBounds
 from ftcjax.types import pytree, static_field
 
-from .loss import LossConfig, batch_loss
+from jax.sharding import PartitionSpec
+
+from .loss import LossConfig, batch_loss, sample_cost, sample_weights
 from .parametrize import Parametrization
 from .settings import TuneSettings
 
@@ -119,6 +121,63 @@ def loss_fn(s: TuneSettings, base):
     cfg = train_config(s)
     lc = LossConfig(s.w_sat, s.w_effort, s.cvar)
     return lambda theta, batch: batch_loss(cfg, par.to_gains(theta), batch, lc)
+
+
+def _per_sample(s: TuneSettings, base, theta, batch, with_grad: bool):
+    """Per-sample costs (and gradients) of the surrogate controller: ``vmap`` of one sample's
+    rollout (its reverse pass costs about what the batch's does), split over the devices by
+    ``shard_map`` when the batch divides evenly. Returns (J (B,), ok (B,), rmse (B,)[, G (B, n)])."""
+    par = parametrization(s, base)
+    cfg = train_config(s)
+    lc = LossConfig(s.w_sat, s.w_effort, s.cvar)
+
+    def one(th, sc):
+        J, ok, rmse = sample_cost(cfg, par.to_gains(th), sc, lc)
+        return J, (ok, rmse)
+
+    if not with_grad:
+        fn = one
+    elif s.grad_mode == "reverse":
+        fn = jax.value_and_grad(one, has_aux=True)
+    else:
+        def fn(th, sc):
+            val = one(th, sc)
+            return val, jax.jacfwd(lambda t: one(t, sc)[0])(th)
+    local = jax.vmap(fn, in_axes=(None, 0))
+    n_dev = jax.device_count()
+    if n_dev > 1 and ftcjax.batch_size(batch) % n_dev == 0:
+        spec = PartitionSpec("samples")
+        local = jax.shard_map(local, mesh=ftcjax.sample_mesh(), in_specs=(PartitionSpec(), spec), out_specs=spec,
+                              check_vma=False)
+    out = local(theta, batch)
+    if with_grad:
+        (J, (ok, rmse)), G = out
+        return J, ok, rmse, G
+    J, (ok, rmse) = out
+    return J, ok, rmse
+
+
+def _aggregate(s: TuneSettings, J, ok, G=None):
+    """The loss w . J (mean or CVaR over the samples that did not diverge) and, with per-sample
+    gradients G, the exact gradient w . G and the robust one: each sample's gradient clipped to
+    ``sample_clip`` x the median norm of the weighted samples' (0: no clip), so that one sample
+    whose closed loop is chaotic (gradient 1e5 where the others' are ~10) cannot steer the step."""
+    lc = LossConfig(s.w_sat, s.w_effort, s.cvar)
+    J = jnp.where(ok, J, 0.0)
+    w = sample_weights(J, ok, lc)
+    loss = jnp.sum(w * J)
+    if G is None:
+        return loss
+    G = jnp.where(ok[:, None] & jnp.isfinite(G), G, 0.0)
+    exact = w @ G
+    norms = jnp.linalg.norm(G, axis=1)
+    if s.sample_clip > 0:
+        med = jnp.nanmedian(jnp.where(w > 0, norms, jnp.nan))
+        scale = jnp.minimum(1.0, s.sample_clip * med / jnp.maximum(norms, 1e-300))
+    else:
+        scale = jnp.ones_like(norms)
+    robust = (w * scale) @ G
+    return loss, exact, robust, jnp.sum((w > 0) & (scale < 1.0))
 
 
 def _optimizer(s: TuneSettings):
@@ -290,27 +349,29 @@ def _advance(state, theta, opt, loss, finite, cinfo, key=None, evals=1):
 
 @jax.jit
 def step(state: TuneState, batch):
-    """One Adam step with the projection; returns (state, info). info: loss (at the old theta),
-    rmse, n_diverged, grad_norm, finite (a non-finite gradient skips the step), smallest (the least
-    constraint at the new theta), projected, proj_dist, proj_iters, refused."""
+    """One Adam step with the projection and the descent check; returns (state, info). info: loss
+    (at the old theta), rmse, n_diverged, grad_norm (of the exact gradient), robust_grad_norm and
+    clipped_samples (the per-sample clip), finite (a non-finite gradient skips the step),
+    smallest (the least constraint at the new theta), projected, proj_dist, proj_iters, refused,
+    rejected, backtracks, new_loss."""
     s = state.settings
-    f = loss_fn(s, state.base)
-    if s.grad_mode == "reverse":
-        (loss, aux), grad = jax.value_and_grad(f, has_aux=True)(state.theta, batch)
-    else:
-        loss, aux = f(state.theta, batch)
-        grad = jax.jacfwd(lambda th: f(th, batch)[0])(state.theta)
-    finite = jnp.all(jnp.isfinite(grad)) & jnp.isfinite(loss)
+    J, ok, rmse, G = _per_sample(s, state.base, state.theta, batch, True)
+    loss, exact, grad, n_clipped = _aggregate(s, J, ok, G)
+    # any non-finite gradient of a sample that counts makes the step non-finite (skipped, counted)
+    finite = jnp.all(jnp.isfinite(G) | ~ok[:, None]) & jnp.isfinite(loss)
     safe = jnp.where(finite, grad, jnp.zeros_like(grad))
     updates, opt_new = _optimizer(s).update(safe, state.opt, state.theta)
     cand = jnp.where(finite, state.theta + updates, state.theta)
     opt_new = jax.tree_util.tree_map(lambda a, b: jnp.where(finite, a, b), opt_new, state.opt)
     theta, opt, cinfo = _constrain(s, state.base, state.theta, cand, state.opt, opt_new, state.smallest)
     if s.descent_steps > 0:
+        f = lambda th, b: (_aggregate(s, *_per_sample(s, state.base, th, b, False)[:2]), None)  # noqa: E731
         theta, opt, cinfo = _descend(s, state.base, f, batch, state.theta, state.opt, theta, opt, cinfo, loss)
     new = _advance(state, theta, opt, loss, finite, cinfo)
     cinfo.pop("smallest_old")
-    info = dict(loss=loss, rmse=aux["rmse"], n_diverged=aux["n_diverged"], grad_norm=jnp.linalg.norm(grad),
+    n_ok = jnp.maximum(jnp.sum(ok), 1)
+    info = dict(loss=loss, rmse=jnp.sum(jnp.where(ok, rmse, 0.0)) / n_ok, n_diverged=jnp.sum(~ok),
+                grad_norm=jnp.linalg.norm(exact), robust_grad_norm=jnp.linalg.norm(grad), clipped_samples=n_clipped,
                 finite=finite, **cinfo)
     return new, info
 

@@ -25,7 +25,7 @@ import jax.numpy as jnp
 
 import ftcjax
 
-__all__ = ["LossConfig", "per_sample_cost", "batch_loss"]
+__all__ = ["LossConfig", "per_sample_cost", "sample_weights", "sample_cost", "batch_loss"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -43,17 +43,40 @@ class LossConfig:
 
 
 def per_sample_cost(log, scenarios, dt_log, lc: LossConfig):
-    """(B,) cost J of each sample of a batched Log (see module docstring) and its parts."""
-    e2 = jnp.sum(log.pos_error ** 2, -1)                                   # (B, n)
-    lo, hi = scenarios.plant.u_min[:, None, :], scenarios.plant.u_max[:, None, :]
-    mid, half = 0.5 * (hi + lo), 0.5 * (hi - lo)
-    excess = jax.nn.relu(jnp.abs(log.u_cmd - mid) - half)
-    hover = jnp.concatenate([scenarios.plant.hover_throttle[:, None],
-                             jnp.zeros_like(scenarios.plant.u_min[:, 1:])], -1)[:, None, :]
-    track = jnp.sum(e2, -1) * dt_log
-    sat = jnp.sum(excess ** 2, (-1, -2)) * dt_log
-    effort = jnp.sum((log.u_cmd - hover) ** 2, (-1, -2)) * dt_log
+    """(B,) cost J of each sample of a batched Log (see module docstring) and its parts, from
+    ``ftcjax.metrics``: each time integral is the metric's time-mean times the logged span
+    (rows x dt_log)."""
+    span = log.t.shape[-1] * dt_log
+    hover = jnp.stack([scenarios.plant.hover_throttle] + [jnp.zeros_like(scenarios.plant.hover_throttle)] * 3, -1)
+    track = ftcjax.metrics.mse_norm(log) * span
+    sat = ftcjax.metrics.sat_excess(log, scenarios.plant.u_min, scenarios.plant.u_max) * span
+    effort = ftcjax.metrics.effort(log, hover, commanded=True) * span
     return track + lc.w_sat * sat + lc.w_effort * effort, dict(track=track, sat=sat, effort=effort)
+
+
+def sample_weights(J, ok, lc: LossConfig):
+    """(B,) weights w with loss = w . J: 1/n over the samples that did not diverge, or 1/k on the
+    k = tail_count(n, cvar) largest of them (CVaR). Piecewise constant in J, so the loss's gradient
+    is w . (per-sample gradients)."""
+    n_ok = jnp.maximum(jnp.sum(ok), 1)
+    if lc.cvar is None:
+        return jnp.where(ok, 1.0, 0.0) / n_ok
+    B = J.shape[0]
+    k = ftcjax.metrics.tail_count(B, lc.cvar)
+    Jm = jnp.where(ok, J, -jnp.inf)
+    thresh = jax.lax.top_k(Jm, k)[0][-1]
+    top = ok & (Jm >= thresh)
+    return jnp.where(top, 1.0, 0.0) / jnp.maximum(jnp.sum(top), 1)
+
+
+def sample_cost(cfg, gains, scenario, lc: LossConfig = LossConfig()):
+    """One sample's (J, ok (not diverged), RMSE): a single rollout (``ftcjax.rollout``), so that
+    it can be vmapped together with its gradient (per-sample gradients at the cost of one batch
+    reverse pass)."""
+    log = ftcjax.rollout(cfg, gains, scenario)
+    add = lambda tree: jax.tree_util.tree_map(lambda x: x[None], tree)  # noqa: E731
+    J, _ = per_sample_cost(add(log), add(scenario), cfg.dt * cfg.log_every, lc)
+    return J[0], ~log.diverged, ftcjax.metrics.rmse_norm(log)
 
 
 def batch_loss(cfg, gains, scenarios, lc: LossConfig = LossConfig()):
@@ -66,12 +89,9 @@ def batch_loss(cfg, gains, scenarios, lc: LossConfig = LossConfig()):
     J, parts = per_sample_cost(log, scenarios, cfg.dt * cfg.log_every, lc)
     ok = ~log.diverged
     J = jnp.where(ok, J, 0.0)
+    w = sample_weights(J, ok, lc)
+    loss = jnp.sum(w * J)
     n_ok = jnp.maximum(jnp.sum(ok), 1)
-    if lc.cvar is None:
-        loss = jnp.sum(J) / n_ok
-    else:
-        # CVaR over the samples that did not diverge (a diverged sample's J is masked to 0 < any J)
-        loss = ftcjax.metrics.cvar(jnp.where(ok, J, 0.0), lc.cvar)
     rmse = ftcjax.metrics.rmse_norm(log)
     aux = dict(n_diverged=jnp.sum(~ok), track=jnp.sum(jnp.where(ok, parts["track"], 0.0)) / n_ok,
                rmse=jnp.sum(jnp.where(ok, rmse, 0.0)) / n_ok)

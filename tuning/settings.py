@@ -36,6 +36,8 @@ class TuneSettings:
     projection_iters: Gauss-Newton steps of the projection onto {constraints >= floor}.
     descent_steps, descent_tol: monotone descent: a step is halved up to ``descent_steps - 1`` times
       until the training loss rises by at most ``descent_tol`` (relative), else rejected (0: off).
+    sample_clip: each training sample's gradient is clipped to this multiple of the median
+      per-sample gradient norm before they are averaged (0: off, the exact gradient).
     method: ``adam`` (reverse- or forward-mode gradients, ``grad_mode``) or ``es`` (antithetic
       evolution strategy, perturbation ``es_sigma`` in theta).
     float32: train in float32 (default float64). gains: starting gains file (default: the
@@ -66,6 +68,7 @@ class TuneSettings:
     projection_iters: int = 8
     descent_steps: int = 5
     descent_tol: float = 5e-3
+    sample_clip: float = 5.0
     method: str = "adam"
     grad_mode: str = "reverse"
     population: int = 8
@@ -92,7 +95,7 @@ class TuneSettings:
         for name in ("lr", "clip", "duration", "dt", "val_dt", "es_sigma"):
             v = getattr(self, name)
             need(isinstance(v, (int, float)) and math.isfinite(v) and v > 0, name, "a finite number > 0")
-        for name in ("sign_eps", "aux_eps", "aux_grad_clip", "w_sat", "w_effort", "descent_tol"):
+        for name in ("sign_eps", "aux_eps", "aux_grad_clip", "w_sat", "w_effort", "descent_tol", "sample_clip"):
             v = getattr(self, name)
             need(isinstance(v, (int, float)) and math.isfinite(v) and v >= 0, name, "a finite number >= 0")
         need(0 <= self.margin_floor < 1, "margin_floor", "in [0, 1)")

@@ -57,6 +57,7 @@ _HELP = dict(
     projection_iters="Gauss-Newton steps of the projection (default 8)",
     descent_steps="monotone descent: halvings tried before a step that raises the loss is rejected (0: off; default 5)",
     descent_tol="relative rise of the training loss a step may cause (default 5e-3)",
+    sample_clip="clip each sample's gradient to this multiple of the median per-sample norm (0: off; default 5)",
     method="adam (gradients) or es (evolution strategy, same rollout budget)",
     grad_mode="reverse (default) or forward-mode gradients", population="ES population, even (default 8)",
     es_sigma="ES perturbation in log-gain (default 0.1)", float32="train in float32 (default float64)",

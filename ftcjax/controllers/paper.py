@@ -88,7 +88,7 @@ def exponents(alpha1):
 @jax.custom_jvp
 def safe_cbrt(x):
     """Real cube root (sign kept). Its derivative 1/(3 cbrt(x)^2) is infinite at x = 0 (hazard
-    H4) and overflows long before: the auxiliary states converge to 0 in finite time, so
+    docs/readings.md, Numerics) and overflows long before: the auxiliary states converge to 0 in finite time, so
     cbrt(x) reaches 1e-160 (float64) or 1e-20 (float32), where cbrt(x)^2 underflows and the
     reverse pass multiplies inf by the zero cotangents of the unsaturated loop (NaN). The
     derivative is therefore replaced by 0 where |cbrt(x)| < eps^1.5 (3e-24 in float64, 4e-11 in
@@ -207,7 +207,7 @@ def paper_step(cfg, gains: Gains, info: ControllerInfo, cs: PaperState, x: Plant
     if use_aux:
         pV = norm_pow(V_e, 2.0 / a1 - 2.0)
         f_chit = (cfg.f_chi_t_sign * pV * dot_last(V_e, R3d) * U_t1
-                  + sig(jnp.abs(U_t1), 1.0 + a1))                           # Eq. (30), A8
+                  + sig(jnp.abs(U_t1), 1.0 + a1))                           # Eq. (30), sign: docs/readings.md
         dchi_t = (-gains.K_chit * sig(xi_t, a1 + 2.0) - gains.K_chitf * f_chit * xi_t
                   + sig(U_t1, a1) * xi_t * xi_t)                           # Eq. (30)
         pw = norm_pow(omega_e, 2.0 / a1 - 2.0)

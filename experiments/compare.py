@@ -1,0 +1,273 @@
+"""Controllers side by side on the same held-out sampled scenarios, with paired bootstrap intervals.
+
+    python -m experiments.compare --gains proposed=docs/tuned/proposed.json,se3=docs/tuned/se3.json \
+        --with-defaults --samples 4096 --out results/compare
+    python -m experiments.compare --entries paper=proposed,tuned=proposed:docs/tuned_gains_case2.json
+
+Entries: ``--entries LABEL=CONTROLLER[:GAINS.json],...`` and/or ``--gains CONTROLLER=FILE,...``
+(label = the controller), plus ``--with-defaults`` (each controller named there also with its
+default gains, label ``CONTROLLER(default)``). Every entry flies the same samples: for each
+scenario of ``--scenarios`` (case2, case1, circle, slalom, or a waypoint FILE.json), samples
+0..N-1 of the sampler (``ScenarioRanges.paper()``, seed ``--seed``, default 2: training uses 0 and
+validation 1) around that base, the exact controller at ``--dt``. ``--samples`` for the first
+scenario, ``--samples-other`` for the rest.
+
+Per entry and scenario: RMSE mean / p50 / p95 / p99, CVaR95 (mean of the worst 5 %), success rate
+(no divergence, final error < ``--tol``), the fraction of time any input saturates, effort
+(time-mean ||u - u_hover||^2). For every pair of entries the **paired** differences (the same
+sample for both) of mean RMSE, p95, CVaR95 and success rate, with percentile-bootstrap 95 %
+intervals (``--boot`` resamples of the samples); a ranking is claimed only where the interval
+excludes 0. RMSE differences use the samples neither entry diverged on (the count is reported).
+
+Writes DIR/comparison.json, DIR/comparison.md (the tables) and DIR/comparison.png (RMSE
+distributions per scenario and entry).
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import os
+import sys
+import time
+
+from experiments.common import Progress, prepare_out, scenario_help, setup_precision, write_json
+
+DURATION = {"case1": 20.0, "case2": 20.0, "circle": 26.0, "slalom": 20.0}
+STATS = ("mean", "p50", "p95", "p99", "cvar95")
+
+
+def parse_entries(p, entries, gains, defaults):
+    """[(label, controller, gains file or None)] from the three flags, every label unique."""
+    out = []
+    for item in filter(None, (entries or "").split(",")):
+        if "=" not in item:
+            p.error(f"--entries: {item!r} is not LABEL=CONTROLLER[:FILE]")
+        label, rhs = item.split("=", 1)
+        ctrl, _, path = rhs.partition(":")
+        out.append((label, ctrl, path or None))
+    for item in filter(None, (gains or "").split(",")):
+        if "=" not in item:
+            p.error(f"--gains: {item!r} is not CONTROLLER=FILE")
+        ctrl, path = item.split("=", 1)
+        out.append((ctrl, ctrl, path))
+    for ctrl in filter(None, (defaults or "").split(",")):
+        out.append((f"{ctrl}(default)", ctrl, None))
+    labels = [e[0] for e in out]
+    if not out:
+        p.error("give at least one entry (--entries, --gains or --with-defaults)")
+    dup = sorted({x for x in labels if labels.count(x) > 1})
+    if dup:
+        p.error(f"entry labels must be unique, repeated: {dup}")
+    return out
+
+
+def bootstrap_paired(a, b, stat, n_boot=2000, seed=0, level=0.95):
+    """Paired percentile bootstrap of stat(a) - stat(b) (a, b: per-sample values of the same
+    samples): (estimate, low, high). The same resampled indices are used for a and b."""
+    import numpy as np
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    if a.shape != b.shape or a.ndim != 1 or a.size == 0:
+        raise ValueError(f"paired samples must be equal-length 1-D arrays, got {a.shape} and {b.shape}")
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, a.size, size=(n_boot, a.size))
+    d = np.array([stat(a[i]) - stat(b[i]) for i in idx])
+    q = (1 - level) / 2
+    return float(stat(a) - stat(b)), float(np.quantile(d, q)), float(np.quantile(d, 1 - q))
+
+
+def _stat_fns():
+    import numpy as np
+    from ftcjax import metrics as M
+    return {"mean": np.mean, "p50": lambda v: np.percentile(v, 50), "p95": lambda v: np.percentile(v, 95),
+            "p99": lambda v: np.percentile(v, 99), "cvar95": lambda v: float(M.cvar(np.asarray(v), 0.95))}
+
+
+def summarise(res):
+    """Per-entry statistics of one sweep (numpy per-sample arrays)."""
+    import numpy as np
+    f = _stat_fns()
+    ok = ~res.metrics["diverged"]
+    r = res.metrics["rmse"][ok]
+    out = {f"rmse_{k}": (float(fn(r)) if r.size else None) for k, fn in f.items()}
+    out.update(success_rate=float(np.mean(res.success)), n=int(ok.size), n_diverged=int((~ok).sum()),
+               sat_any_fraction=float(np.mean(res.metrics["sat_any_fraction"][ok])) if ok.any() else None,
+               effort=float(np.mean(res.metrics["effort"][ok])) if ok.any() else None)
+    return out
+
+
+def paired(ra, rb, n_boot, seed):
+    """Paired differences a - b of one scenario: mean / p95 / CVaR95 RMSE and success rate."""
+    import numpy as np
+    f = _stat_fns()
+    both = ~(ra.metrics["diverged"] | rb.metrics["diverged"])
+    out = dict(n_paired=int(both.sum()), n_excluded=int((~both).sum()))
+    if both.any():
+        for k in ("mean", "p95", "cvar95"):
+            est, lo, hi = bootstrap_paired(ra.metrics["rmse"][both], rb.metrics["rmse"][both], f[k], n_boot, seed)
+            out[f"rmse_{k}"] = dict(diff=est, ci95=[lo, hi], excludes_0=bool(lo > 0 or hi < 0))
+    est, lo, hi = bootstrap_paired(ra.success.astype(float), rb.success.astype(float), np.mean, n_boot, seed)
+    out["success_rate"] = dict(diff=est, ci95=[lo, hi], excludes_0=bool(lo > 0 or hi < 0))
+    return out
+
+
+def verdict(d, la, lb):
+    """One sentence for a pair's mean-RMSE difference (a - b)."""
+    m = d.get("rmse_mean")
+    if m is None:
+        return f"{la} vs {lb}: no paired samples"
+    lo, hi = m["ci95"]
+    if not m["excludes_0"]:
+        return f"{la} vs {lb}: no ranking (mean RMSE difference {m['diff']:+.4f} m, 95 % CI [{lo:+.4f}, {hi:+.4f}])"
+    better = la if m["diff"] < 0 else lb
+    return (f"{better} is better: mean RMSE {la} - {lb} = {m['diff']:+.4f} m (95 % CI [{lo:+.4f}, {hi:+.4f}])")
+
+
+def tables(comp):
+    lines = []
+    for sc, block in comp["scenarios"].items():
+        lines += [f"### {sc} ({block['n']} samples, {block['duration']:g} s, dt {comp['settings']['dt']:g} s)", "",
+                  "| entry | RMSE mean (m) | p50 | p95 | p99 | CVaR95 | success | diverged | any input saturated | effort |",
+                  "|---|---|---|---|---|---|---|---|---|---|"]
+        for label, s in block["entries"].items():
+            g = lambda k: "-" if s[k] is None else f"{s[k]:.4f}"  # noqa: E731
+            sat = "-" if s["sat_any_fraction"] is None else f"{100 * s['sat_any_fraction']:.1f} %"
+            lines.append(f"| {label} | {g('rmse_mean')} | {g('rmse_p50')} | {g('rmse_p95')} | {g('rmse_p99')} | "
+                         f"{g('rmse_cvar95')} | {100 * s['success_rate']:.1f} % | {s['n_diverged']} | {sat} | "
+                         f"{g('effort')} |")
+        lines += ["", "| pair (a - b) | mean RMSE diff (95 % CI) | p95 diff (95 % CI) | CVaR95 diff (95 % CI) | success diff (95 % CI) |",
+                  "|---|---|---|---|---|"]
+        for key, d in block["pairs"].items():
+            def c(k):
+                if k not in d:
+                    return "-"
+                x = d[k]
+                txt = f"{x['diff']:+.4f} [{x['ci95'][0]:+.4f}, {x['ci95'][1]:+.4f}]"
+                return f"**{txt}**" if x["excludes_0"] else txt
+            lines.append(f"| {key} | {c('rmse_mean')} | {c('rmse_p95')} | {c('rmse_cvar95')} | {c('success_rate')} |")
+        lines += ["", "Bold: the 95 % interval excludes 0 (a ranking is claimed only there).", ""]
+    return "\n".join(lines)
+
+
+def figure(results, comp, path):
+    import numpy as np
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    scs = list(results)
+    fig, axs = plt.subplots(1, len(scs), figsize=(4.8 * len(scs), 4.4), squeeze=False)
+    for ax, sc in zip(axs[0], scs):
+        labels = list(results[sc])
+        data = [results[sc][l].metrics["rmse"][~results[sc][l].metrics["diverged"]] for l in labels]
+        ax.boxplot([d if d.size else np.zeros(1) for d in data], whis=(5, 95), showfliers=False)
+        ax.scatter(range(1, len(labels) + 1), [float(np.mean(d)) if d.size else np.nan for d in data], marker="D",
+                   color="C3", zorder=3, label="mean")
+        ax.set_xticks(range(1, len(labels) + 1), labels, rotation=40, ha="right", fontsize=8)
+        ax.set_yscale("log"), ax.set_ylabel("RMSE of ||P - P_d|| (m)")
+        ax.set_title(f"{sc}: {comp['scenarios'][sc]['n']} samples (box 25-75 %, whiskers 5-95 %)", fontsize=9)
+    axs[0, 0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter,
+                                epilog=__doc__.split("\n\n", 1)[1])
+    p.add_argument("--out", default="results/compare", help="output folder (default results/compare)")
+    p.add_argument("--entries", default=None, help="LABEL=CONTROLLER[:GAINS.json],...")
+    p.add_argument("--gains", default=None, help="CONTROLLER=GAINS.json,... (label = the controller)")
+    p.add_argument("--with-defaults", default=None, metavar="CONTROLLERS",
+                   help="also these controllers with their default gains, label CONTROLLER(default)")
+    p.add_argument("--scenarios", default="case2,case1,circle,slalom",
+                   help="comma-separated; " + scenario_help() + " (default case2,case1,circle,slalom)")
+    p.add_argument("--samples", type=int, default=4096, help="samples of the first scenario (default 4096)")
+    p.add_argument("--samples-other", type=int, default=None, help="samples of the others (default --samples)")
+    p.add_argument("--seed", type=int, default=2, help="sampler seed (default 2; training 0, validation 1)")
+    p.add_argument("--dt", type=float, default=1e-3, help="step, s (default 1e-3)")
+    p.add_argument("--duration", type=float, default=None, help="seconds for every scenario (default: 20, circle 26)")
+    p.add_argument("--log-every", type=int, default=100, help="log decimation (default 100)")
+    p.add_argument("--chunk", type=int, default=2048, help="samples per rollout call (default 2048)")
+    p.add_argument("--tol", type=float, default=0.5, help="success: final error below this, m (default 0.5)")
+    p.add_argument("--boot", type=int, default=2000, help="bootstrap resamples (default 2000)")
+    p.add_argument("--float32", action="store_true", help="float32 (default float64)")
+    args = p.parse_args(argv)
+    entries = parse_entries(p, args.entries, args.gains, args.with_defaults)
+    for name in ("samples", "chunk", "log_every", "boot"):
+        if getattr(args, name) < 1:
+            p.error(f"--{name.replace('_', '-')} must be >= 1")
+    if args.samples_other is not None and args.samples_other < 1:
+        p.error("--samples-other must be >= 1")
+    if args.seed < 0 or not 0 < args.dt <= 0.01 or not args.tol > 0:
+        p.error("--seed must be >= 0, --dt in (0, 0.01] s, --tol > 0")
+    scen = [s for s in args.scenarios.split(",") if s]
+    if not scen:
+        p.error("--scenarios: give at least one")
+    prepare_out(p, args.out, files=("comparison.json", "comparison.md", "comparison.png"))
+    dtype = setup_precision(args)
+    import jax
+    import ftcjax
+    from ftcjax import sweep
+    from ftcjax.devices import device_summary
+    from ftcjax.sampling import ScenarioRanges
+    from experiments.common import scenario_from_arg
+
+    gains = {}
+    for label, ctrl, path in entries:                      # every input read before computing
+        if ctrl not in ftcjax.CONTROLLERS:
+            p.error(f"entry {label}: unknown controller {ctrl!r}; valid: {', '.join(sorted(ftcjax.CONTROLLERS))}")
+        spec = ftcjax.get_controller(ctrl)
+        try:
+            gains[label] = spec.gains_cls.from_json(path, dtype) if path else spec.default_gains(dtype)
+        except FileNotFoundError:
+            p.error(f"entry {label}: {path}: no such file")
+        except (OSError, ValueError, TypeError) as e:
+            p.error(f"entry {label}: {e}")
+    bases = {s: scenario_from_arg(p, s, dtype) for s in scen}
+    durations = {s: args.duration or DURATION.get(s, 20.0) for s in scen}
+    cfgs = {}
+    for s in scen:
+        for label, ctrl, _ in entries:
+            try:
+                cfgs[s, label] = ftcjax.simulate.validate_config(ftcjax.SimConfig(
+                    dt=args.dt, duration=durations[s], log_every=args.log_every, controller=ctrl))
+            except ValueError as e:
+                p.error(str(e).replace("SimConfig.", "--").replace("log_every", "log-every"))
+    ranges = ScenarioRanges.paper()
+    comp = dict(settings=dict(vars(args), precision="float32" if args.float32 else "float64",
+                              entries=[dict(label=l, controller=c, gains_file=f) for l, c, f in entries],
+                              ranges_note="ScenarioRanges.paper() around each base scenario", **device_summary()),
+                scenarios={})
+    results = {}
+    t0 = time.time()
+    for i, s in enumerate(scen):
+        n = args.samples if i == 0 or args.samples_other is None else args.samples_other
+        results[s] = {}
+        prog = Progress(n * len(entries), f"{s:>8}")
+        for label, ctrl, _ in entries:
+            done0 = prog.n
+            results[s][label] = sweep.run_sweep(cfgs[s, label], gains[label], n, args.seed, bases[s], ranges,
+                                                chunk=args.chunk, success_tol=args.tol,
+                                                progress=lambda d, tot, note, d0=done0: prog.update(d0 + d - prog.n, note))
+        block = dict(n=n, duration=durations[s], entries={l: summarise(r) for l, r in results[s].items()}, pairs={},
+                     verdicts=[])
+        for (la, ra), (lb, rb) in itertools.combinations(results[s].items(), 2):
+            d = paired(ra, rb, args.boot, args.seed)
+            block["pairs"][f"{la} - {lb}"] = d
+            block["verdicts"].append(verdict(d, la, lb))
+        comp["scenarios"][s] = block
+        for v in block["verdicts"]:
+            print(f"  {s}: {v}")
+    comp["wall_s"] = time.time() - t0
+    write_json(os.path.join(args.out, "comparison.json"), comp)
+    with open(os.path.join(args.out, "comparison.md"), "w") as fh:
+        fh.write(tables(comp))
+    figure(results, comp, os.path.join(args.out, "comparison.png"))
+    print(tables(comp))
+    print(f"wrote {args.out}/comparison.json, comparison.md, comparison.png ({comp['wall_s']:.0f} s, "
+          f"{jax.device_count()} devices)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
