@@ -45,6 +45,19 @@ def parse(argv=None):
     p.add_argument("--no-turbulence", action="store_true", help="sample without Dryden turbulence")
     p.add_argument("--n-turb", type=int, default=None,
                    help="cosines per axis of the Dryden synthesis, 0..512 (default: ScenarioRanges.paper(), 16)")
+    p.add_argument("--sensor-noise", type=float, default=0.0,
+                   help="sensor noise and bias at this multiple of ScenarioRanges.sensing()'s typical "
+                        "motion-capture + IMU level (default 0: the controller sees the true state)")
+    p.add_argument("--delay", type=int, default=0, help="sensor delay up to this many whole steps (default 0)")
+    p.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                   help="run as one of several processes (jax.distributed): process 0's address; give "
+                        "--num-processes and --process-id too. Every process runs the same command; process 0 "
+                        "writes the results")
+    p.add_argument("--num-processes", type=int, default=1, help="processes in a multi-process run (default 1)")
+    p.add_argument("--process-id", type=int, default=0, help="this process's id, 0 .. --num-processes - 1")
+    p.add_argument("--faults", type=float, default=0.0,
+                   help="probability that a sample loses effectiveness on one motor (uniform 0.5-1 from an "
+                        "onset in 5-15 s; default 0)")
     args = p.parse_args(argv)
     if args.resume:
         folder = args.resume
@@ -67,6 +80,10 @@ def parse(argv=None):
         p.error("--seed must be >= 0")
     if args.n_turb is not None and not 0 <= args.n_turb <= 512:
         p.error("--n-turb must be in 0..512")
+    if args.coordinator and not (args.num_processes >= 1 and 0 <= args.process_id < args.num_processes):
+        p.error("--process-id must be in 0 .. --num-processes - 1")
+    if not args.sensor_noise >= 0 or not 0 <= args.delay <= 1000 or not 0 <= args.faults <= 1:
+        p.error("--sensor-noise must be >= 0, --delay in 0..1000 steps, --faults in [0, 1]")
     if not (0 < args.dt <= 0.01):
         p.error("--dt must be in (0, 0.01] s")
     if not args.tol > 0:
@@ -86,8 +103,13 @@ def _stats_line(name, stats, wall=None, sps=None):
 
 def main(argv=None):
     p, args, names = parse(argv)
-    prepare_out(p, args.out, files=("summary.json", "samples.npz", "settings.json"))
+    writer = args.process_id == 0
+    if writer:
+        prepare_out(p, args.out, files=("summary.json", "samples.npz", "settings.json"))
     dtype = setup_precision(args)
+    if args.coordinator:
+        from ftcjax.devices import init_multihost
+        init_multihost(args.coordinator, args.num_processes, args.process_id)
     import dataclasses
     import jax
     import numpy as np
@@ -101,14 +123,17 @@ def main(argv=None):
         p.error(f"--controllers: unknown {bad}; valid: {', '.join(sorted(ftcjax.CONTROLLERS))}")
     gains_of = resolve_gains(p, args.gains, names, dtype)          # every input read before computing
     base = scenario_from_arg(p, args.scenario, dtype)
-    ranges = ScenarioRanges.paper()
+    ranges = ScenarioRanges.sensing(args.sensor_noise, delay=(0, args.delay)) \
+        if (args.sensor_noise > 0 or args.delay > 0) else ScenarioRanges.paper()
+    if args.faults > 0:
+        ranges = dataclasses.replace(ranges, fault_prob=args.faults)
     if args.n_turb is not None:
         ranges = dataclasses.replace(ranges, n_turb=args.n_turb)
     if args.no_turbulence:
         ranges = dataclasses.replace(ranges, n_turb=0)
     cfgs = {c: sim_config(p, args, controller=c) for c in names}
-    settings = {k: v for k, v in vars(args).items() if k != "resume"}
-    if not args.resume:
+    settings = {k: v for k, v in vars(args).items() if k not in ("resume", "coordinator", "process_id")}
+    if not args.resume and writer:
         write_json(os.path.join(args.out, "settings.json"), dict(settings=settings))
     summary = {"complete": False, "settings": dict(settings, precision="float32" if args.float32 else "float64",
                                                    ranges=dataclasses.asdict(ranges), **device_summary()),
@@ -131,7 +156,7 @@ def main(argv=None):
             summary["controllers"][name] = stats
             results[name] = res
             print(_stats_line(name, stats, res.info["wall_s"], res.info["samples_per_s"]), flush=True)
-            _save_worst(args, name, res, cfg, gains, base, ranges, np, sweep)
+            _save_worst(args, name, res, cfg, gains, base, ranges, np, sweep, writer)
         current = None
     except KeyboardInterrupt:
         sys.stderr.write("\ninterrupted: writing the partial summary of the finished chunks\n")
@@ -143,11 +168,14 @@ def main(argv=None):
                 stats.update(complete=False, n_done=part.info["n_done"])
                 summary["controllers"][current] = stats
         summary["complete"] = current is None and len(results) == len(names)
-        write_json(os.path.join(args.out, "summary.json"), summary)
+        if writer:
+            write_json(os.path.join(args.out, "summary.json"), summary)
     if not summary["complete"]:
         print(f"wrote the partial {args.out}/summary.json (complete: false); continue with "
               f"python -m experiments.monte_carlo --resume {args.out}")
         return 130
+    if not writer:
+        return 0
     np.savez_compressed(os.path.join(args.out, "samples.npz"), param_names=np.asarray(PARAM_NAMES),
                         params=results[names[0]].params,
                         **{f"{c}_{k}": v for c, r in results.items() for k, v in r.metrics.items()},
@@ -157,12 +185,14 @@ def main(argv=None):
     return 0
 
 
-def _save_worst(args, name, res, cfg, gains, base, ranges, np, sweep):
+def _save_worst(args, name, res, cfg, gains, base, ranges, np, sweep, writer=True):
     worst, quant = list(res.worst(args.keep_worst)), res.quantile_samples()
     idx = worst + list(quant.values())
     if not idx:
         return
-    logs = sweep.resimulate(cfg, gains, idx, args.seed, base, ranges)
+    logs = sweep.resimulate(cfg, gains, idx, args.seed, base, ranges)     # every process (collectives)
+    if not writer:
+        return
     np.savez_compressed(os.path.join(args.out, f"worst_{name}.npz"), index=np.asarray(idx),
                         t=np.asarray(logs.t[0]), pos=np.asarray(logs.state.pos_w),
                         ref=np.asarray(logs.ref_pos), u_sat=np.asarray(logs.u_sat),
@@ -224,6 +254,23 @@ def figures(results, args):
             ax.set_xlabel("wind speed (m/s)"), ax.set_ylabel("mass multiplier"), ax.set_title(name)
     fig.tight_layout(), fig.savefig(os.path.join(args.out, "mc_robustness_map.png"), dpi=130)
     plt.close(fig)
+    # motor faults: success rate against the remaining effectiveness of the faulted motor
+    im, ie = PARAM_NAMES.index("fault_motor"), PARAM_NAMES.index("fault_eff")
+    if any((r.params[:, im] >= 0).any() for r in results.values()):
+        fig, ax = plt.subplots(figsize=(6.5, 4))
+        for i, (name, r) in enumerate(results.items()):
+            hit = r.params[:, im] >= 0
+            e = r.params[hit, ie]
+            edges = np.linspace(e.min(), e.max() + 1e-9, 7)
+            b = np.digitize(e, edges) - 1
+            rate = [r.success[hit][b == j].mean() if (b == j).sum() else np.nan for j in range(len(edges) - 1)]
+            ax.plot(0.5 * (edges[1:] + edges[:-1]), rate, "o-", color=f"C{i}",
+                    label=f"{name} (healthy: {100 * r.success[~hit].mean():.0f} %)" if (~hit).any() else name)
+        ax.set_xlabel("effectiveness of the faulted motor"), ax.set_ylabel("success rate (final error < tol)")
+        ax.set_ylim(-0.02, 1.02), ax.legend(fontsize=8)
+        ax.set_title(f"motor faults: {args.samples} samples, fault probability {args.faults}", fontsize=9)
+        fig.tight_layout(), fig.savefig(os.path.join(args.out, "mc_faults.png"), dpi=130)
+        plt.close(fig)
 
 
 if __name__ == "__main__":

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import os
 
-__all__ = ["use_all_cores", "patient_cpu_collectives", "device_summary", "CPU_COLLECTIVE_FLAGS"]
+__all__ = ["use_all_cores", "patient_cpu_collectives", "device_summary", "init_multihost", "CPU_COLLECTIVE_FLAGS"]
 
 CPU_COLLECTIVE_FLAGS = ("--xla_cpu_collective_timeout_seconds=86400",
                         "--xla_cpu_collective_call_terminate_timeout_seconds=86400")
@@ -61,3 +61,21 @@ def device_summary() -> dict:
     import jax
     return dict(platform=jax.devices()[0].platform, devices=jax.device_count(), local_devices=jax.local_device_count(),
                 processes=jax.process_count(), device_kind=jax.devices()[0].device_kind)
+
+
+def init_multihost(coordinator: str, num_processes: int, process_id: int):
+    """Join a multi-process run (``jax.distributed.initialize``): ``coordinator`` is
+    ``HOST:PORT`` of process 0, every process passes the same count and its own id (0 ..
+    num_processes - 1). On CPUs the cross-process collectives use gloo. Every process then runs
+    the same sweep on the same full batch (``simulate.shard_samples`` keeps each one's slices;
+    results are gathered to every process)."""
+    if not (isinstance(num_processes, int) and num_processes >= 1 and isinstance(process_id, int)
+            and 0 <= process_id < num_processes):
+        raise ValueError(f"init_multihost: need 0 <= process_id < num_processes, got {process_id}, {num_processes}")
+    host, _, port = coordinator.rpartition(":")
+    if not host or not port.isdigit():
+        raise ValueError(f"init_multihost: coordinator must be HOST:PORT, got {coordinator!r}")
+    import jax
+    if os.environ.get("JAX_PLATFORMS", "cpu").strip().lower() in ("cpu", ""):
+        jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    jax.distributed.initialize(coordinator_address=coordinator, num_processes=num_processes, process_id=process_id)

@@ -12,6 +12,7 @@ import jax.numpy as jnp
 
 from . import quaternion as quat
 from .disturbances import disturbance_wrench_b
+from .faults import effective_throttles
 from .params import DisturbanceParams, PlantParams
 from .types import PlantState
 
@@ -54,7 +55,7 @@ def plant_wrench_b(u_ch_actual, plant: PlantParams):
 
 
 def plant_derivative(t, x: PlantState, u_sat, plant: PlantParams, dist: DisturbanceParams,
-                     com_model: str = "literal", motor_clip: bool = False, wind=None) -> PlantState:
+                     com_model: str = "literal", motor_clip: bool = False, wind=None, faults=None) -> PlantState:
     """Time derivative of the true plant state (Eq. 1, 6, 8, 9, 64-68).
 
     Args:
@@ -66,6 +67,7 @@ def plant_derivative(t, x: PlantState, u_sat, plant: PlantParams, dist: Disturba
       motor_clip: clip motor commands to [0, 1] (not in the paper; off by default).
       wind: (3,) earth-frame wind at t, if the caller has evaluated it (the closed loop does so
         once per distinct RK4 stage time); else ``disturbances.wind_velocity(t, dist)``.
+      faults: ``faults.FaultParams`` (motor loss of effectiveness) or None (healthy).
     Returns:
       PlantState of derivatives.
     """
@@ -73,7 +75,7 @@ def plant_derivative(t, x: PlantState, u_sat, plant: PlantParams, dist: Disturba
     if motor_clip:
         u_cmd_m = jnp.clip(u_cmd_m, 0.0, 1.0)
     du_a = (u_cmd_m - x.u_a) / plant.Tr                                   # Eq. (68)
-    u_ch = motors_to_channels(x.u_a)
+    u_ch = motors_to_channels(effective_throttles(faults, t, x.u_a))
     T, M = plant_wrench_b(u_ch, plant)                                    # Eq. (9), (11)
     dF_e, dM_e = disturbance_wrench_b(t, x.vel_w, x.quat, u_ch, plant, dist, com_model, wind)  # (64)
     F_b = jnp.stack([jnp.zeros_like(T), jnp.zeros_like(T), -T]) + dF_e     # Eq. (8)

@@ -11,7 +11,7 @@ from .numerics import dot_last, safe_norm
 
 __all__ = [
     "skew", "mul", "conj", "inverse", "to_rotmat", "rotate", "rotate_inv", "kinematics",
-    "from_euler", "to_euler", "normalize", "lift", "identity", "from_axis_angle",
+    "from_euler", "to_euler", "normalize", "lift", "identity", "from_axis_angle", "from_rotvec",
 ]
 
 
@@ -96,6 +96,18 @@ def from_axis_angle(axis, angle):
     """Unit quaternion of a rotation by ``angle`` about the unit vector ``axis``."""
     half = 0.5 * jnp.asarray(angle)[..., None]
     return jnp.concatenate([jnp.cos(half), jnp.sin(half) * axis], -1)
+
+
+def from_rotvec(v):
+    """Unit quaternion of the rotation vector v (axis x angle, rad); exact at v = 0 (the series
+    of sin(|v|/2)/|v| is used below 1e-4 rad, where its error is below 1e-17)."""
+    v = jnp.asarray(v)
+    n2 = jnp.sum(v * v, -1, keepdims=True)
+    small = n2 < 1e-8
+    n = jnp.sqrt(jnp.where(small, 1.0, n2))
+    k = jnp.where(small, 0.5 - n2 / 48.0, jnp.sin(0.5 * n) / n)
+    w = jnp.where(small, 1.0 - n2 / 8.0, jnp.cos(0.5 * n))
+    return jnp.concatenate([w, k * v], -1)
 
 
 def from_euler(euler, convention: str = "zyx"):

@@ -19,14 +19,17 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import quaternion as quat
+from .faults import FaultParams
 from .scenarios import Scenario
+from .sensors import SensorParams
 from .turbulence import dryden_components, low_altitude
 
 __all__ = ["ScenarioRanges", "sample_scenarios", "PARAM_NAMES"]
 
 PARAM_NAMES = ("wind_speed", "wind_dir", "wind_onset", "gust_amp", "gust_freq", "W20",
                "com_x", "com_y", "com_z", "mass", "Jxx", "Jyy", "Jzz", "kf", "kq", "Tr",
-               "dpx", "dpy", "dpz", "dvx", "dvy", "dvz", "roll0", "pitch0", "yaw0")
+               "dpx", "dpy", "dpz", "dvx", "dvy", "dvz", "roll0", "pitch0", "yaw0",
+               "pos_noise", "vel_noise", "att_noise", "rate_noise", "delay", "fault_motor", "fault_eff", "fault_onset")
 
 
 def _pair(name, v, lo_ok=None):
@@ -50,6 +53,13 @@ class ScenarioRanges:
     com (m): each CoM offset component uniform in [-com_i, com_i].
     mass, inertia (each axis independently), kf, kq, Tr: multipliers of the base plant's values.
     pos0 (m), vel0 (m/s): each component uniform in [-x_i, x_i]; att0 (rad): roll, pitch, yaw.
+    Sensors (``sensors.SensorParams``; all zero: none, the controller sees the true state):
+    pos_noise (m), vel_noise (m/s), att_noise (rad), rate_noise (rad/s): the standard deviation,
+    uniform in the range, the same on the three axes; pos_bias, vel_bias, att_bias, rate_bias:
+    each component uniform in [-b_i, b_i]; delay: whole steps, uniform over the integers of the
+    range (the buffer is its upper end). Faults (``faults.FaultParams``): with probability
+    fault_prob one motor (uniformly chosen) keeps an effectiveness uniform in fault_eff from an
+    onset uniform in fault_onset (s); fault_prob = 0: healthy plants.
     """
 
     wind_speed: tuple = (0.0, 8.0)
@@ -69,6 +79,35 @@ class ScenarioRanges:
     pos0: tuple = (0.5, 0.5, 0.5)
     vel0: tuple = (0.5, 0.5, 0.5)
     att0: tuple = (0.2, 0.2, 0.5)
+    pos_noise: tuple = (0.0, 0.0)
+    vel_noise: tuple = (0.0, 0.0)
+    att_noise: tuple = (0.0, 0.0)
+    rate_noise: tuple = (0.0, 0.0)
+    pos_bias: tuple = (0.0, 0.0, 0.0)
+    vel_bias: tuple = (0.0, 0.0, 0.0)
+    att_bias: tuple = (0.0, 0.0, 0.0)
+    rate_bias: tuple = (0.0, 0.0, 0.0)
+    delay: tuple = (0, 0)
+    fault_prob: float = 0.0
+    fault_eff: tuple = (0.5, 1.0)
+    fault_onset: tuple = (5.0, 15.0)
+
+    @property
+    def has_sensors(self):
+        """Whether the sampled scenarios carry a sensor model (any range not zero)."""
+        return any(max(abs(x) for x in getattr(self, n)) > 0 for n in _SENSOR_FIELDS)
+
+    @classmethod
+    def sensing(cls, noise=1.0, delay=(0, 0), **kw):
+        """``paper()`` with sensor imperfections at ``noise`` times a typical motion-capture + IMU
+        level (position 5 mm, velocity 2 cm/s, attitude 0.2 deg, rate 0.01 rad/s standard
+        deviations, uniform between zero and that), biases up to a fifth of it, and ``delay``
+        whole steps."""
+        f = float(noise)
+        return dataclasses.replace(cls(), pos_noise=(0.0, 5e-3 * f), vel_noise=(0.0, 0.02 * f),
+                                   att_noise=(0.0, 3.5e-3 * f), rate_noise=(0.0, 0.01 * f),
+                                   pos_bias=(1e-3 * f,) * 3, vel_bias=(4e-3 * f,) * 3, att_bias=(7e-4 * f,) * 3,
+                                   rate_bias=(2e-3 * f,) * 3, delay=tuple(int(d) for d in delay), **kw)
 
     @classmethod
     def paper(cls):
@@ -108,7 +147,26 @@ class ScenarioRanges:
             raise ValueError(f"ScenarioRanges.n_turb must be an int in [0, 512], got {self.n_turb!r}")
         if not self.h > 0:
             raise ValueError(f"ScenarioRanges.h must be > 0 m, got {self.h}")
+        for name in ("pos_noise", "vel_noise", "att_noise", "rate_noise"):
+            _pair(name, getattr(self, name), 0.0)
+        for name in ("pos_bias", "vel_bias", "att_bias", "rate_bias"):
+            v = tuple(getattr(self, name))
+            if len(v) != 3 or any((not math.isfinite(x)) or x < 0 for x in v):
+                raise ValueError(f"ScenarioRanges.{name} must be three finite values >= 0, got {v}")
+        d = tuple(self.delay)
+        if len(d) != 2 or not all(isinstance(x, int) for x in d) or not 0 <= d[0] <= d[1] <= 1000:
+            raise ValueError(f"ScenarioRanges.delay must be two ints 0 <= low <= high <= 1000 (steps), got {d}")
+        if not 0.0 <= self.fault_prob <= 1.0:
+            raise ValueError(f"ScenarioRanges.fault_prob must be in [0, 1], got {self.fault_prob}")
+        e = _pair("fault_eff", self.fault_eff, 0.0)
+        if e[1] > 1.0:
+            raise ValueError(f"ScenarioRanges.fault_eff must lie in [0, 1], got {e}")
+        _pair("fault_onset", self.fault_onset)
         return self
+
+
+_SENSOR_FIELDS = ("pos_noise", "vel_noise", "att_noise", "rate_noise", "pos_bias", "vel_bias", "att_bias",
+                  "rate_bias", "delay")
 
 
 def _u(key, lohi, shape=()):
@@ -151,8 +209,35 @@ def _sample_one(key, base: Scenario, r: ScenarioRanges):
     x0 = base.x0.replace(pos_w=cast(base.x0.pos_w + dp), vel_w=cast(base.x0.vel_w + dv), quat=cast(q0),
                          u_a=cast(jnp.full((4,), 0.25) * plant.hover_throttle))
     sc = base.replace(plant=plant, dist=dist, x0=x0)
+    # sensors and faults draw from the last of the 16 keys, so that the draws above are unchanged
+    kk = jax.random.split(ks[15], 10)
+    z = jnp.zeros(())
+    sens = (z, z, z, z, z)
+    if r.has_sensors:
+        stds = [_u(k, getattr(r, n)) for k, n in zip(kk[:4], ("pos_noise", "vel_noise", "att_noise", "rate_noise"))]
+        biases = [jnp.asarray(getattr(r, n)) * jax.random.uniform(k, (3,), minval=-1.0, maxval=1.0)
+                  for k, n in zip(kk[4:8], ("pos_bias", "vel_bias", "att_bias", "rate_bias"))]
+        lo, hi = r.delay
+        delay = jax.random.randint(kk[8], (), lo, hi + 1) if hi > lo else jnp.asarray(lo, jnp.int32)
+        sc = sc.replace(sensors=SensorParams(
+            pos_std=cast(jnp.full(3, stds[0])), vel_std=cast(jnp.full(3, stds[1])), att_std=cast(jnp.full(3, stds[2])),
+            rate_std=cast(jnp.full(3, stds[3])), pos_bias=cast(biases[0]), vel_bias=cast(biases[1]),
+            att_bias=cast(biases[2]), rate_bias=cast(biases[3]), delay=jnp.asarray(delay, jnp.int32),
+            key=jax.random.fold_in(kk[9], 1), buffer=int(hi)))
+        sens = (stds[0], stds[1], stds[2], stds[3], delay.astype(dtype))
+    fault = (jnp.asarray(-1.0), jnp.asarray(1.0), jnp.asarray(0.0))
+    if r.fault_prob > 0:
+        kf1, kf2, kf3, kf4 = jax.random.split(jax.random.fold_in(kk[9], 2), 4)
+        has = jax.random.uniform(kf1) < r.fault_prob
+        motor = jax.random.randint(kf2, (), 0, 4)
+        eff = _u(kf3, r.fault_eff)
+        t_on = _u(kf4, r.fault_onset)
+        e4 = jnp.where(has & (jnp.arange(4) == motor), eff, 1.0)
+        sc = sc.replace(faults=FaultParams(effectiveness=cast(e4), onset=cast(t_on)))
+        fault = (jnp.where(has, motor, -1).astype(dtype), jnp.where(has, eff, 1.0), jnp.where(has, t_on, 0.0))
     params = jnp.concatenate([jnp.stack([speed, wdir, onset, gamp, gfreq, W20]), com,
-                              jnp.stack([mass]), inert, jnp.stack([kf, kq, Tr]), dp, dv, att]).astype(dtype)
+                              jnp.stack([mass]), inert, jnp.stack([kf, kq, Tr]), dp, dv, att,
+                              jnp.stack([jnp.asarray(x, dtype) for x in sens + fault])]).astype(dtype)
     return sc, params
 
 
@@ -172,7 +257,7 @@ def sample_scenarios(seed: int, n: int, base: Scenario | None = None, ranges: Sc
                      start: int = 0):
     """Samples ``start .. start+n-1`` of the stream (seed, base, ranges).
 
-    Returns (scenarios, params): a batched ``Scenario`` (leading axis n) and an (n, 25) array of
+    Returns (scenarios, params): a batched ``Scenario`` (leading axis n) and an (n, len(PARAM_NAMES)) array of
     the sampled quantities, columns ``PARAM_NAMES`` (multipliers for the plant, absolute values
     otherwise). ``base`` defaults to ``Scenario.case2()`` (its dtype is kept), ``ranges`` to
     ``ScenarioRanges.paper()``."""

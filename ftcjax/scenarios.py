@@ -7,6 +7,8 @@ are the paper's settings. ``stack`` turns a list of scenarios into a batch (lead
 
 from __future__ import annotations
 
+from typing import Any
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -30,11 +32,18 @@ SLALOM_POINTS = ((0.0, 0.0, 0.0), (4.0, 3.0, -2.0), (8.0, -3.0, -3.0), (12.0, 3.
 
 @pytree
 class Scenario:
+    """plant: the true plant; dist: disturbances; ref: the reference; x0: the initial state;
+    coeffs: the nominal coefficients the controller is told; sensors: the measurement model
+    (``sensors.SensorParams``; None: the controller sees the true state); faults: motor faults of
+    the true plant (``faults.FaultParams``; None: healthy)."""
+
     plant: PlantParams
     dist: DisturbanceParams
     ref: Reference
     x0: PlantState
     coeffs: NominalCoeffs
+    sensors: Any = None
+    faults: Any = None
 
     @classmethod
     def case1(cls, dtype=None):
@@ -89,6 +98,10 @@ class Scenario:
         self.dist.validate(nb)
         self.ref.validate(nb)
         self.coeffs.validate(nb)
+        if self.sensors is not None:
+            self.sensors.validate(nb)
+        if self.faults is not None:
+            self.faults.validate(nb)
         for name, shape in (("pos_w", (3,)), ("vel_w", (3,)), ("quat", (4,)), ("omega_b", (3,)),
                             ("u_a", (4,))):
             if tuple(np.shape(getattr(self.x0, name)))[nb:] != shape:

@@ -31,6 +31,7 @@ from .model import plant_derivative, saturate
 from .numerics import dot_last
 from .references import ref_eval
 from .scenarios import Scenario, batch_size
+from .sensors import sensor_init, sensor_update
 from .types import Log, PlantState, SimConfig, is_concrete, pytree, tree_cast
 
 __all__ = ["rollout", "rollout_batch", "validate_config", "integrate", "closed_loop_step", "LoopCarry", "StepRecord",
@@ -171,11 +172,13 @@ def _all_finite(tree):
 @pytree
 class LoopCarry:
     """What the closed loop carries from step to step, for one sample: the true plant state,
-    the controller's state, and the divergence flag."""
+    the controller's state, the divergence flag, and the sensor model's buffer of past
+    measurements (None without a sensor model)."""
 
     plant: PlantState
     ctrl: Any
     diverged: jax.Array
+    sensor: Any = None
 
 
 @pytree
@@ -203,11 +206,15 @@ def closed_loop_step(cfg: SimConfig, gains, sc: Scenario, carry: LoopCarry, k, e
     x, cs, div = carry.plant, carry.ctrl, carry.diverged
     dtype = x.vel_w.dtype
     t, ref, winds = exogenous(cfg, sc, k) if exo is None else exo
-    u_c, cs_next, diag = spec.step(cfg, gains, ControllerInfo.from_scenario(sc), cs, x, ref, t)
+    if sc.sensors is None:
+        x_meas, buf = x, None
+    else:                                                              # what the controller sees
+        buf, x_meas = sensor_update(sc.sensors, carry.sensor, x, k)
+    u_c, cs_next, diag = spec.step(cfg, gains, ControllerInfo.from_scenario(sc), cs, x_meas, ref, t)
     u = saturate(u_c, sc.plant.u_min, sc.plant.u_max)                  # Eq. (10)
 
     def f(tt, xx, wind):
-        return plant_derivative(tt, xx, u, sc.plant, sc.dist, cfg.com_model, cfg.motor_clip, wind)
+        return plant_derivative(tt, xx, u, sc.plant, sc.dist, cfg.com_model, cfg.motor_clip, wind, sc.faults)
 
     x_next = integrate(f, t, x, jnp.asarray(cfg.dt, dtype), cfg.integrator, winds)
     bad = ~(_all_finite(x_next) & _all_finite(cs_next))
@@ -219,7 +226,9 @@ def closed_loop_step(cfg: SimConfig, gains, sc: Scenario, carry: LoopCarry, k, e
     x_next = _tree_select(div_next, x, x_next)
     cs_next = _tree_select(div_next, cs, cs_next)
     rec = StepRecord(t=t, state=x, ref_pos=ref.pos, ref_vel=ref.vel, u_cmd=u_c, u_sat=u, ctrl=diag, diverged=div)
-    return LoopCarry(plant=x_next, ctrl=cs_next, diverged=div_next), rec
+    if buf is not None:
+        buf = _tree_select(div_next, carry.sensor, buf)
+    return LoopCarry(plant=x_next, ctrl=cs_next, diverged=div_next, sensor=buf), rec
 
 
 def _rollout_impl(cfg: SimConfig, gains, sc: Scenario) -> Log:
@@ -227,8 +236,13 @@ def _rollout_impl(cfg: SimConfig, gains, sc: Scenario) -> Log:
     L = cfg.log_every
     n_blocks = cfg.n_steps // L
     exo0 = exogenous(cfg, sc, jnp.asarray(0, jnp.int32))
-    cs0 = spec.init(cfg, gains, ControllerInfo.from_scenario(sc), sc.x0, exo0[1])
-    carry0 = (LoopCarry(plant=sc.x0, ctrl=cs0, diverged=jnp.asarray(False)), exo0)
+    if sc.sensors is None:
+        buf0, x0_meas = None, sc.x0
+    else:
+        buf0 = sensor_init(sc.sensors, sc.x0)
+        x0_meas = jax.tree_util.tree_map(lambda b: b[0], buf0)
+    cs0 = spec.init(cfg, gains, ControllerInfo.from_scenario(sc), x0_meas, exo0[1])
+    carry0 = (LoopCarry(plant=sc.x0, ctrl=cs0, diverged=jnp.asarray(False), sensor=buf0), exo0)
 
     def step(carry_exo, k):
         carry, exo = carry_exo

@@ -69,7 +69,7 @@ def sample_metrics(log, scenarios, settle_tol=0.1, t_from=None):
 class SweepResult:
     """Per-sample arrays (leading axis n) and the settings that produced them.
 
-    metrics: {name: (n,)} for METRICS and "diverged"; params: (n, 25), columns PARAM_NAMES;
+    metrics: {name: (n,)} for METRICS and "diverged"; params: (n, len(PARAM_NAMES)), columns PARAM_NAMES;
     t: (n_log,) logged times; err: (n, n_log) float32 position-error norm (NaN-free: a diverged
     sample keeps its frozen value); success: (n,) bool; info: settings, timings."""
 
@@ -225,7 +225,7 @@ def run_sweep(cfg: SimConfig, gains, n: int, seed: int = 0, base=None, ranges: S
             part.update(params=np.asarray(P), err=np.asarray(M.error_norm(log)).astype(np.float32),
                         t=np.asarray(log.t)[0])
             del log
-            if out_dir:
+            if out_dir and jax.process_index() == 0:      # one writer; every process reads on resume
                 _save_chunk(out_dir, start, key, part)
         parts.append(part)
         n_div += int(np.sum(part["diverged"]))

@@ -171,3 +171,26 @@ def test_sharded_over_two_host_devices_equals_unsharded():
     # the same per-device program, called from inside jit: padded, split over both devices, trimmed
     assert res["traced_n"] == 5 and res["traced_devices"] == 2, res
     assert res["diff_traced"] < 1e-4, res
+
+
+def test_true_plant_reaches_the_controller_only_through_the_state():
+    """The controller is given ControllerInfo (nominal coefficients, input limits, gravity): the
+    same for plants of another mass, inertia, thrust and torque coefficients, arms or motor lag;
+    and its first command, computed from the measured initial state, has exactly zero derivative
+    with respect to the true mass, inertia, k_f, k_q and motor lag, but not to the nominal k_t0."""
+    sc = ftcjax.Scenario.case2()
+    p = sc.plant
+    other = sc.replace(plant=p.replace(m=p.m * 1.3, J=p.J * 0.7, kf=p.kf * 1.1, kq=p.kq * 0.9, Tr=p.Tr * 2,
+                                       l1=p.l1 * 1.2, l2=p.l2 * 0.8))
+    a, b = ftcjax.ControllerInfo.from_scenario(sc), ftcjax.ControllerInfo.from_scenario(other)
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    cfg = ftcjax.SimConfig(dt=1e-3, duration=0.01, log_every=1)
+
+    def first_command(plant, coeffs):
+        return jnp.sum(ftcjax.rollout(cfg, ftcjax.Gains.paper(), sc.replace(plant=plant, coeffs=coeffs)).u_cmd[0])
+
+    gp, gc = jax.grad(first_command, argnums=(0, 1))(sc.plant, sc.coeffs)
+    for name in ("m", "J", "kf", "kq", "Tr", "l1", "l2"):
+        assert np.all(np.asarray(getattr(gp, name)) == 0.0), name
+    assert float(gc.kt0) != 0.0
