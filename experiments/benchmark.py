@@ -6,7 +6,10 @@ Measures (float32 unless --float64; proposed controller, RK4, motor lag, wind + 
 * forward throughput in sample-steps/s (samples x steps / wall seconds, after compilation, median
   of repeats) for B = 1, 64, 1024, 4096, 16384, on 1 device and on all host devices
   (``--xla_force_host_platform_device_count``, one worker process each);
-* the reverse-mode gradient of the tracking loss (mean squared position error) at B = 1024;
+* the reverse-mode gradient of the tuning loss at B = 1024 on the tuner's own path
+  (``tuning.core.sample_costs``), and its ratio to the forward pass in the same run;
+* with ``--tuning``: the tuner's whole step (``tuning.core.step``: gradient, Adam, projection,
+  descent check) at ``--tune-batch`` x ``--tune-steps`` (float64, the tuner's precision);
 * the first compile time (B = 1024);
 * the peak resident memory of a gradient over 1,024 samples x 20 s at dt = 1 ms (``--memory-steps``);
 * XLA's flop count per sample-step against a measured float32 matmul rate;
@@ -17,6 +20,7 @@ Writes DIR/bench.json and DIR/throughput.png, and prints a table.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import subprocess
@@ -73,38 +77,45 @@ def worker_forward(args):
     print(json.dumps(out))
 
 
-def _grad_fn(ftcjax, jax, jnp, cfg, scs):
-    def loss(g, s):
-        logs = ftcjax.rollout_batch(cfg, g, s, micro_batch=0, shard=True)   # shard_map over devices
-        return jnp.mean(jnp.sum(logs.pos_error ** 2, -1))
-    gf = jax.jit(jax.grad(loss))
-    return lambda g: gf(g, scs)
-
-
 def worker_grad(args):
+    """Reverse-mode gradient throughput of the tuning loss, on the tuner's own path
+    (``tuning.core.sample_costs``: per-sample gradients, vmapped and split over the devices), and,
+    with --tuning, the tuner's whole ``tuning.core.step`` (gradient, Adam, projection onto the
+    stability constraint, the descent check's forward pass)."""
     jax, jnp, ftcjax, dtype = _setup(args.float64)
     import numpy as np
     import resource
+    from tuning import core
+    from tuning.settings import TuneSettings
     B, steps = args.grad_batch, args.grad_steps
-    cfg = ftcjax.SimConfig(dt=1e-3, duration=steps * 1e-3, log_every=min(steps, 100), remat=True)
+    s = TuneSettings(dt=1e-3, duration=steps * 1e-3, log_every=min(steps, 100), float32=not args.float64,
+                     samples=B).compute_key()
     scs = _scenarios(ftcjax, jnp, jax, dtype, B)
+    if jax.device_count() > 1 and B % jax.device_count() == 0:
+        scs = ftcjax.shard_samples(scs)
     g = ftcjax.Gains.paper(dtype)
-    f = _grad_fn(ftcjax, jax, jnp, cfg, scs)
+    theta = core.parametrization(s, g).to_theta(g)
+    if args.tuning:
+        state = core.init(s, g, scs)
+        f = lambda: core.step(state, scs)[0].theta  # noqa: E731
+    else:
+        f = jax.jit(lambda th: core.sample_costs(s, g, th, scs, True)[3])
+        f = functools.partial(f, theta)
     t0 = time.perf_counter()
-    jax.block_until_ready(f(g))
+    jax.block_until_ready(f())
     first = time.perf_counter() - t0
     times = []
     for _ in range(args.repeats if args.repeats_grad is None else args.repeats_grad):
         t0 = time.perf_counter()
-        gr = f(g)
+        gr = f()
         jax.block_until_ready(gr)
         times.append(time.perf_counter() - t0)
     t = float(np.median(times))
-    finite = all(bool(np.all(np.isfinite(np.asarray(x)))) for x in jax.tree_util.tree_leaves(gr))
+    finite = bool(np.all(np.isfinite(np.asarray(gr))))
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 ** 2  # KiB -> GiB
     print(json.dumps({"B": B, "steps": steps, "devices": jax.device_count(), "seconds": t,
-                      "sample_steps_per_s": B * steps / t, "first_call_s": first,
-                      "peak_rss_GiB": rss, "finite": finite}))
+                      "sample_steps_per_s": B * steps / t, "first_call_s": first, "what": "tuning step"
+                      if args.tuning else "gradient (tuning.core.sample_costs)", "peak_rss_GiB": rss, "finite": finite}))
 
 
 def worker_flops(args):
@@ -191,6 +202,10 @@ def main(argv=None):
                    help="horizon of the peak-memory gradient (20000 = 20 s at dt = 1 ms; 0 skips it)")
     p.add_argument("--micro-batch", type=int, default=64)
     p.add_argument("--devices", type=int, default=os.cpu_count() or 1, help="'all devices' count (default: cores)")
+    p.add_argument("--tuning", action="store_true",
+                   help="also time the tuner's whole step (tuning.core.step) at --tune-batch x --tune-steps, float64")
+    p.add_argument("--tune-batch", type=int, default=64)
+    p.add_argument("--tune-steps", type=int, default=20000)
     p.add_argument("--worker", default=None, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     args.batches = [int(b) for b in str(args.batches).split(",")]
@@ -210,6 +225,11 @@ def main(argv=None):
         sys.stderr.write(f"gradient peak memory (1024 x {args.memory_steps} steps)...\n")
         res["grad_memory"] = _spawn("grad", 1, args, ["--grad-steps", str(args.memory_steps), "--grad-batch", "1024",
                                                       "--repeats-grad", "1"])
+    if args.tuning:
+        sys.stderr.write(f"tuning step ({args.tune_batch} x {args.tune_steps} steps, float64)...\n")
+        res["tuning_step"] = _spawn("grad", args.devices, args, ["--grad-steps", str(args.tune_steps), "--grad-batch",
+                                                                 str(args.tune_batch), "--repeats-grad", "2",
+                                                                 "--tuning", "--float64"])
     sys.stderr.write("flops and machine peak...\n")
     res["flops"] = _spawn("flops", 1, args)
     sys.stderr.write("numpy reference...\n")
@@ -223,6 +243,8 @@ def main(argv=None):
         "speedup_vs_numpy_B64": by_b.get(64, {}).get("sample_steps_per_s", float("nan")) / np_by_b[64]["sample_steps_per_s"],
         "speedup_vs_numpy_B4096": by_b.get(4096, {}).get("sample_steps_per_s", float("nan")) / np_by_b[4096]["sample_steps_per_s"],
         "first_compile_s_B1024": next((r["compile_s"] for r in res["forward"]["1"] if r["B"] == 1024), None),
+        "grad_over_forward_B1024_all_devices": res["grad"][str(args.devices)]["sample_steps_per_s"]
+        / by_b.get(1024, {}).get("sample_steps_per_s", float("nan")),
         "achieved_flops_per_s": best * f["flops_per_sample_step"],
         "fraction_of_matmul_peak": best * f["flops_per_sample_step"] / (f["matmul_flops_per_s"] * args.devices),
     }
@@ -231,6 +253,7 @@ def main(argv=None):
         "numpy_speedup_B4096 >= 10": res["derived"]["speedup_vs_numpy_B4096"],
         "numpy_speedup_B64 >= 50": res["derived"]["speedup_vs_numpy_B64"],
         "grad_B1024 >= 1.25e6": res["grad"][str(args.devices)]["sample_steps_per_s"],
+        "grad / forward at B1024 >= 0.25": res["derived"]["grad_over_forward_B1024_all_devices"],
         "grad_memory_GiB <= 3.73 (4 GB)": res.get("grad_memory", {}).get("peak_rss_GiB"),
         "first_compile_s <= 15": res["derived"]["first_compile_s_B1024"],
     }

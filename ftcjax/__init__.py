@@ -8,22 +8,27 @@ Quick use::
     log = ftcjax.rollout(cfg, ftcjax.Gains.paper(), ftcjax.Scenario.case1())
 """
 
-from . import controllers, metrics, numerics, quaternion, sampling, stability, sweep, turbulence
+from . import controllers, devices, faults, metrics, numerics, quaternion, sampling, sensors, stability, sweep, turbulence
 from .controllers import (BASELINES, CONTROLLERS, APMGains, ControllerInfo, ControllerSpec, OpenLoopGains,
                           PaperState, PX4Gains, SE3Gains, exponents, get_controller, register_controller,
                           unregister_controller)
 from .model import hover_state, plant_derivative
 from .params import DisturbanceParams, Gains, NominalCoeffs, PlantParams
-from .references import Reference, ref_eval, ref_position
+from .faults import FaultParams
+from .params import GainsJSON
+from .references import Reference, RefSample, ref_eval, ref_position
+from .sensors import SensorParams
 from .scenarios import Scenario, batch_size, index, stack
 from .simulate import closed_loop_step, integrate, rollout, rollout_batch, sample_mesh, shard_samples
-from .types import Log, PlantState, SimConfig, tree_cast
+from .simulate import LoopCarry
+from .types import Log, PlantState, SimConfig, pytree, static_field, tree_cast
 
 __version__ = "0.1.0"
 
 __all__ = [
     "APMGains", "BASELINES", "CONTROLLERS", "ControllerInfo", "ControllerSpec", "PX4Gains", "SE3Gains", "controllers",
-    "unregister_controller", "DisturbanceParams", "Gains", "Log", "NominalCoeffs",
+    "unregister_controller", "DisturbanceParams", "Gains", "Log", "NominalCoeffs", "devices", "faults", "sensors",
+    "FaultParams", "SensorParams", "GainsJSON", "RefSample", "LoopCarry", "pytree", "static_field",
     "OpenLoopGains", "PaperState", "PlantParams", "PlantState", "Reference", "Scenario", "SimConfig",
     "batch_size", "closed_loop_step", "exponents", "get_controller", "hover_state", "index",
     "integrate", "metrics", "numerics", "plant_derivative", "quaternion", "ref_eval", "ref_position",

@@ -48,7 +48,8 @@ def mul(q1, q2):
 
 def conj(q):
     """Conjugate (w, -v); the inverse of a unit quaternion (Eq. 4)."""
-    return q * jnp.array([1.0, -1.0, -1.0, -1.0], dtype=jnp.asarray(q).dtype)
+    q = jnp.asarray(q)
+    return jnp.concatenate([q[..., :1], -q[..., 1:]], -1)
 
 
 def inverse(q):

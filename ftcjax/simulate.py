@@ -34,11 +34,11 @@ from .scenarios import Scenario, batch_size
 from .sensors import sensor_init, sensor_update
 from .types import Log, PlantState, SimConfig, is_concrete, pytree, tree_cast
 
-__all__ = ["rollout", "rollout_batch", "validate_config", "integrate", "closed_loop_step", "LoopCarry", "StepRecord",
+__all__ = ["rollout", "rollout_batch", "validate_config", "integrate", "closed_loop_step", "LoopCarry",
            "stage_winds", "exogenous",
            "sample_mesh", "shard_samples", "INTEGRATORS"]
 
-INTEGRATORS = ("rk4", "euler")
+INTEGRATORS = ("rk4", "heun", "euler")
 
 
 # --------------------------------------------------------------------------------------------
@@ -113,10 +113,12 @@ def _axpy(a, x, y):
 
 
 def integrate(f, t, x: PlantState, dt, method: str = "rk4", stage_inputs=None) -> PlantState:
-    """One fixed step of ``dx/dt = f(t, x)`` (RK4 or forward Euler), quaternion renormalised.
+    """One fixed step of ``dx/dt = f(t, x)`` (classical RK4, Heun's second-order trapezoid, or
+    forward Euler: 4, 2 and 1 evaluations), quaternion renormalised.
 
     stage_inputs: optional values precomputed at the step's distinct stage times (Euler: ``(at
-    t,)``; RK4: ``(at t, at t + dt/2, at t + dt)``), passed as ``f(t, x, value)``.
+    t,)``; Heun: ``(at t, at t + dt)``; RK4: ``(at t, at t + dt/2, at t + dt)``), passed as
+    ``f(t, x, value)``.
     """
     if stage_inputs is None:
         g = lambda tt, xx, i: f(tt, xx)  # noqa: E731
@@ -124,6 +126,10 @@ def integrate(f, t, x: PlantState, dt, method: str = "rk4", stage_inputs=None) -
         g = lambda tt, xx, i: f(tt, xx, stage_inputs[i])  # noqa: E731
     if method == "euler":
         x1 = _axpy(dt, g(t, x, 0), x)
+    elif method == "heun":
+        k1 = g(t, x, 0)
+        k2 = g(t + dt, _axpy(dt, k1, x), 1)
+        x1 = _axpy(dt, jax.tree_util.tree_map(lambda a, b: 0.5 * (a + b), k1, k2), x)
     elif method == "rk4":
         k1 = g(t, x, 0)
         k2 = g(t + 0.5 * dt, _axpy(0.5 * dt, k1, x), 1)
@@ -141,11 +147,11 @@ def integrate(f, t, x: PlantState, dt, method: str = "rk4", stage_inputs=None) -
 
 def stage_winds(t, dist, dt, method: str = "rk4"):
     """The earth-frame wind at the step's distinct integrator stage times (RK4: t, t + dt/2,
-    t + dt; Euler: t), each evaluated once (not once per stage). Dryden turbulence is held over
+    t + dt; Heun: t, t + dt; Euler: t), each evaluated once (not once per stage). Dryden turbulence is held over
     the step at its value at t: its band ends near 20 V/L ~ 20 rad/s << 1/dt, and one n-cosine
     sum per step instead of one per stage is most of its cost."""
     turb = turbulence_wind(t, dist) if dist.turb_amp.shape[-2] > 0 else 0.0   # static: shape
-    times = (t,) if method == "euler" else (t, t + 0.5 * dt, t + dt)
+    times = {"euler": (t,), "heun": (t, t + dt)}.get(method, (t, t + 0.5 * dt, t + dt))
     return tuple(steady_gust_wind(tt, dist) + turb for tt in times)
 
 
@@ -181,26 +187,13 @@ class LoopCarry:
     sensor: Any = None
 
 
-@pytree
-class StepRecord:
-    """One step's record (values at time t, before the step): the fields of ``Log``."""
-
-    t: jax.Array
-    state: PlantState
-    ref_pos: jax.Array
-    ref_vel: jax.Array
-    u_cmd: jax.Array
-    u_sat: jax.Array
-    ctrl: Any
-    diverged: jax.Array
-
-
 def closed_loop_step(cfg: SimConfig, gains, sc: Scenario, carry: LoopCarry, k, exo=None):
     """One closed-loop step at t = k dt for one sample.
 
     exo: ``exogenous(cfg, sc, k)`` if the caller has it (computed here otherwise). Returns
-    (next ``LoopCarry``, ``StepRecord`` of the values at time t, before the step). The controller
-    is given ``ControllerInfo.from_scenario(sc)``, never the true plant.
+    (next ``LoopCarry``, the step's record: a one-row ``Log`` of the values at time t, before the
+    step, whose ``diverged`` and ``diverged_t`` are both the flag at t). The controller is given
+    ``ControllerInfo.from_scenario(sc)``, never the true plant.
     """
     spec = get_controller(cfg.controller)
     x, cs, div = carry.plant, carry.ctrl, carry.diverged
@@ -225,7 +218,8 @@ def closed_loop_step(cfg: SimConfig, gains, sc: Scenario, carry: LoopCarry, k, e
     div_next = div | bad
     x_next = _tree_select(div_next, x, x_next)
     cs_next = _tree_select(div_next, cs, cs_next)
-    rec = StepRecord(t=t, state=x, ref_pos=ref.pos, ref_vel=ref.vel, u_cmd=u_c, u_sat=u, ctrl=diag, diverged=div)
+    rec = Log(t=t, state=x, ref_pos=ref.pos, ref_vel=ref.vel, u_cmd=u_c, u_sat=u, ctrl=diag, diverged=div,
+              diverged_t=div)
     if buf is not None:
         buf = _tree_select(div_next, carry.sensor, buf)
     return LoopCarry(plant=x_next, ctrl=cs_next, diverged=div_next, sensor=buf), rec
@@ -277,8 +271,7 @@ def _rollout_impl(cfg: SimConfig, gains, sc: Scenario) -> Log:
     # The final row, at t = duration: the controller's output there, no further step.
     _, last = closed_loop_step(cfg, gains, sc, carry[0], jnp.asarray(cfg.n_steps, jnp.int32), carry[1])
     r = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b[None]], 0), recs, last)
-    return Log(t=r.t, state=r.state, ref_pos=r.ref_pos, ref_vel=r.ref_vel, u_cmd=r.u_cmd, u_sat=r.u_sat,
-               ctrl=r.ctrl, diverged=carry[0].diverged, diverged_t=r.diverged)
+    return r.replace(diverged=carry[0].diverged)
 
 
 _rollout_jit = jax.jit(_rollout_impl, static_argnums=0)

@@ -113,7 +113,8 @@ class SimConfig:
     duration: simulated time, s; must be a multiple of dt.
     controller: controller name (``ftcjax.CONTROLLERS``): ``proposed``, ``bs``, ``no_do``,
       ``no_aux`` (the paper's law and its variants), ``open_loop``, and the baselines.
-    integrator: ``rk4`` (default) or ``euler`` for the plant.
+    integrator: the plant's fixed-step scheme: ``rk4`` (default), ``heun`` (2nd order, 2
+      evaluations) or ``euler`` (docs/performance.md has their errors on the paper's cases).
     log_every: record every this many steps (the Log has duration/(dt log_every) + 1 rows).
     com_model: CoM-offset moment, ``literal`` (Eq. 67 as printed, docs/readings.md), ``physical`` or ``none``.
     motor_clip: clip motor throttles to [0, 1] (not in the paper).

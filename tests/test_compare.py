@@ -11,15 +11,16 @@ from experiments import compare
 
 def test_bootstrap_paired_matches_a_direct_computation():
     """The paired bootstrap resamples sample indices once for both entries: recomputed here by
-    hand with the same generator, the interval is identical; for the mean, the estimate is the
-    plain difference of means."""
+    hand with the same generator, the interval is the same (to round-off: 1e-12 relative, far above
+    the 1e-16 of two means of 50 numbers taken in a different order); for the mean, the estimate
+    is the plain difference of means."""
     rng = np.random.default_rng(5)
     a, b = rng.normal(1.0, 0.2, 50), rng.normal(0.9, 0.2, 50)
     est, lo, hi = compare.bootstrap_paired(a, b, np.mean, n_boot=500, seed=3)
     idx = np.random.default_rng(3).integers(0, 50, size=(500, 50))
     d = np.array([a[i].mean() - b[i].mean() for i in idx])
-    assert est == a.mean() - b.mean()
-    assert (lo, hi) == (float(np.quantile(d, 0.025)), float(np.quantile(d, 0.975)))
+    np.testing.assert_allclose(est, a.mean() - b.mean(), rtol=1e-12)
+    np.testing.assert_allclose([lo, hi], [np.quantile(d, 0.025), np.quantile(d, 0.975)], rtol=1e-12)
     assert lo < est < hi
 
 

@@ -35,8 +35,8 @@ def test_rotmat_matches_scipy():
 
 def test_rotmat_is_eq3():
     _, q = _rand(1)
-    S = Q.skew(q[:, 1:])
-    R = np.eye(3) + 2 * q[:, :1, None] * S + 2 * S @ S            # Eq. (3)
+    S = np.asarray(Q.skew(q[:, 1:]))
+    R = np.eye(3) + 2 * np.asarray(q)[:, :1, None] * S + 2 * S @ S            # Eq. (3)
     np.testing.assert_allclose(Q.to_rotmat(q), R, atol=TOL)
 
 

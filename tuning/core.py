@@ -54,7 +54,7 @@ from .parametrize import Parametrization
 from .settings import TuneSettings
 
 __all__ = ["TuneState", "init", "step", "es_step", "step_fn", "project", "train_config", "parametrization",
-           "constraint_fn", "loss_fn"]
+           "constraint_fn", "loss_fn", "sample_costs"]
 
 _BUFFER = 1e-3          # the projection aims at floor + _BUFFER (relative margin), so that it lands inside
 _DUAL_SWEEPS = 100
@@ -123,7 +123,7 @@ def loss_fn(s: TuneSettings, base):
     return lambda theta, batch: batch_loss(cfg, par.to_gains(theta), batch, lc)
 
 
-def _per_sample(s: TuneSettings, base, theta, batch, with_grad: bool):
+def sample_costs(s: TuneSettings, base, theta, batch, with_grad: bool):
     """Per-sample costs (and gradients) of the surrogate controller: ``vmap`` of one sample's
     rollout (its reverse pass costs about what the batch's does), split over the devices by
     ``shard_map`` when the batch divides evenly. Returns (J (B,), ok (B,), rmse (B,)[, G (B, n)])."""
@@ -355,7 +355,7 @@ def step(state: TuneState, batch):
     smallest (the least constraint at the new theta), projected, proj_dist, proj_iters, refused,
     rejected, backtracks, new_loss."""
     s = state.settings
-    J, ok, rmse, G = _per_sample(s, state.base, state.theta, batch, True)
+    J, ok, rmse, G = sample_costs(s, state.base, state.theta, batch, True)
     loss, exact, grad, n_clipped = _aggregate(s, J, ok, G)
     # any non-finite gradient of a sample that counts makes the step non-finite (skipped, counted)
     finite = jnp.all(jnp.isfinite(G) | ~ok[:, None]) & jnp.isfinite(loss)
@@ -365,7 +365,7 @@ def step(state: TuneState, batch):
     opt_new = jax.tree_util.tree_map(lambda a, b: jnp.where(finite, a, b), opt_new, state.opt)
     theta, opt, cinfo = _constrain(s, state.base, state.theta, cand, state.opt, opt_new, state.smallest)
     if s.descent_steps > 0:
-        f = lambda th, b: (_aggregate(s, *_per_sample(s, state.base, th, b, False)[:2]), None)  # noqa: E731
+        f = lambda th, b: (_aggregate(s, *sample_costs(s, state.base, th, b, False)[:2]), None)  # noqa: E731
         theta, opt, cinfo = _descend(s, state.base, f, batch, state.theta, state.opt, theta, opt, cinfo, loss)
     new = _advance(state, theta, opt, loss, finite, cinfo)
     cinfo.pop("smallest_old")
@@ -390,7 +390,7 @@ def es_step(state: TuneState, batch):
     n = state.theta.shape[0]
     eps = jax.random.normal(sub, (s.population // 2, n), state.theta.dtype)
     eps = jnp.concatenate([eps, -eps])
-    cands = state.theta + s.es_sigma * eps
+    cands = state.theta[None, :] + s.es_sigma * eps
     losses = jax.lax.map(lambda th: f(th, batch)[0], cands)
     ok = jnp.isfinite(losses)
     if cons is not None:

@@ -38,7 +38,7 @@ import os
 import sys
 import time
 
-from tuning.settings import RESUMABLE, TuneSettings
+from tuning.settings import RESUMABLE, SCENARIOS, TuneSettings
 
 _HELP = dict(
     controller="controller name (default proposed)", scenario="base scenario of the sampler (default case2)",
@@ -64,7 +64,7 @@ _HELP = dict(
     gains="starting gains JSON (default: the controller's defaults)",
     val_every="iterations between validations (default 10)", ckpt_every="iterations between checkpoints (default 5)")
 _CHOICES = dict(method=("adam", "es"), grad_mode=("reverse", "forward"), state=("unsaturated", "saturating"),
-                bounds=("near_hover", "band20", "full_envelope"), scenario=("case2", "case1", "circle"))
+                bounds=("near_hover", "band20", "full_envelope"), scenario=SCENARIOS)
 
 
 def _parser():
@@ -303,7 +303,11 @@ def figures(run: Run, history, out):
         ref = [h["iter"] for h in tune if h.get("refused")]
         if ref:
             ax[1].plot(ref, [run.s.margin_floor] * len(ref), "rx", label="refused step")
-    ax[1].set_xlabel("iteration"), ax[1].set_ylabel("smallest relative margin"), ax[1].legend(fontsize=8)
+    ax[1].set_xlabel("iteration"), ax[1].set_ylabel("smallest relative margin")
+    if ms:
+        ax[1].legend(fontsize=8)
+    else:
+        ax[1].text(0.5, 0.5, f"{run.s.controller}: no stability constraint", ha="center", transform=ax[1].transAxes)
     fig.tight_layout(), fig.savefig(os.path.join(out, "tune_loss.png"), dpi=130), plt.close(fig)
     spec = ftcjax.get_controller(run.s.controller)
     g1 = spec.gains_cls.from_json(os.path.join(out, "tuned_gains.json"), run.dtype)

@@ -1,0 +1,98 @@
+"""The plant's fixed-step schemes against RK4 at dt/4, on the paper's cases, and their cost.
+
+    python -m experiments.integrators --out results/integrators
+
+For each scheme (``SimConfig.integrator``: rk4, heun, euler) and step (default 0.5, 1, 2 ms),
+Case 1 and Case 2 with the proposed law and BS (float64, the exact controller; the controller is
+sampled every step as always): the largest position difference to RK4 at dt/4 over the run and
+at its end, the RMSE's relative change, the paper's claims of ``experiments.paper`` (the Case 2
+ranking and Case 1's steady errors) on the scheme's own runs, and the forward throughput of
+Case 2 at B = 1024 (this machine, all devices). Writes DIR/integrators.json and a markdown table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+from experiments.common import prepare_out, setup_precision, write_json
+
+SCHEMES = ("rk4", "heun", "euler")
+DURATION = {"case1": 20.0, "case2": 28.0}
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", default="results/integrators")
+    p.add_argument("--dts", default="5e-4,1e-3,2e-3", help="steps, s (default 5e-4,1e-3,2e-3)")
+    p.add_argument("--bench-batch", type=int, default=1024)
+    args = p.parse_args(argv)
+    try:
+        dts = [float(x) for x in args.dts.split(",") if x]
+    except ValueError:
+        p.error("--dts takes comma-separated numbers")
+    if not dts or any(not 0 < d <= 0.01 for d in dts):
+        p.error("--dts must be steps in (0, 0.01] s")
+    prepare_out(p, args.out, files=("integrators.json",))
+    args.float32 = False
+    setup_precision(args)
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+    import ftcjax
+
+    def run(case, ctrl, scheme, dt, log_every):
+        cfg = ftcjax.SimConfig(dt=dt, duration=DURATION[case], controller=ctrl, integrator=scheme, log_every=log_every)
+        return ftcjax.rollout(cfg, ftcjax.Gains.paper(), ftcjax.Scenario.named(case))
+
+    rows, t0 = [], time.time()
+    for dt in dts:
+        ref_log_every = 40                       # the reference at dt/4 logs at the same times as dt, 10 steps
+        refs = {(c, k): run(c, k, "rk4", dt / 4, ref_log_every) for c in DURATION for k in ("proposed", "bs")}
+        for scheme in SCHEMES:
+            row = dict(scheme=scheme, dt=dt)
+            rmse = {}
+            for (case, ctrl), ref in refs.items():
+                log = run(case, ctrl, scheme, dt, 10)
+                d = np.linalg.norm(np.asarray(log.state.pos_w) - np.asarray(ref.state.pos_w), axis=-1)
+                r = float(ftcjax.metrics.rmse_norm(log))
+                rmse[case, ctrl] = r
+                row[f"{case}_{ctrl}_max_diff_m"] = float(d.max())
+                row[f"{case}_{ctrl}_final_diff_m"] = float(d[-1])
+                row[f"{case}_{ctrl}_rmse_rel_change"] = abs(r - float(ftcjax.metrics.rmse_norm(ref))) / float(ftcjax.metrics.rmse_norm(ref))
+                if case == "case1":
+                    row[f"case1_{ctrl}_steady_z_m"] = float(np.asarray(ftcjax.metrics.steady_abs_error(log))[2])
+            row["claim_case2_proposed_below_bs"] = rmse["case2", "proposed"] < rmse["case2", "bs"]
+            row["claim_case1_z_below_1cm"] = max(row["case1_proposed_steady_z_m"], row["case1_bs_steady_z_m"]) < 0.01
+            sc = ftcjax.stack([ftcjax.Scenario.case2()] * args.bench_batch)
+            cfg = ftcjax.SimConfig(dt=dt, duration=1.0, integrator=scheme, log_every=int(round(1.0 / dt)))
+            ftcjax.rollout_batch(cfg, ftcjax.Gains.paper(), sc).t.block_until_ready()
+            tb = time.perf_counter()
+            ftcjax.rollout_batch(cfg, ftcjax.Gains.paper(), sc).t.block_until_ready()
+            row["forward_sample_steps_per_s"] = args.bench_batch * cfg.n_steps / (time.perf_counter() - tb)
+            rows.append(row)
+            print(f"dt {dt:g} {scheme:5s}: max |dP| case2 proposed {row['case2_proposed_max_diff_m']:.2e} m, case1 "
+                  f"{row['case1_proposed_max_diff_m']:.2e} m; claims {row['claim_case2_proposed_below_bs']}, "
+                  f"{row['claim_case1_z_below_1cm']}; {row['forward_sample_steps_per_s']:.3g} sample-steps/s", flush=True)
+    lines = ["| scheme | dt (ms) | Case 1 max diff (m) | Case 1 final diff (m) | Case 2 max diff (m) | Case 2 final diff (m) | "
+             "Case 2 RMSE change | claims hold | forward (sample-steps/s, B = %d) |" % args.bench_batch,
+             "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['scheme']} | {1e3 * r['dt']:g} | {r['case1_proposed_max_diff_m']:.1e} | "
+                     f"{r['case1_proposed_final_diff_m']:.1e} | {r['case2_proposed_max_diff_m']:.1e} | "
+                     f"{r['case2_proposed_final_diff_m']:.1e} | {100 * r['case2_proposed_rmse_rel_change']:.3f} % | "
+                     f"{'yes' if r['claim_case2_proposed_below_bs'] and r['claim_case1_z_below_1cm'] else 'no'} | "
+                     f"{r['forward_sample_steps_per_s']:.3g} |")
+    table = "\n".join(lines)
+    print(table)
+    write_json(os.path.join(args.out, "integrators.json"), dict(rows=rows, table=table, precision="float64",
+                                                               devices=jax.device_count(), wall_s=time.time() - t0))
+    with open(os.path.join(args.out, "integrators.md"), "w") as fh:
+        fh.write(table + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
