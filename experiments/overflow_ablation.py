@@ -96,7 +96,8 @@ def main(argv=None):
             ftcjax.unregister_controller(name)
         print(f"{label:62s} loss {rows[-1]['loss']:.6f}  |grad| {rows[-1]['grad_norm']:.4g}", flush=True)
     write_json(os.path.join(args.out, "overflow_ablation.json"),
-               dict(settings=dict(vars(args), precision="float64", sign_eps=0.05, aux_eps=0.0), rows=rows))
+               dict(settings=dict(vars(args), precision="float64", sign_eps=0.05, aux_eps=0.0,
+                                  devices=jax.device_count()), rows=rows))
     return 0
 
 

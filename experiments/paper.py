@@ -247,6 +247,7 @@ def main(argv=None):
     prepare_out(p, args.out, files=("results.json", "trajectories.npz"))
     dtype = setup_precision(args)
     import ftcjax
+    from ftcjax.devices import device_summary
     every = sorted({c for case in CASES.values() for c in case["controllers"]})
     gains = resolve_gains(p, args.gains, every, dtype)                  # every input read before computing
     t0 = time.time()
@@ -275,7 +276,7 @@ def main(argv=None):
                            "baseline_gains": {c: gains[c].to_dict()
                                               for case in CASES.values() for c in case["controllers"] if c not in PAPER},
                            "durations_s": {k: v["duration"] for k, v in CASES.items()},
-                           "wall_time_s": None}
+                           "wall_time_s": None, **device_summary()}
     np.savez_compressed(os.path.join(args.out, "trajectories.npz"), **{
         f"{case}_{c}_{f}": np.asarray(v) for case, L in logs.items() for c, log in L.items()
         for f, v in (("t", log.t), ("pos", log.state.pos_w), ("ref", log.ref_pos), ("quat", log.state.quat),

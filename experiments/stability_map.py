@@ -279,8 +279,9 @@ def main(argv=None):
     from experiments.common import resolve_gains
     base = resolve_gains(p, args.gains, ["proposed"], dtype)["proposed"] if args.gains else None   # inputs first
     paper = ftcjax.Gains.paper(dtype)
+    from ftcjax.devices import device_summary
     out = {"precision": "float32" if args.float32 else "float64", "dt": 5e-4, "state": args.state,
-           "constants": constants(paper), "paper": {}}
+           "constants": constants(paper), "paper": {}, **device_summary()}
     print("constants at the paper's gains: " + ", ".join(f"{k} = {v:.6g}" for k, v in out["constants"].items()))
     for bn in BOUND_SETS:
         t0 = time.time()

@@ -147,6 +147,7 @@ def closed_loop_logs():
     return out
 
 
+@pytest.mark.xdist_group("closed_loop_logs")  # one worker builds the module fixture
 @pytest.mark.parametrize("name", list(BASELINES))
 def test_baseline_holds_hover_and_recovers_from_a_step(name, closed_loop_logs):
     log = closed_loop_logs[name]

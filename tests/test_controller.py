@@ -199,13 +199,18 @@ def _cost(cfg, g, sc):
     return jnp.mean(jnp.sum(log.pos_error ** 2, -1)) + 1e-3 * jnp.mean(log.u_cmd ** 2)
 
 
+# remat: the tuner's gradient configuration (the step traced once per block: quicker to compile);
+# one jitted gradient for both scenarios (same shapes: compiled once)
+_GRAD_CFG = ftcjax.SimConfig(dt=1e-3, duration=0.5, log_every=10, remat=True)
+_cost_grad = jax.jit(jax.grad(lambda gg, sc: _cost(_GRAD_CFG, gg, sc)))
+
+
+@pytest.mark.xdist_group("cost_grad")  # one worker, one compile
 @pytest.mark.parametrize("at_setpoint", [False, True])
 def test_gradients_finite_for_every_gain(at_setpoint):
-    # remat: the tuner's gradient configuration (the step traced once per block: quicker to compile)
-    cfg = ftcjax.SimConfig(dt=1e-3, duration=0.5, log_every=10, remat=True)
     sc = _matched_hover() if at_setpoint else ftcjax.Scenario.case1()
     g = Gains.paper()
-    grads = jax.grad(lambda gg: _cost(cfg, gg, sc))(g)
+    grads = _cost_grad(g, sc)
     for name, v in vars(grads).items():
         assert np.all(np.isfinite(np.asarray(v))), name
     if not at_setpoint:

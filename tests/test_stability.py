@@ -72,6 +72,7 @@ def thresholds():
     return {**inner, **outer}
 
 
+@pytest.mark.xdist_group("thresholds")  # one worker builds the module fixture
 @pytest.mark.parametrize("name, condition", [
     ("K_q", "C_qv"), ("K_omegaf", "C_omega_f"), ("K_omega", "C_omega_e"), ("K_chiM", "C_xi"),
     ("K_P", "C_Pe"), ("K_Vf", "C_Vef"), ("K_V", "C_Ve"), ("K_chit", "C_xi_t"), ("K_gamma", "C_gamma_e"),

@@ -95,6 +95,7 @@ def adam_runs(tmp_path_factory):
     return full, hist, st, hist2, st2
 
 
+@pytest.mark.xdist_group("adam_runs")  # one worker builds the module fixture
 def test_short_adam_run_keeps_every_iterate_feasible(adam_runs):
     full, hist, st, _, _ = adam_runs
     tune = [h for h in hist if h["phase"] == "tune"]
@@ -110,6 +111,7 @@ def test_short_adam_run_keeps_every_iterate_feasible(adam_runs):
         assert os.path.isfile(os.path.join(full.out, f))
 
 
+@pytest.mark.xdist_group("adam_runs")  # one worker builds the module fixture
 def test_adam_resume_is_bitwise(adam_runs):
     _, hist, st, hist2, st2 = adam_runs
     strip = lambda hs: [{k: v for k, v in h.items() if k != "elapsed"} for h in hs]  # noqa: E731
