@@ -2,7 +2,7 @@
 
     python -m experiments.compare --gains proposed=docs/tuned/proposed.json,se3=docs/tuned/se3.json \
         --with-defaults --samples 4096 --out results/compare
-    python -m experiments.compare --entries paper=proposed,tuned=proposed:docs/tuned_gains_case2.json
+    python -m experiments.compare --entries paper=proposed,tuned=proposed:docs/tuned/proposed.json
 
 Entries: ``--entries LABEL=CONTROLLER[:GAINS.json],...`` and/or ``--gains CONTROLLER=FILE,...``
 (label = the controller), plus ``--with-defaults`` (each controller named there also with its

@@ -4,9 +4,11 @@
 
 For each scheme (``SimConfig.integrator``: rk4, heun, euler) and step (default 0.5, 1, 2 ms),
 Case 1 and Case 2 with the proposed law and BS (float64, the exact controller; the controller is
-sampled every step as always): the largest position difference to RK4 at dt/4 over the run and
-at its end, the RMSE's relative change, the paper's claims of ``experiments.paper`` (the Case 2
-ranking and Case 1's steady errors) on the scheme's own runs, and the forward throughput of
+sampled every step as always): the largest position difference to RK4 at the same dt (the
+scheme's own error: the controller is sampled at the same instants) and to RK4 at dt/4 over the
+run and at its end (the controller then runs at dt/4 too: this includes its sampling), the
+RMSE's relative change, the paper's claims of ``experiments.paper`` (the Case 2 ranking and
+Case 1's steady errors) on the scheme's own runs, and the forward throughput of
 Case 2 at B = 1024 (this machine, all devices). Writes DIR/integrators.json and a markdown table.
 """
 
@@ -51,12 +53,17 @@ def main(argv=None):
     for dt in dts:
         ref_log_every = 40                       # the reference at dt/4 logs at the same times as dt, 10 steps
         refs = {(c, k): run(c, k, "rk4", dt / 4, ref_log_every) for c in DURATION for k in ("proposed", "bs")}
-        for scheme in SCHEMES:
+        same = {}                                # RK4 at the same dt: the controller sampled identically
+        for scheme in SCHEMES:                   # (rk4 first), so the difference is the scheme's own
             row = dict(scheme=scheme, dt=dt)
             rmse = {}
             for (case, ctrl), ref in refs.items():
                 log = run(case, ctrl, scheme, dt, 10)
+                if scheme == "rk4":
+                    same[case, ctrl] = np.asarray(log.state.pos_w)
                 d = np.linalg.norm(np.asarray(log.state.pos_w) - np.asarray(ref.state.pos_w), axis=-1)
+                row[f"{case}_{ctrl}_max_diff_vs_rk4_same_dt_m"] = float(
+                    np.linalg.norm(np.asarray(log.state.pos_w) - same[case, ctrl], axis=-1).max())
                 r = float(ftcjax.metrics.rmse_norm(log))
                 rmse[case, ctrl] = r
                 row[f"{case}_{ctrl}_max_diff_m"] = float(d.max())
@@ -76,11 +83,13 @@ def main(argv=None):
             print(f"dt {dt:g} {scheme:5s}: max |dP| case2 proposed {row['case2_proposed_max_diff_m']:.2e} m, case1 "
                   f"{row['case1_proposed_max_diff_m']:.2e} m; claims {row['claim_case2_proposed_below_bs']}, "
                   f"{row['claim_case1_z_below_1cm']}; {row['forward_sample_steps_per_s']:.3g} sample-steps/s", flush=True)
-    lines = ["| scheme | dt (ms) | Case 1 max diff (m) | Case 1 final diff (m) | Case 2 max diff (m) | Case 2 final diff (m) | "
-             "Case 2 RMSE change | claims hold | forward (sample-steps/s, B = %d) |" % args.bench_batch,
-             "|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| scheme | dt (ms) | Case 1 max diff vs RK4 same dt (m) | Case 2 max diff vs RK4 same dt (m) | "
+             "Case 1 max diff vs RK4 dt/4 (m) | Case 1 final diff (m) | Case 2 max diff vs RK4 dt/4 (m) | "
+             "Case 2 final diff (m) | Case 2 RMSE change | claims hold | forward (sample-steps/s, B = %d) |"
+             % args.bench_batch, "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        lines.append(f"| {r['scheme']} | {1e3 * r['dt']:g} | {r['case1_proposed_max_diff_m']:.1e} | "
+        lines.append(f"| {r['scheme']} | {1e3 * r['dt']:g} | {r['case1_proposed_max_diff_vs_rk4_same_dt_m']:.1e} | "
+                     f"{r['case2_proposed_max_diff_vs_rk4_same_dt_m']:.1e} | {r['case1_proposed_max_diff_m']:.1e} | "
                      f"{r['case1_proposed_final_diff_m']:.1e} | {r['case2_proposed_max_diff_m']:.1e} | "
                      f"{r['case2_proposed_final_diff_m']:.1e} | {100 * r['case2_proposed_rmse_rel_change']:.3f} % | "
                      f"{'yes' if r['claim_case2_proposed_below_bs'] and r['claim_case1_z_below_1cm'] else 'no'} | "

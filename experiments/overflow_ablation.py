@@ -79,8 +79,8 @@ def main(argv=None):
     scs, _ = sample_scenarios(args.seed, args.samples, ftcjax.Scenario.case2())
     base = ftcjax.get_controller("proposed")
     rows = []
-    for label, edits in GROUPS.items():
-        name = "overflow_ablation_tmp"
+    for i, (label, edits) in enumerate(GROUPS.items()):
+        name = f"overflow_ablation_{i}"         # one name per variant: its own compiled program
         spec = ftcjax.ControllerSpec(name, base.init, functools.partial(variant_step(paper, edits),
                                                                        variant=paper.PaperVariant()),
                                      ftcjax.Gains, default_gains=ftcjax.Gains.paper, tunable=base.tunable)

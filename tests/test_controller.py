@@ -223,3 +223,30 @@ def test_safe_cbrt():
     np.testing.assert_allclose(safe_cbrt(x), [-2.0, 0.0, 3.0], rtol=1e-15)
     g = jax.grad(lambda v: jnp.sum(safe_cbrt(v)))(x)
     np.testing.assert_allclose(g, [1 / 12, 0.0, 1 / 27], rtol=1e-14)
+
+
+def _half_open_loop_step(cfg, gains, info, state, x, ref, t):
+    from ftcjax.controllers.open_loop import open_loop_step
+    u, state, aux = open_loop_step(cfg, gains, info, state, x, ref, t)
+    return 0.5 * u, state, aux
+
+
+def test_a_reused_controller_name_runs_the_new_step():
+    """Rollouts are compiled per SimConfig, which names the controller: a name unregistered and
+    registered again with another step must run the new step, not the program compiled for the
+    old one (open loop at full and at half the commands: different altitudes after 0.2 s)."""
+    from ftcjax.controllers.open_loop import open_loop_init, open_loop_step
+    name = "reused_name_test"
+    cfg = ftcjax.SimConfig(dt=2e-3, duration=0.2, log_every=10, controller=name)
+    sc = ftcjax.Scenario.case1()
+    g = ftcjax.OpenLoopGains.hover(sc.plant)
+    z = []
+    for step in (open_loop_step, _half_open_loop_step):
+        ftcjax.register_controller(ftcjax.ControllerSpec(name, open_loop_init, step, ftcjax.OpenLoopGains,
+                                                         default_gains=ftcjax.OpenLoopGains.default, tunable=()))
+        try:
+            z.append(float(ftcjax.rollout(cfg, g, sc).state.pos_w[-1, 2]))
+        finally:
+            ftcjax.unregister_controller(name)
+    # hover thrust holds altitude (to the motor lag's transient); half of it falls ~0.1 m in 0.2 s
+    assert abs(z[1] - z[0]) > 0.05, z

@@ -91,14 +91,24 @@ class ControllerSpec:
 CONTROLLERS: dict[str, ControllerSpec] = {}
 
 
+# Names registered before in this process, with the spec they held. Compiled rollouts are keyed by
+# the SimConfig, which names the controller: a name that comes back with another spec would
+# reuse programs compiled for the old one, so JAX's caches are cleared then.
+_USED: dict = {}
+
+
 def register_controller(spec: ControllerSpec) -> ControllerSpec:
-    """Add ``spec`` to the registry; a name already taken is refused (ValueError)."""
+    """Add ``spec`` to the registry; a name already taken is refused (ValueError). A name that
+    was unregistered and now comes back with a different spec clears JAX's compilation caches
+    (``jax.clear_caches``), so no program compiled for the old spec is reused."""
     if not isinstance(spec, ControllerSpec):
         raise TypeError(f"register_controller takes a ControllerSpec, got {type(spec).__name__}")
     if spec.name in CONTROLLERS:
         raise ValueError(f"a controller named {spec.name!r} is already registered; choose another name "
                          "(or unregister_controller it first)")
-    CONTROLLERS[spec.name] = spec
+    if spec.name in _USED and _USED[spec.name] is not spec:
+        jax.clear_caches()
+    CONTROLLERS[spec.name] = _USED[spec.name] = spec
     return spec
 
 
