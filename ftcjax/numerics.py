@@ -287,6 +287,14 @@ def safe_div(num, den, floor):
     return num / den
 
 
+def sqrt_pos(x):
+    """``sqrt(max(x, 0))`` with a finite gradient everywhere: 0 where ``x <= 0`` (double where:
+    ``jnp.sqrt(jnp.maximum(x, 0))`` has derivative inf * 0 = NaN there), 1 / (2 sqrt x) above."""
+    x = jnp.asarray(x)
+    pos = x > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, x, jnp.ones_like(x))), jnp.zeros_like(x))
+
+
 def sign_pm(x):
     """Scalar sign with ``sign(0) := +1`` (anti-unwinding law, Eq. 39; docs/readings.md). No gradient."""
     x = jnp.asarray(x)

@@ -195,3 +195,29 @@ def test_baseline_gain_gradients_are_finite_and_match_fd(name, mode):
     e = jnp.zeros_like(one).at[i].set(1e-5)
     fd = (float(fl(one + e)) - float(fl(one - e))) / 2e-5
     np.testing.assert_allclose(d[i], fd, rtol=1e-4)
+
+
+def test_px4_gradient_finite_at_full_vertical_thrust():
+    """A 20 m climb demand from hover saturates PX4's vertical thrust (thr_z = -thr_max): the
+    horizontal room sqrt(thr_max^2 - thr_z^2) is then exactly 0, where an unguarded
+    sqrt(max(., 0)) has the derivative inf * 0 = NaN, and the horizontal thrust (0) limited to a
+    norm of 0 was 0/0. The commands (full collective, no moments: nothing asks for a tilt) and
+    every gain's derivative of them must be finite."""
+    from ftcjax.controllers.registry import ControllerInfo
+    from ftcjax.references import ref_eval
+    spec = ftcjax.get_controller("px4")
+    sc = ftcjax.Scenario.case1().replace(ref=ftcjax.Reference.step((0.0, 0.0, -20.0)))
+    cfg = SimConfig(dt=2e-3, duration=0.1, controller="px4")
+    info = ControllerInfo.from_scenario(sc)
+    ref = ref_eval(sc.ref, 0.0)
+
+    def u(g):
+        s0 = spec.init(cfg, g, info, sc.x0, ref)
+        return spec.step(cfg, g, info, s0, sc.x0, ref, 0.0)[0]
+
+    g = spec.default_gains()
+    u0 = np.asarray(u(g))
+    assert np.all(np.isfinite(u0)) and np.allclose(u0[1:], 0.0) and u0[0] > 0, u0
+    jac = jax.jacrev(u)(g)
+    for name, v in vars(jac).items():
+        assert np.all(np.isfinite(np.asarray(v))), name

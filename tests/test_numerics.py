@@ -155,3 +155,13 @@ def test_vsig_static_and_traced_exponent_agree(a):
     np.testing.assert_allclose(jax.jacobian(f_static)(x), jax.jacobian(f_traced)(x, aa), rtol=1e-13, atol=1e-15)
     z = jnp.zeros(3)
     np.testing.assert_array_equal(jax.jacobian(f_static)(z), jax.jacobian(f_traced)(z, aa))
+
+
+def test_sqrt_pos_value_and_gradient():
+    """sqrt(max(x, 0)): exact value; gradient 1/(2 sqrt x) above 0 (analytic) and 0, not NaN, at
+    0 and below (the double where)."""
+    from ftcjax.numerics import sqrt_pos
+    x = jnp.asarray([-1.0, 0.0, 0.25, 4.0])
+    np.testing.assert_array_equal(np.asarray(sqrt_pos(x)), [0.0, 0.0, 0.5, 2.0])
+    g = jax.vmap(jax.grad(sqrt_pos))(x)
+    np.testing.assert_allclose(np.asarray(g), [0.0, 0.0, 1.0, 0.25], rtol=1e-15)

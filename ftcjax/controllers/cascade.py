@@ -91,9 +91,11 @@ def sqrt_controller_vec(err, p, lim, dt):
 
 
 def limit_norm(v, vmax):
-    """``v`` scaled down to norm ``vmax`` when longer (gradient finite at v = 0)."""
+    """``v`` scaled down to norm ``vmax`` when longer (gradient finite at v = 0, and no 0/0 when
+    ``vmax`` = 0 and v = 0: PX4's horizontal room at full vertical thrust)."""
     n = safe_norm(v)
-    return v * jnp.minimum(1.0, vmax / jnp.maximum(n, vmax))
+    over = n > vmax
+    return v * jnp.where(over, vmax / jnp.where(over, n, jnp.ones_like(n)), jnp.ones_like(n))
 
 
 def lowpass(y, x, dt, f_hz):

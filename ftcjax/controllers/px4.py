@@ -19,7 +19,7 @@ import jax.numpy as jnp
 
 from .. import quaternion as quat
 from .registry import ControllerSpec, register_controller
-from ..numerics import safe_norm
+from ..numerics import safe_norm, sqrt_pos
 from ..params import _arr
 from ..types import pytree
 from .cascade import (GainsIO, initial_yaw, limit_norm, lowpass, pid_integrate,
@@ -132,7 +132,7 @@ def px4_step(cfg, g: PX4Gains, info, s: PX4State, x, ref, t):
     thr = (a_sp - grav * e3) * (hover / grav)
     # Vertical thrust priority, then the tilt and the total-thrust limits on the horizontal part.
     thr_z = jnp.clip(thr[2], -g.thr_max, -g.thr_min)
-    xy_room = jnp.sqrt(jnp.maximum(g.thr_max ** 2 - thr_z ** 2, 0.0))
+    xy_room = sqrt_pos(g.thr_max ** 2 - thr_z ** 2)               # 0 at full vertical thrust, finite gradient
     xy_max = jnp.minimum(xy_room, -thr_z * jnp.tan(g.tilt_max))
     thr_xy = limit_norm(thr[:2], xy_max)
     thr_l = jnp.concatenate([thr_xy, thr_z[None]])
