@@ -24,12 +24,34 @@ def _backend_started():
         return False
 
 
+# The jaxlib that introduced these flags (and the timeouts they lift); an older XLA aborts at start
+# on a flag it does not know (checked in the wheels: absent in 0.8.1, present from 0.8.2).
+_COLLECTIVE_FLAGS_SINCE = (0, 8, 2)
+
+
+def _jaxlib_version() -> tuple:
+    """The installed jaxlib's (major, minor, patch), read without starting JAX; () if unknown."""
+    try:
+        from importlib.metadata import version
+        parts = []
+        for p in version("jaxlib").split(".")[:3]:
+            digits = "".join(ch for ch in p if ch.isdigit())
+            parts.append(int(digits or 0))
+        return tuple(parts)
+    except Exception:
+        return ()
+
+
 def patient_cpu_collectives():
     """Lift XLA's CPU collective timeouts (40 s by default) before the backend starts.
 
     With several host devices on few cores, one device's thread can reach a cross-device
     collective long after the other (it was descheduled, or its chunk is long); XLA then aborts
-    the process ("Termination timeout for all gather"). A flag already in XLA_FLAGS is kept."""
+    the process ("Termination timeout for all gather"). A flag already in XLA_FLAGS is kept.
+    With a jaxlib older than 0.8.2 (no such flags, no such timeouts) nothing is set."""
+    v = _jaxlib_version()
+    if v and v < _COLLECTIVE_FLAGS_SINCE:
+        return
     flags = os.environ.get("XLA_FLAGS", "")
     for f in CPU_COLLECTIVE_FLAGS:
         if f.split("=")[0] not in flags:

@@ -47,3 +47,21 @@ def test_two_processes_equal_one(tmp_path):
     for k in ("rmse", "max_error", "final_error"):
         np.testing.assert_allclose(two[f"proposed_{k}"], one.metrics[k], rtol=1e-3, atol=1e-4)
     np.testing.assert_array_equal(two["proposed_diverged"], one.metrics["diverged"])
+
+
+def test_collective_flags_only_for_a_jaxlib_that_knows_them(monkeypatch):
+    """XLA aborts at start-up on a flag it does not know: the collective timeout flags (jaxlib
+    >= 0.8.2) are added for a new jaxlib and not for an old one; a user's own setting is kept."""
+    from ftcjax import devices
+    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
+    monkeypatch.setattr(devices, "_jaxlib_version", lambda: (0, 8, 1))
+    devices.patient_cpu_collectives()
+    assert os.environ["XLA_FLAGS"] == "--xla_force_host_platform_device_count=2"
+    monkeypatch.setattr(devices, "_jaxlib_version", lambda: (0, 10, 2))
+    devices.patient_cpu_collectives()
+    assert all(f in os.environ["XLA_FLAGS"] for f in devices.CPU_COLLECTIVE_FLAGS)
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_collective_timeout_seconds=5")
+    devices.patient_cpu_collectives()
+    assert "--xla_cpu_collective_timeout_seconds=5" in os.environ["XLA_FLAGS"]
+    assert os.environ["XLA_FLAGS"].count("xla_cpu_collective_timeout_seconds") == 1
+    assert devices._jaxlib_version() >= (0, 6, 1)          # the installed one, read without starting JAX

@@ -15,6 +15,7 @@ from ftcjax.sampling import PARAM_NAMES, ScenarioRanges, sample_scenarios
 from ftcjax.turbulence import dryden_components, dryden_psd, low_altitude, turbulence_signal
 
 SIG, L, V = jnp.asarray([1.2, 1.2, 0.8]), jnp.asarray([40.0, 40.0, 5.0]), 5.0
+_trapezoid = getattr(np, "trapezoid", None) or np.trapz       # NumPy < 2 names it trapz
 
 
 def band_integral(sigma, L, V, W, axis):
@@ -28,7 +29,7 @@ def test_dryden_psd_integrates_to_sigma_squared():
     w = np.linspace(0, 2000.0, 2_000_001)
     for ax in range(3):
         psd = np.asarray(dryden_psd(jnp.asarray(w), SIG[ax], L[ax], V, ax))
-        assert np.isclose(np.trapezoid(psd, w), band_integral(float(SIG[ax]), float(L[ax]), V, 2000.0, ax), rtol=1e-4)
+        assert np.isclose(_trapezoid(psd, w), band_integral(float(SIG[ax]), float(L[ax]), V, 2000.0, ax), rtol=1e-4)
         assert np.isclose(band_integral(float(SIG[ax]), float(L[ax]), V, 1e9, ax), float(SIG[ax]) ** 2, rtol=1e-6)
 
 
