@@ -27,6 +27,8 @@ import subprocess
 import sys
 import time
 
+from experiments.common import micro_batch_arg
+
 BATCHES = (1, 64, 1024, 4096, 16384)
 
 
@@ -52,28 +54,51 @@ def _scenarios(ftcjax, jnp, jax, dtype, B):
     return scs.replace(plant=scs.plant.replace(m=m))
 
 
+def _time_forward(ftcjax, cfg, g, scs, mb, repeats):
+    import numpy as np
+    t0 = time.perf_counter()
+    ftcjax.rollout_batch(cfg, g, scs, micro_batch=mb).t.block_until_ready()
+    first = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        ftcjax.rollout_batch(cfg, g, scs, micro_batch=mb).t.block_until_ready()
+        times.append(time.perf_counter() - t0)
+    return first, float(np.median(times))
+
+
 def worker_forward(args):
     jax, jnp, ftcjax, dtype = _setup(args.float64)
-    import numpy as np
     out = []
     g = ftcjax.Gains.paper(dtype)
     for B in args.batches:
         steps = _steps_for(B, args.budget)
         cfg = ftcjax.SimConfig(dt=1e-3, duration=steps * 1e-3, log_every=steps)
         scs = _scenarios(ftcjax, jnp, jax, dtype, B)
-        t0 = time.perf_counter()
-        mb = args.micro_batch if B >= args.micro_batch * jax.device_count() else 0  # no padding of tiny B
-        ftcjax.rollout_batch(cfg, g, scs, micro_batch=mb).t.block_until_ready()
-        first = time.perf_counter() - t0
-        times = []
-        for _ in range(args.repeats):
-            t0 = time.perf_counter()
-            ftcjax.rollout_batch(cfg, g, scs, micro_batch=mb).t.block_until_ready()
-            times.append(time.perf_counter() - t0)
-        t = float(np.median(times))
-        out.append({"B": B, "steps": steps, "devices": jax.device_count(), "seconds": t, "micro_batch": mb,
-                    "sample_steps_per_s": B * steps / t, "first_call_s": first, "compile_s": first - t})
+        mb = ftcjax.resolve_micro_batch(args.micro_batch, B, jax.device_count())
+        if B < 64 * jax.device_count():
+            mb = 0                                                   # no padding of tiny B
+        first, t = _time_forward(ftcjax, cfg, g, scs, mb, args.repeats)
+        row = {"B": B, "steps": steps, "devices": jax.device_count(), "seconds": t, "micro_batch": mb,
+               "sample_steps_per_s": B * steps / t, "first_call_s": first, "compile_s": first - t}
+        base = args.baseline_micro_batch
+        if base and base != mb and B >= base * jax.device_count():
+            # the fixed, batch-size-independent layout, timed in the same process
+            _, tb = _time_forward(ftcjax, cfg, g, scs, base, args.repeats)
+            row["baseline"] = {"micro_batch": base, "seconds": tb, "sample_steps_per_s": B * steps / tb}
+        out.append(row)
         print(json.dumps(out[-1]), file=sys.stderr, flush=True)
+    print(json.dumps(out))
+
+
+def worker_census(args):
+    from experiments.fusion_census import census, forward_hlo
+    out = {}
+    for mb in (64, 512):
+        txt, B = forward_hlo(args.float64, mb)
+        c = census(txt, B)
+        c.pop("loop_body")
+        out[str(mb)] = c
     print(json.dumps(out))
 
 
@@ -177,6 +202,7 @@ def _spawn(kind, devices, args, extra=()):
     cmd = [sys.executable, "-m", "experiments.benchmark", "--worker", kind, "--budget", str(args.budget),
            "--repeats", str(args.repeats), "--grad-batch", str(args.grad_batch),
            "--grad-steps", str(args.grad_steps), "--micro-batch", str(args.micro_batch),
+           "--baseline-micro-batch", str(args.baseline_micro_batch),
            "--batches", ",".join(map(str, args.batches))] + list(extra)
     if args.float64:
         cmd.append("--float64")
@@ -200,7 +226,10 @@ def main(argv=None):
     p.add_argument("--grad-steps", type=int, default=500)
     p.add_argument("--memory-steps", type=int, default=20000,
                    help="horizon of the peak-memory gradient (20000 = 20 s at dt = 1 ms; 0 skips it)")
-    p.add_argument("--micro-batch", type=int, default=64)
+    p.add_argument("--micro-batch", type=micro_batch_arg, default="auto",
+                   help="forward runs' micro_batch (default auto, as ftcjax.rollout_batch; tiny B: one vmap)")
+    p.add_argument("--baseline-micro-batch", type=int, default=64,
+                   help="also time each forward B (>= this x devices) with this fixed micro_batch (0: skip)")
     p.add_argument("--devices", type=int, default=os.cpu_count() or 1, help="'all devices' count (default: cores)")
     p.add_argument("--tuning", action="store_true",
                    help="also time the tuner's whole step (tuning.core.step) at --tune-batch x --tune-steps, float64")
@@ -210,7 +239,8 @@ def main(argv=None):
     args = p.parse_args(argv)
     args.batches = [int(b) for b in str(args.batches).split(",")]
     if args.worker:
-        {"forward": worker_forward, "grad": worker_grad, "flops": worker_flops, "numpy": worker_numpy}[args.worker](args)
+        {"forward": worker_forward, "grad": worker_grad, "flops": worker_flops, "numpy": worker_numpy,
+         "census": worker_census}[args.worker](args)
         return
     os.makedirs(args.out, exist_ok=True)
     t0 = time.time()
@@ -232,6 +262,8 @@ def main(argv=None):
                                                                  "--tuning", "--float64"])
     sys.stderr.write("flops and machine peak...\n")
     res["flops"] = _spawn("flops", 1, args)
+    sys.stderr.write("fusion census...\n")
+    res["fusion_census"] = _spawn("census", 1, args)
     sys.stderr.write("numpy reference...\n")
     res["numpy"] = _spawn("numpy", 1, args)
     alld = res["forward"][str(args.devices)]
@@ -250,6 +282,8 @@ def main(argv=None):
     }
     res["targets"] = {
         "forward_B4096_all_devices >= 5e6": by_b.get(4096, {}).get("sample_steps_per_s"),
+        "forward_B4096_all_devices, fixed micro_batch (baseline)": by_b.get(4096, {}).get("baseline", {}).get(
+            "sample_steps_per_s"),
         "numpy_speedup_B4096 >= 10": res["derived"]["speedup_vs_numpy_B4096"],
         "numpy_speedup_B64 >= 50": res["derived"]["speedup_vs_numpy_B64"],
         "grad_B1024 >= 1.25e6": res["grad"][str(args.devices)]["sample_steps_per_s"],
@@ -278,10 +312,18 @@ def main(argv=None):
         fig.savefig(os.path.join(args.out, "throughput.png"), dpi=110)
     except Exception as e:  # figures are a convenience; the JSON is the result
         sys.stderr.write(f"figure skipped: {e}\n")
-    print(f"\n{'devices':>7} {'B':>6} {'steps':>6} {'sample-steps/s':>15} {'compile s':>9}")
+    print(f"\n{'devices':>7} {'B':>6} {'steps':>6} {'micro':>5} {'sample-steps/s':>15} {'compile s':>9} "
+          f"{'baseline micro':>14} {'sample-steps/s':>15}")
     for d, rows in res["forward"].items():
         for r in rows:
-            print(f"{d:>7} {r['B']:>6} {r['steps']:>6} {r['sample_steps_per_s']:>15.3g} {r['compile_s']:>9.1f}")
+            b = r.get("baseline")
+            tail = f" {b['micro_batch']:>14} {b['sample_steps_per_s']:>15.3g}" if b else ""
+            print(f"{d:>7} {r['B']:>6} {r['steps']:>6} {r['micro_batch']:>5} {r['sample_steps_per_s']:>15.3g} "
+                  f"{r['compile_s']:>9.1f}{tail}")
+    for mb, c in res["fusion_census"].items():
+        print(f"step loop, micro_batch {mb}: {c['kernels_per_step']} kernels per step ({c['fusions_per_step']} fusions, "
+              f"{c['small_kernels_le3_ops']} of <= 3 ops), {c['bytes_materialised_per_sample_step']:.0f} B "
+              "materialised per sample-step")
     for r in res["numpy"]:
         print(f"{'numpy':>7} {r['B']:>6} {r['steps']:>6} {r['sample_steps_per_s']:>15.3g}")
     for d, r in res["grad"].items():

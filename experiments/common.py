@@ -30,6 +30,26 @@ def add_sim_args(p: argparse.ArgumentParser, duration=20.0, dt=1e-3, log_every=1
     return p
 
 
+def micro_batch_arg(text: str):
+    """``--micro-batch``: ``auto`` or an int >= 0 (argparse type)."""
+    if text == "auto":
+        return text
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be 'auto' or an int >= 0, got {text!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"must be 'auto' or an int >= 0, got {v}")
+    return v
+
+
+def add_micro_batch_arg(p: argparse.ArgumentParser):
+    p.add_argument("--micro-batch", type=micro_batch_arg, default="auto",
+                   help="samples simulated as one vectorised group (ftcjax.rollout_batch): 'auto' (default: "
+                        "the largest of 512, 256, 128, 64 that pads a chunk by at most 1/8 on a CPU, one vmap "
+                        "on a GPU), or an int (0 = one vmap); the size used is in the output JSON")
+
+
 def sim_config(p: argparse.ArgumentParser, args, **kw):
     """``SimConfig`` from --duration/--dt/--log-every (and ``kw``), its ValueError turned into one
     usage line naming the flag (exit 2)."""

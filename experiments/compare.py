@@ -31,7 +31,8 @@ import os
 import sys
 import time
 
-from experiments.common import Progress, prepare_out, scenario_help, setup_precision, write_json
+from experiments.common import (Progress, add_micro_batch_arg, prepare_out, scenario_help, setup_precision,
+                                write_json)
 
 DURATION = {"case1": 20.0, "case2": 20.0, "circle": 26.0, "slalom": 20.0}
 STATS = ("mean", "p50", "p95", "p99", "cvar95")
@@ -188,6 +189,7 @@ def main(argv=None):
     p.add_argument("--duration", type=float, default=None, help="seconds for every scenario (default: 20, circle 26)")
     p.add_argument("--log-every", type=int, default=100, help="log decimation (default 100)")
     p.add_argument("--chunk", type=int, default=2048, help="samples per rollout call (default 2048)")
+    add_micro_batch_arg(p)
     p.add_argument("--tol", type=float, default=0.5, help="success: final error below this, m (default 0.5)")
     p.add_argument("--boot", type=int, default=2000, help="bootstrap resamples (default 2000)")
     p.add_argument("--float32", action="store_true", help="float32 (default float64)")
@@ -247,9 +249,10 @@ def main(argv=None):
         for label, ctrl, _ in entries:
             done0 = prog.n
             results[s][label] = sweep.run_sweep(cfgs[s, label], gains[label], n, args.seed, bases[s], ranges,
-                                                chunk=args.chunk, success_tol=args.tol,
+                                                chunk=args.chunk, success_tol=args.tol, micro_batch=args.micro_batch,
                                                 progress=lambda d, tot, note, d0=done0: prog.update(d0 + d - prog.n, note))
-        block = dict(n=n, duration=durations[s], entries={l: summarise(r) for l, r in results[s].items()}, pairs={},
+        block = dict(n=n, duration=durations[s], micro_batch=next(iter(results[s].values())).info["micro_batch"],
+                     entries={l: summarise(r) for l, r in results[s].items()}, pairs={},
                      verdicts=[])
         for (la, ra), (lb, rb) in itertools.combinations(results[s].items(), 2):
             d = paired(ra, rb, args.boot, args.seed)

@@ -22,7 +22,8 @@ import os
 import sys
 import time
 
-from experiments.common import (Progress, add_common_args, add_sim_args, prepare_out, resolve_gains, scenario_from_arg,
+from experiments.common import (Progress, add_common_args, add_micro_batch_arg, add_sim_args, prepare_out,
+                                resolve_gains, scenario_from_arg,
                                 scenario_help, setup_precision, sim_config, write_json)
 
 
@@ -39,6 +40,7 @@ def parse(argv=None):
     p.add_argument("--scenario", default="case2", help=scenario_help() + " (default case2)")
     add_sim_args(p, duration=20.0, dt=1e-3, log_every=100)
     p.add_argument("--chunk", type=int, default=2048, help="samples per rollout call (default 2048)")
+    add_micro_batch_arg(p)
     p.add_argument("--seed", type=int, default=0, help="sample stream seed, >= 0 (default 0)")
     p.add_argument("--tol", type=float, default=0.5, help="success: final position error below this, m (default 0.5)")
     p.add_argument("--keep-worst", type=int, default=8, help="full trajectories kept for the k worst samples (default 8)")
@@ -139,7 +141,8 @@ def main(argv=None):
                                                    ranges=dataclasses.asdict(ranges), **device_summary()),
                "controllers": {}}
     results = {}
-    kw = dict(n=args.samples, seed=args.seed, base=base, ranges=ranges, chunk=args.chunk, success_tol=args.tol)
+    kw = dict(n=args.samples, seed=args.seed, base=base, ranges=ranges, chunk=args.chunk, success_tol=args.tol,
+              micro_batch=getattr(args, "micro_batch", "auto"))
     current = None
     try:
         for name in names:
@@ -152,7 +155,7 @@ def main(argv=None):
             stats = sweep.statistics(res)
             stats.update(wall_s=time.time() - t0, samples_per_s=res.info["samples_per_s"],
                          sample_steps_per_s=res.info["sample_steps_per_s"], complete=True,
-                         resumed_chunks=res.info["resumed_chunks"])
+                         resumed_chunks=res.info["resumed_chunks"], micro_batch=res.info["micro_batch"])
             summary["controllers"][name] = stats
             results[name] = res
             print(_stats_line(name, stats, res.info["wall_s"], res.info["samples_per_s"]), flush=True)

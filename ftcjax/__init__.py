@@ -19,7 +19,8 @@ from .params import GainsJSON
 from .references import Reference, RefSample, ref_eval, ref_position
 from .sensors import SensorParams
 from .scenarios import Scenario, batch_size, index, stack
-from .simulate import closed_loop_step, integrate, rollout, rollout_batch, sample_mesh, shard_samples
+from .simulate import (closed_loop_step, integrate, resolve_micro_batch, rollout, rollout_batch, sample_mesh,
+                       shard_samples)
 from .simulate import LoopCarry
 from .types import Log, PlantState, SimConfig, pytree, static_field, tree_cast
 
@@ -32,7 +33,7 @@ __all__ = [
     "OpenLoopGains", "PaperState", "PlantParams", "PlantState", "Reference", "Scenario", "SimConfig",
     "batch_size", "closed_loop_step", "exponents", "get_controller", "hover_state", "index",
     "integrate", "metrics", "numerics", "plant_derivative", "quaternion", "ref_eval", "ref_position",
-    "register_controller", "rollout", "rollout_batch", "sample_mesh", "sampling", "shard_samples", "stability",
+    "register_controller", "resolve_micro_batch", "rollout", "rollout_batch", "sample_mesh", "sampling", "shard_samples", "stability",
     "stack", "sweep", "turbulence",
     "tree_cast",
 ]

@@ -28,7 +28,7 @@ from . import quaternion as quat
 from .controllers import CONTROLLERS, ControllerInfo, get_controller
 from .disturbances import COM_MODELS, steady_gust_wind, turbulence_wind
 from .model import plant_derivative, saturate
-from .numerics import dot_last
+from .numerics import dot_last, sum_last
 from .references import ref_eval
 from .scenarios import Scenario, batch_size
 from .sensors import sensor_init, sensor_update
@@ -36,7 +36,7 @@ from .types import Log, PlantState, SimConfig, is_concrete, pytree, tree_cast
 
 __all__ = ["rollout", "rollout_batch", "validate_config", "integrate", "closed_loop_step", "LoopCarry",
            "stage_winds", "exogenous",
-           "sample_mesh", "shard_samples", "INTEGRATORS"]
+           "sample_mesh", "shard_samples", "INTEGRATORS", "resolve_micro_batch", "MICRO_BATCH_SIZES"]
 
 INTEGRATORS = ("rk4", "heun", "euler")
 
@@ -170,9 +170,25 @@ def _tree_select(pred, a, b):
 
 
 def _all_finite(tree):
-    leaves = [jnp.all(jnp.isfinite(l)) for l in jax.tree_util.tree_leaves(tree)
-              if jnp.issubdtype(l.dtype, jnp.floating)]
-    return functools.reduce(jnp.logical_and, leaves, jnp.asarray(True))
+    """True iff every floating element of ``tree`` is finite, as one scalar test: x * 0 is 0 for
+    every finite x (however large) and NaN for inf or NaN, so the sum of all of them is finite
+    iff every element is. Elementwise adds over short axes fuse into the step's neighbouring
+    kernels, where one ``all(isfinite)`` reduction per leaf was a kernel each (13 per step)."""
+    import os
+    if os.environ.get("AB_FINITE") == "old":
+        leaves = [jnp.all(jnp.isfinite(l)) for l in jax.tree_util.tree_leaves(tree)
+                  if jnp.issubdtype(l.dtype, jnp.floating)]
+        return functools.reduce(jnp.logical_and, leaves, jnp.asarray(True))
+    zs = [_sum_all(l * 0) for l in jax.tree_util.tree_leaves(tree) if jnp.issubdtype(l.dtype, jnp.floating)]
+    if not zs:
+        return jnp.asarray(True)
+    return jnp.isfinite(functools.reduce(jnp.add, zs))
+
+
+def _sum_all(x):
+    while x.ndim:
+        x = sum_last(x)
+    return x
 
 
 @pytree
@@ -363,11 +379,42 @@ def _to_host(tree):
     return tree
 
 
-DEFAULT_MICRO_BATCH = 64
+DEFAULT_MICRO_BATCH = "auto"
+MICRO_BATCH_SIZES = (512, 256, 128, 64)   # "auto" on a CPU: the largest that pads by <= 1/8
+_AUTO_MAX_PADDING = 0.125
+
+
+def resolve_micro_batch(micro_batch, batch: int, devices: int, platform: str | None = None) -> int:
+    """The vectorised group size ``rollout_batch`` uses for ``batch`` samples on ``devices``
+    devices (0 = one vmap over each device's whole share).
+
+    An int is returned as given (checked); ``None`` means 0. ``"auto"``: 0 on an accelerator
+    (one vmap keeps a GPU busy; groups run one after another); on a CPU the largest of
+    ``MICRO_BATCH_SIZES`` whose padding of the batch (to a multiple of size x devices) adds at
+    most 1/8 of it, else 64. Larger groups amortise XLA's per-kernel cost (~170 kernels per step):
+    on 2 CPU devices, B = 4096, groups of 512 ran ~1.4x faster than groups of 64
+    (docs/performance.md)."""
+    if micro_batch is None:
+        return 0
+    if isinstance(micro_batch, str):
+        if micro_batch != "auto":
+            raise ValueError(f"micro_batch must be an int >= 0, None or 'auto', got {micro_batch!r}")
+        platform = jax.devices()[0].platform if platform is None else platform
+        if platform != "cpu":
+            return 0
+        for size in MICRO_BATCH_SIZES:
+            unit = size * devices
+            padded = -(-batch // unit) * unit
+            if padded - batch <= _AUTO_MAX_PADDING * batch:
+                return size
+        return MICRO_BATCH_SIZES[-1]
+    if isinstance(micro_batch, bool) or not (isinstance(micro_batch, int) and micro_batch >= 0):
+        raise ValueError(f"micro_batch must be an int >= 0, None or 'auto', got {micro_batch!r}")
+    return int(micro_batch)
 
 
 def rollout_batch(cfg: SimConfig, gains, scenarios: Scenario, *, gains_batched: bool = False,
-                  shard: bool = True, micro_batch: int | None = DEFAULT_MICRO_BATCH) -> Log:
+                  shard: bool = True, micro_batch: int | str | None = DEFAULT_MICRO_BATCH) -> Log:
     """Simulate a batch of scenarios (leading sample axis on every leaf), ``vmap`` over samples.
 
     Args:
@@ -376,12 +423,16 @@ def rollout_batch(cfg: SimConfig, gains, scenarios: Scenario, *, gains_batched: 
       scenarios: a batched Scenario (``ftcjax.stack``).
       shard: split the sample axis over all devices when there are several.
       micro_batch: samples are simulated in vectorised groups of this size (``lax.map`` over
-        groups on each device). A sample's result then depends only on its own inputs and its
-        position modulo ``micro_batch``, never on the batch size or the device count: the same
-        inputs give bitwise-identical results sharded or not, in one chunk or many. (XLA's CPU
-        vectorisation otherwise changes round-off with the batch layout, and the paper's
-        sliding-mode observers amplify round-off.) ``0`` or ``None``: one vmap over the whole
-        per-device batch (fastest on a GPU, reproducible only to round-off).
+        groups on each device). With an int, a sample's result depends only on its own inputs
+        and its position modulo ``micro_batch``, never on the batch size or the device count:
+        the same inputs give bitwise-identical results sharded or not, in one chunk or many.
+        (XLA's CPU vectorisation otherwise changes round-off with the batch layout, and the
+        paper's sliding-mode observers amplify round-off.) ``0`` or ``None``: one vmap over the
+        whole per-device batch (reproducible only to round-off). ``"auto"`` (default): the
+        size ``resolve_micro_batch`` picks from the batch size, device count and platform
+        (groups of up to 512 on a CPU, one vmap on an accelerator); results are then bitwise
+        reproducible for the same batch size and devices; pass an int to make them independent
+        of those too.
       The batch is padded (with copies of its last sample) to a multiple of
       ``micro_batch x devices`` and trimmed afterwards.
     Returns:
@@ -401,9 +452,8 @@ def rollout_batch(cfg: SimConfig, gains, scenarios: Scenario, *, gains_batched: 
     B = batch_size(scenarios)
     if gains_batched and batch_size(gains) != B:
         raise ValueError(f"gains has {batch_size(gains)} samples but scenarios has {B}")
-    if micro_batch is not None and not (isinstance(micro_batch, int) and micro_batch >= 0):
-        raise ValueError(f"micro_batch must be an int >= 0 or None, got {micro_batch!r}")
     n_dev = jax.device_count() if shard else 1
+    micro_batch = resolve_micro_batch(micro_batch, B, n_dev)
     unit = n_dev * (micro_batch or 1)
     Bp = -(-B // unit) * unit
     if Bp != B:

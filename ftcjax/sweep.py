@@ -37,7 +37,7 @@ import numpy as np
 
 from . import metrics as M
 from .sampling import PARAM_NAMES, ScenarioRanges, sample_scenarios
-from .simulate import rollout_batch, validate_config
+from .simulate import resolve_micro_batch, rollout_batch, validate_config
 from .types import SimConfig
 
 __all__ = ["METRICS", "SweepResult", "sample_metrics", "run_sweep", "statistics", "resimulate", "settings_key",
@@ -171,11 +171,13 @@ def _load_chunk(out_dir, start, key):
         return {k: d[k] for k in d.files if k != "key"}
 
 
-def _assemble(parts, cfg, gains, n, seed, chunk, success_tol, settle_tol, ranges, wall, resumed, complete):
+def _assemble(parts, cfg, gains, n, seed, chunk, success_tol, settle_tol, ranges, wall, resumed, complete,
+              micro_batch):
     metrics = {k: np.concatenate([p[k] for p in parts]) for k in METRICS + ("diverged",)}
     success = (~metrics["diverged"]) & (metrics["final_error"] < success_tol)
     done = int(metrics["rmse"].size)
     info = dict(n=n, n_done=done, complete=complete, resumed_chunks=resumed, seed=seed, chunk=chunk,
+                micro_batch=micro_batch,
                 controller=cfg.controller, dt=cfg.dt, duration=cfg.duration, log_every=cfg.log_every,
                 integrator=cfg.integrator, success_tol=success_tol, settle_tol=settle_tol,
                 dtype=str(jnp.asarray(jax.tree_util.tree_leaves(gains)[0]).dtype), wall_s=wall,
@@ -185,17 +187,26 @@ def _assemble(parts, cfg, gains, n, seed, chunk, success_tol, settle_tol, ranges
                        err=np.concatenate([p["err"] for p in parts]), success=success, info=info)
 
 
+def _resolved(micro_batch, n, chunk):
+    """The one micro-batch size of a sweep (``rollout_batch``'s rule applied to a full chunk)."""
+    return resolve_micro_batch(micro_batch, min(n, chunk), jax.device_count())
+
+
 def run_sweep(cfg: SimConfig, gains, n: int, seed: int = 0, base=None, ranges: ScenarioRanges | None = None,
               chunk: int = 2048, success_tol: float = 0.5, settle_tol: float = 0.1, t_from=None,
-              progress=None, micro_batch: int = 64, out_dir: str | None = None, resume: bool = False) -> SweepResult:
+              progress=None, micro_batch: int | str = "auto", out_dir: str | None = None, resume: bool = False) -> SweepResult:
     """Evaluate samples 0..n-1 of the (seed, base, ranges) stream with controller ``cfg.controller``.
 
     gains: one gain set for every sample. chunk: samples per rollout call (memory ~ chunk x
     n_log x 30 floats). success_tol: a sample succeeds when it did not diverge and its final error
     is below this (m). progress: callable(done, total, note) or None. out_dir: write each
     finished chunk there (see the module docstring); resume: reuse the finished chunks found
-    there (without it, finding any is an error: nothing is overwritten silently)."""
+    there (without it, finding any is an error: nothing is overwritten silently). micro_batch:
+    as in ``rollout_batch``; ``"auto"`` is resolved once, for a full chunk, and that size is used
+    for every chunk (the last, shorter one included), so a sample's result does not depend on
+    which chunk it falls in (``info["micro_batch"]``)."""
     _check(cfg, n, chunk, seed, success_tol)
+    micro_batch = _resolved(micro_batch, n, chunk)
     ranges = ScenarioRanges.paper() if ranges is None else ranges
     from .scenarios import Scenario
     base_sc = Scenario.case2() if base is None else base
@@ -232,13 +243,14 @@ def run_sweep(cfg: SimConfig, gains, n: int, seed: int = 0, base=None, ranges: S
         if progress is not None:
             progress(start + m, n, f"diverged {n_div}" + (f", {resumed} chunk(s) resumed" if resumed else ""))
     return _assemble(parts, cfg, gains, n, seed, chunk, success_tol, settle_tol, ranges, time.time() - t0,
-                     resumed, True)
+                     resumed, True, micro_batch)
 
 
 def load_partial(out_dir, cfg: SimConfig, gains, n: int, seed: int = 0, base=None, ranges=None, chunk: int = 2048,
-                 success_tol: float = 0.5, settle_tol: float = 0.1, t_from=None, micro_batch: int = 64):
+                 success_tol: float = 0.5, settle_tol: float = 0.1, t_from=None, micro_batch: int | str = "auto"):
     """The ``SweepResult`` of the chunks of this sweep that finished in ``out_dir`` (leading
     chunks, in order), ``info["complete"]`` False if some are missing; None if none finished."""
+    micro_batch = _resolved(micro_batch, n, chunk)
     ranges = ScenarioRanges.paper() if ranges is None else ranges
     from .scenarios import Scenario
     base_sc = Scenario.case2() if base is None else base
@@ -252,7 +264,7 @@ def load_partial(out_dir, cfg: SimConfig, gains, n: int, seed: int = 0, base=Non
     if not parts:
         return None
     complete = sum(p["rmse"].size for p in parts) == n
-    return _assemble(parts, cfg, gains, n, seed, chunk, success_tol, settle_tol, ranges, 0.0, len(parts), complete)
+    return _assemble(parts, cfg, gains, n, seed, chunk, success_tol, settle_tol, ranges, 0.0, len(parts), complete, micro_batch)
 
 
 def resimulate(cfg: SimConfig, gains, indices, seed: int = 0, base=None, ranges=None):

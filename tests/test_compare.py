@@ -3,7 +3,9 @@ computation on the same samples."""
 
 import json
 
+import jax
 import numpy as np
+import pytest
 
 import ftcjax
 from experiments import compare
@@ -45,3 +47,13 @@ def test_compare_command_on_a_tiny_setting(tmp_path):
     np.testing.assert_allclose(d["diff"], rmse["paper"].mean() - rmse["se3"].mean(), rtol=1e-6)
     assert d["ci95"][0] <= d["diff"] <= d["ci95"][1]
     assert (out / "comparison.md").read_text().count("| paper |") == 1 and (out / "comparison.png").is_file()
+    assert block["micro_batch"] == ftcjax.resolve_micro_batch("auto", 4, jax.device_count())
+
+
+def test_micro_batch_flag_parsing():
+    import argparse
+    from experiments.common import micro_batch_arg
+    assert micro_batch_arg("auto") == "auto" and micro_batch_arg("512") == 512 and micro_batch_arg("0") == 0
+    for bad in ("-3", "fast", "2.5"):
+        with pytest.raises(argparse.ArgumentTypeError, match="'auto' or an int >= 0"):
+            micro_batch_arg(bad)

@@ -43,6 +43,38 @@ def test_batch_results_independent_of_batch_size_and_position():
     np.testing.assert_array_equal(full.state.pos_w[4:7], part.state.pos_w)
 
 
+@pytest.mark.parametrize("devices", [1, 2, 4])
+def test_auto_micro_batch_pads_by_at_most_an_eighth(devices):
+    # The rule, checked over every batch size up to 20,000: "auto" is the largest listed size
+    # whose padding is <= B/8, and 64 only where none of them qualifies.
+    sizes = simulate.MICRO_BATCH_SIZES
+    for B in range(1, 20001):
+        mb = ftcjax.resolve_micro_batch("auto", B, devices, "cpu")
+        pad = lambda s: -(-B // (s * devices)) * s * devices - B  # noqa: E731
+        ok = [s for s in sizes if pad(s) <= B / 8]
+        assert mb == (max(ok) if ok else 64), (B, mb)
+    assert ftcjax.resolve_micro_batch("auto", 4096, 2, "cpu") == 512
+    # On an accelerator groups would run one after another: one vmap instead.
+    assert ftcjax.resolve_micro_batch("auto", 10 ** 6, 1, "gpu") == 0
+    assert ftcjax.resolve_micro_batch(None, 100, 2) == 0
+    assert ftcjax.resolve_micro_batch(7, 100, 2) == 7
+
+
+@pytest.mark.parametrize("bad", [-1, "fast", 2.5, True])
+def test_bad_micro_batch_rejected_before_tracing(bad):
+    with pytest.raises(ValueError, match="micro_batch must be an int >= 0, None or 'auto'"):
+        ftcjax.rollout_batch(CFG, ftcjax.Gains.paper(), _batch(2), micro_batch=bad)
+
+
+def test_auto_micro_batch_is_the_resolved_fixed_layout():
+    # "auto" only picks the size: the result is bitwise the explicit size's.
+    scs = _batch(3)
+    mb = ftcjax.resolve_micro_batch("auto", 3, jax.device_count())
+    a = ftcjax.rollout_batch(CFG, ftcjax.Gains.paper(), scs)
+    b = ftcjax.rollout_batch(CFG, ftcjax.Gains.paper(), scs, micro_batch=mb)
+    np.testing.assert_array_equal(a.state.pos_w, b.state.pos_w)
+
+
 def test_batched_gains():
     scs = _batch(3)
     g = ftcjax.stack([ftcjax.Gains.paper().replace(K_P=jnp.asarray(k)) for k in (0.5, 1.0, 2.0)])
@@ -194,3 +226,21 @@ def test_true_plant_reaches_the_controller_only_through_the_state():
     for name in ("m", "J", "kf", "kq", "Tr", "l1", "l2"):
         assert np.all(np.asarray(getattr(gp, name)) == 0.0), name
     assert float(gc.kt0) != 0.0
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_all_finite_is_exact(dtype):
+    # One scalar test for the whole state: x * 0 is 0 for every finite x (the largest finite
+    # number included) and NaN for inf or NaN, so the sum is finite iff every element is.
+    if dtype == jnp.float64 and not jax.config.jax_enable_x64:
+        pytest.skip("float64 needs JAX_ENABLE_X64=1")
+    big = np.finfo(dtype).max
+    tree = {"a": jnp.full((3,), big, dtype), "b": jnp.asarray(-big, dtype), "c": jnp.zeros((2, 4), dtype),
+            "flag": jnp.asarray(True)}
+    f = jax.jit(simulate._all_finite)
+    assert bool(f(tree))
+    for leaf, idx in (("a", 1), ("b", ()), ("c", (1, 3))):
+        for bad in (np.inf, -np.inf, np.nan):
+            t = dict(tree)
+            t[leaf] = tree[leaf].at[idx].set(bad)
+            assert not bool(f(t)), (leaf, bad)

@@ -1,0 +1,129 @@
+"""Count the XLA fusions in the compiled forward rollout's step loop.
+
+    python -m experiments.fusion_census [--float64] [--micro-batch 64] [--json FILE]
+
+Compiles the forward rollout of the benchmark's case (Case 2 with wind, drag, CoM offset, motor
+lag, RK4; the paper's gains) exactly as ``ftcjax.rollout_batch`` does on one device, reads XLA's
+optimised HLO and reports, for the innermost loop (one closed-loop step per iteration): the
+number of fusions and other kernels it launches per step, how many are small (3 operations or
+fewer), the elementwise operations inside them, and the bytes each step materialises between
+kernels (the outputs of every instruction of the body, per sample). On a CPU each kernel is a
+separate pass over its operands, so these counts, not the flops, bound a step's cost.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import sys
+
+_BYTES = {"f16": 2, "bf16": 2, "f32": 4, "f64": 8, "s32": 4, "u32": 4, "s64": 8, "u64": 8, "pred": 1,
+          "s8": 1, "u8": 1}
+_SKIP = {"parameter", "get-tuple-element", "tuple", "constant", "bitcast", "copy-start", "copy-done",
+         "after-all", "opt-barrier"}
+
+
+def _computations(txt):
+    comps, cur = {}, None
+    for line in txt.splitlines():
+        m = re.match(r"^(?:ENTRY )?%?([\w.\-]+) .*\{$", line)
+        if m and not line.startswith(" "):
+            cur = m.group(1)
+            comps[cur] = []
+        elif cur is not None and line.startswith("  "):
+            comps[cur].append(line.strip())
+    return comps
+
+
+def _instr(line):
+    """(name, result shape text, opcode, the rest) of one HLO instruction line."""
+    m = re.match(r"^(?:ROOT )?%?([\w.\-]+) = (.+?) ([a-z][\w\-]*)\((.*)$", line)
+    return m.groups() if m else None
+
+
+def _shape_bytes(shape, per):
+    total = 0
+    for dt, dims in re.findall(r"\b(pred|[fsu]\d+|bf16)\[([\d,]*)\]", shape):
+        n = 1
+        for d in filter(None, dims.split(",")):
+            n *= int(d)
+        total += n * _BYTES.get(dt, 4)
+    return total / per
+
+
+def census(txt: str, per_step_samples: int) -> dict:
+    """The innermost while body's kernels in optimised HLO text ``txt``; byte counts divided by
+    ``per_step_samples`` (the vectorised group size)."""
+    comps = _computations(txt)
+    bodies = re.findall(r"while\(.*?body=%?([\w.\-]+)", txt)
+    if not bodies:
+        raise ValueError("no while loop in the compiled program")
+
+    def nested(name):
+        return any(re.search(r"body=%?" + re.escape(b) + r"\b", "\n".join(comps.get(name, []))) for b in bodies)
+
+    inner = [b for b in bodies if not nested(b)]
+    body = max(inner, key=lambda b: len(comps[b]))
+    kernels, small, ops, bytes_out, kinds = 0, 0, 0, 0.0, {}
+    for line in comps[body]:
+        p = _instr(line)
+        if p is None:
+            continue
+        _, shape, opcode, rest = p
+        if opcode in _SKIP:
+            continue
+        kernels += 1
+        bytes_out += _shape_bytes(shape, per_step_samples)
+        if opcode == "fusion":
+            called = re.search(r"calls=%?([\w.\-]+)", rest).group(1)
+            n = sum(1 for l in comps.get(called, []) if _instr(l) and _instr(l)[2] not in ("parameter", "constant"))
+            kind = re.search(r"kind=(\w+)", rest).group(1)
+        else:
+            n, kind = 1, opcode
+        kinds[kind] = kinds.get(kind, 0) + 1
+        ops += n
+        small += n <= 3
+    return {"loop_body": body, "kernels_per_step": kernels, "fusions_per_step": kinds.get("kLoop", 0)
+            + kinds.get("kInput", 0) + kinds.get("kOutput", 0) + kinds.get("kCustom", 0),
+            "small_kernels_le3_ops": small, "ops_per_step": ops,
+            "bytes_materialised_per_sample_step": bytes_out, "by_kind": kinds}
+
+
+def forward_hlo(float64=False, micro_batch=64):
+    import jax
+    jax.config.update("jax_enable_x64", bool(float64))
+    import jax.numpy as jnp
+    import ftcjax
+    from ftcjax import simulate
+    dtype = jnp.float64 if float64 else jnp.float32
+    B = max(micro_batch, 1)
+    sc = ftcjax.Scenario.case2(dtype)
+    scs = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (B,) + x.shape), sc)
+    cfg = ftcjax.SimConfig(dt=1e-3, duration=0.1, log_every=100)
+    g, scs = simulate._canonical(ftcjax.Gains.paper(dtype), scs)
+    mesh = simulate.sample_mesh(jax.devices()[:1])
+    lowered = simulate._rollout_batch_jit.lower(cfg, g, scs, False, micro_batch, mesh)
+    return lowered.compile().as_text(), B
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--float64", action="store_true")
+    ap.add_argument("--micro-batch", type=int, default=64)
+    ap.add_argument("--json", default=None, help="also write the counts to this file")
+    a = ap.parse_args(argv)
+    if a.micro_batch < 1:
+        ap.error("--micro-batch must be >= 1")
+    txt, B = forward_hlo(a.float64, a.micro_batch)
+    out = census(txt, B)
+    out.update(float64=a.float64, micro_batch=a.micro_batch)
+    print(json.dumps(out, indent=1))
+    if a.json:
+        with open(a.json, "w") as f:
+            json.dump(out, f, indent=1)
+    return out
+
+
+if __name__ == "__main__":
+    sys.exit(main() and 0)
