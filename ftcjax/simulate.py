@@ -174,11 +174,6 @@ def _all_finite(tree):
     every finite x (however large) and NaN for inf or NaN, so the sum of all of them is finite
     iff every element is. Elementwise adds over short axes fuse into the step's neighbouring
     kernels, where one ``all(isfinite)`` reduction per leaf was a kernel each (13 per step)."""
-    import os
-    if os.environ.get("AB_FINITE") == "old":
-        leaves = [jnp.all(jnp.isfinite(l)) for l in jax.tree_util.tree_leaves(tree)
-                  if jnp.issubdtype(l.dtype, jnp.floating)]
-        return functools.reduce(jnp.logical_and, leaves, jnp.asarray(True))
     zs = [_sum_all(l * 0) for l in jax.tree_util.tree_leaves(tree) if jnp.issubdtype(l.dtype, jnp.floating)]
     if not zs:
         return jnp.asarray(True)
