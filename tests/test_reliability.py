@@ -95,6 +95,7 @@ def _cli_error(main, argv, capsys):
     (["--log-every", "0"], "--log-every"), (["--controllers", ","], "--controllers"),
     (["--controllers", "nope"], "--controllers"), (["--gains", "/nonexistent.json"], "--gains"),
     (["--scenario", "case9"], "--scenario"), (["--samples", "0"], "--samples"),
+    (["--micro-batch", "-2"], "--micro-batch"), (["--micro-batch", "big"], "--micro-batch"),
 ])
 def test_monte_carlo_cli_errors(tmp_path, capsys, argv, flag):
     from experiments.monte_carlo import main
