@@ -214,6 +214,33 @@ def _spawn(kind, devices, args, extra=()):
     return json.loads(res.stdout.strip().splitlines()[-1])
 
 
+def plot(res, path):
+    """Forward throughput against B from a ``bench.json`` dict: each device count with the default
+    micro-batch (solid) and the fixed baseline micro-batch (dashed), and the NumPy reference."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for d, rows in res["forward"].items():
+        line, = ax.loglog([r["B"] for r in rows], [r["sample_steps_per_s"] for r in rows], "o-",
+                          label=f"JAX, {d} device(s), micro_batch {res['settings']['micro_batch']}")
+        base = [r for r in rows if "baseline" in r]
+        if base:
+            ax.loglog([r["B"] for r in base], [r["baseline"]["sample_steps_per_s"] for r in base], "x--",
+                      color=line.get_color(), label=f"JAX, {d} device(s), micro_batch {base[0]['baseline']['micro_batch']}")
+    ax.loglog([r["B"] for r in res["numpy"]], [r["sample_steps_per_s"] for r in res["numpy"]], "s:", color="k",
+              label="NumPy reference")
+    ax.axhline(5e6, color="r", lw=0.8, label="target 5e6")
+    ax.set_xlabel("batch size B")
+    ax.set_ylabel("sample-steps / s")
+    ax.set_title(f"closed-loop throughput ({res['settings']['dtype']}, {res['settings']['cores']} cores)")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", default="results/bench")
@@ -295,21 +322,7 @@ def main(argv=None):
     with open(os.path.join(args.out, "bench.json"), "w") as fh:
         json.dump(res, fh, indent=2)
     try:
-        import matplotlib
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-        fig, ax = plt.subplots(figsize=(6, 4))
-        for d, rows in res["forward"].items():
-            ax.loglog([r["B"] for r in rows], [r["sample_steps_per_s"] for r in rows], "o-", label=f"JAX, {d} device(s)")
-        ax.loglog([r["B"] for r in res["numpy"]], [r["sample_steps_per_s"] for r in res["numpy"]], "s--", label="NumPy reference")
-        ax.axhline(5e6, color="r", lw=0.8, label="target 5e6")
-        ax.set_xlabel("batch size B")
-        ax.set_ylabel("sample-steps / s")
-        ax.set_title(f"closed-loop throughput ({res['settings']['dtype']}, {os.cpu_count()} cores)")
-        ax.grid(alpha=0.3, which="both")
-        ax.legend(fontsize=8)
-        fig.tight_layout()
-        fig.savefig(os.path.join(args.out, "throughput.png"), dpi=110)
+        plot(res, os.path.join(args.out, "throughput.png"))
     except Exception as e:  # figures are a convenience; the JSON is the result
         sys.stderr.write(f"figure skipped: {e}\n")
     print(f"\n{'devices':>7} {'B':>6} {'steps':>6} {'micro':>5} {'sample-steps/s':>15} {'compile s':>9} "
