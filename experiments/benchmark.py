@@ -76,7 +76,7 @@ def worker_forward(args):
         cfg = ftcjax.SimConfig(dt=1e-3, duration=steps * 1e-3, log_every=steps)
         scs = _scenarios(ftcjax, jnp, jax, dtype, B)
         mb = ftcjax.resolve_micro_batch(args.micro_batch, B, jax.device_count())
-        if B < 64 * jax.device_count():
+        if B < mb * jax.device_count():
             mb = 0                                                   # no padding of tiny B
         first, t = _time_forward(ftcjax, cfg, g, scs, mb, args.repeats)
         row = {"B": B, "steps": steps, "devices": jax.device_count(), "seconds": t, "micro_batch": mb,

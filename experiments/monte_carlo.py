@@ -142,7 +142,7 @@ def main(argv=None):
                "controllers": {}}
     results = {}
     kw = dict(n=args.samples, seed=args.seed, base=base, ranges=ranges, chunk=args.chunk, success_tol=args.tol,
-              micro_batch=getattr(args, "micro_batch", "auto"))
+              micro_batch=args.micro_batch)
     current = None
     try:
         for name in names:
