@@ -114,7 +114,7 @@ def worker_grad(args):
     from tuning.settings import TuneSettings
     B, steps = args.grad_batch, args.grad_steps
     s = TuneSettings(dt=1e-3, duration=steps * 1e-3, log_every=min(steps, 100), float32=not args.float64,
-                     samples=B).compute_key()
+                     samples=B).tuner()
     scs = _scenarios(ftcjax, jnp, jax, dtype, B)
     if jax.device_count() > 1 and B % jax.device_count() == 0:
         scs = ftcjax.shard_samples(scs)
@@ -124,7 +124,7 @@ def worker_grad(args):
         state = core.init(s, g, scs)
         f = lambda: core.step(state, scs)[0].theta  # noqa: E731
     else:
-        f = jax.jit(lambda th: core.sample_costs(s, g, th, scs, True)[3])
+        f = jax.jit(lambda th: core.sample_costs(s, g, th, scs, "reverse")[1])
         f = functools.partial(f, theta)
     t0 = time.perf_counter()
     jax.block_until_ready(f())

@@ -71,7 +71,7 @@ def main(argv=None):
     import ftcjax
     from ftcjax.controllers import paper
     from ftcjax.sampling import sample_scenarios
-    from tuning.loss import batch_loss
+    from tuning.objective import batch_loss
     from tuning.parametrize import Parametrization
 
     g0 = ftcjax.Gains.paper()

@@ -129,7 +129,7 @@ def test_initial_state_gradient_on_the_smooth_sign():
     guarded powers' 0); away from it (0.3 m off in x, y, z) and on the smooth sign, reverse mode
     with remat (the tuner's configuration) matches central differences (h = 1e-6 m: truncation
     ~1e-12, round-off ~1e-10) to 1e-6 relative."""
-    from tuning.loss import batch_loss
+    from tuning.objective import batch_loss
     sc = ftcjax.Scenario.case1()
     sc = sc.replace(ref=ftcjax.Reference.step((0.0, 0.0, 0.0)), dist=ftcjax.DisturbanceParams.none())
     batch = ftcjax.stack([sc])

@@ -15,6 +15,7 @@ import ftcjax
 from ftcjax.params import GainsJSON
 from ftcjax.sampling import sample_scenarios
 from ftcjax.types import pytree
+import tuning
 from tuning import core
 from tuning.parametrize import GROUPS, PAPER_TUNED, Parametrization
 from tuning.settings import TuneSettings
@@ -43,7 +44,7 @@ def test_gradient_matches_finite_differences_at_5s():
     differences in 3 random directions at gains 30 % off the paper's (float64). h = 1e-5 in theta:
     truncation ~h^2 |L'''| ~ 1e-10 and round-off ~1e-16 |L| / h ~ 1e-11, far below the 1e-4
     relative tolerance (tuning.gradcheck shows the same at 20 s)."""
-    s = TuneSettings(samples=2, duration=5.0, dt=2.5e-3, log_every=50)
+    s = TuneSettings(samples=2, duration=5.0, dt=2.5e-3, log_every=50).tuner()
     g0 = ftcjax.Gains.paper()
     par = core.parametrization(s, g0)
     rng = np.random.default_rng(1)
@@ -69,11 +70,11 @@ def test_projection_reaches_the_boundary_and_is_optimal():
     active constraints (least-squares residual below 1e-6 of the step)."""
     s = TuneSettings(bounds="near_hover")
     g0 = ftcjax.Gains.paper()
-    par = core.parametrization(s, g0)
-    cons = core.constraint_fn(s, g0)
+    par = core.parametrization(s.tuner(), g0)
+    cons = tuning.stability_constraint(s.tuner(), g0)
     th_c = par.to_theta(g0).at[par.names.index("K_q")].add(np.log(3.0))
     assert float(jnp.min(cons(th_c))) < 0
-    x, c, k = jax.jit(lambda t: core.project(cons, t, s.margin_floor, s.projection_iters))(th_c)
+    x, c, k = jax.jit(lambda t: tuning.project(cons, t, s.margin_floor, s.projection_iters))(th_c)
     c = np.asarray(c)
     assert int(k) >= 1 and abs(c.min() - (s.margin_floor + 1e-3)) < 1e-6, c
     J = np.asarray(jax.jacrev(cons)(x))
@@ -120,13 +121,13 @@ def test_adam_resume_is_bitwise(adam_runs):
 
 
 def test_es_resume_is_bitwise(tmp_path):
-    """ES checkpoints its PRNG key: stopped after one population and resumed, it ends bitwise where
-    an uninterrupted run ends."""
-    s = TINY.replace(method="es", population=2, iters=4, val_every=10)
+    """ES checkpoints its PRNG key: stopped after one step (a population of 2 and the loss at
+    theta: 3 rollouts) and resumed, it ends bitwise where an uninterrupted run ends."""
+    s = TINY.replace(method="es", population=2, iters=6, val_every=10)      # a step: 2 candidates + theta
     _, _, a = Run(s, str(tmp_path / "a"), progress=False).run()
-    Run(s.replace(iters=2), str(tmp_path / "b"), progress=False).run()
+    Run(s.replace(iters=3), str(tmp_path / "b"), progress=False).run()
     _, _, b = Run(s, str(tmp_path / "b"), progress=False).run(resume=True)
-    assert int(a.evals) == 4 and int(a.steps) == 2
+    assert int(a.evals) == 6 and int(a.steps) == 2
     assert np.array_equal(np.asarray(a.theta), np.asarray(b.theta))
     assert np.array_equal(np.asarray(a.key), np.asarray(b.key))
 
@@ -214,7 +215,7 @@ def test_tuner_takes_a_baseline_by_name():
     gains (log-parametrised: theta <-> gains round-trips), builds PX4Gains, and has no constraint
     (the stability conditions are the paper's law's). Compilation-free: the baselines' gain
     gradients are checked against finite differences in test_baselines.py."""
-    s = TINY.replace(controller="px4")
+    s = TINY.replace(controller="px4").tuner()
     g0 = ftcjax.PX4Gains.default()
     par = core.parametrization(s, g0)
     assert par.names == ftcjax.PX4Gains.TUNABLE == ftcjax.get_controller("px4").tunable
@@ -223,5 +224,5 @@ def test_tuner_takes_a_baseline_by_name():
     assert isinstance(g, ftcjax.PX4Gains)
     np.testing.assert_allclose(float(g.xy_p), float(g0.xy_p) * np.exp(0.1), rtol=1e-12)
     np.testing.assert_allclose(np.asarray(par.to_theta(g)), np.asarray(th), rtol=1e-12)
-    assert core.constraint_fn(s, g0) is None
-    assert core.constraint_fn(s.replace(controller="bs"), ftcjax.Gains.paper()) is not None
+    assert tuning.stability_constraint(s, g0) is None
+    assert tuning.stability_constraint(s.replace(controller="bs"), ftcjax.Gains.paper()) is not None

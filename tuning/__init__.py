@@ -1,0 +1,28 @@
+"""Gradient-based gain tuning inside the paper's stability conditions, as pieces to compose.
+
+    import optax, tuning
+    tuner = tuning.Tuner(controller="proposed", objective=tuning.Objective(cvar=0.9),
+                         optimizer=optax.adamw(0.05), constraint=tuning.Constraint("full_envelope"))
+    state = tuning.init(tuner, ftcjax.Gains.paper(), batch)
+    for _ in range(50):
+        state, info = tuning.step(state, batch)
+    gains = tuning.gains_of(state)
+
+The pieces: ``Objective`` (mean or CVaR, crashes counted: ``tuning.objective``), the estimators
+``PerSample`` (reverse or forward mode, robust per-sample clip) and ``Antithetic`` (ES)
+(``tuning.estimators``), ``projected`` (any optax optimizer kept inside {constraint >= floor}:
+``tuning.projection``), and ``Tuner``/``init``/``step`` that compose them (``tuning.core``). The
+command line (``python -m tuning.tune``) is a host loop over the same pieces.
+"""
+
+from .core import (Constraint, Descent, StepInfo, Tuner, TuneState, adam, gains_of, init, loss_fn, parametrization,
+                   sample_costs, stability_constraint, state_template, step)
+from .estimators import Antithetic, Estimate, PerSample
+from .objective import Objective, SampleCosts, batch_loss, crash_cost, per_sample_cost
+from .parametrize import Parametrization
+from .projection import ProjectedState, RestoreError, project, projected, restore
+
+__all__ = ["Constraint", "Descent", "StepInfo", "Tuner", "TuneState", "adam", "gains_of", "init", "loss_fn",
+           "parametrization", "sample_costs", "stability_constraint", "state_template", "step", "Antithetic",
+           "Estimate", "PerSample", "Objective", "SampleCosts", "batch_loss", "crash_cost", "per_sample_cost",
+           "Parametrization", "ProjectedState", "RestoreError", "project", "projected", "restore"]

@@ -1,73 +1,229 @@
-"""The tuner as pure functions, in the spirit of an optax transformation.
+"""The tuner as composable pieces with one update path.
 
-    state = init(settings, gains0, batch)      # jitted; projects gains0 onto the feasible set
-    state, info = step(state, batch)           # jitted; Adam (or ``es_step``, same signature)
+    tuner = Tuner(controller="proposed", objective=Objective(cvar=0.9),
+                  optimizer=optax.lion(3e-3), constraint=Constraint(bounds="full_envelope"))
+    state = init(tuner, gains0, batch)         # restores an infeasible start, then jits
+    state, info = step(state, batch)           # jitted; info is a StepInfo (NamedTuple)
 
-``TuneState`` is a pytree (parameters, optimiser state, PRNG key, counters) whose static part is
-the ``TuneSettings``, so one compiled step serves every call with the same settings. ``batch`` is a
-batched ``Scenario`` (sharded over devices by the caller, or not).
+``Tuner`` is static (hashable): the controller, the training ``SimConfig``, the ``Objective``
+(``tuning.objective``: mean or CVaR, crashes counted), the gradient ``estimator``
+(``tuning.estimators``: per-sample reverse or forward mode with the robust clip, or antithetic
+ES), any optax ``optimizer``, the stability ``Constraint`` (the controller's declared constraint
+at a bound set, kept >= floor by ``tuning.projection.projected`` around the optimizer) and the
+monotone-descent check. ``TuneState`` is a pytree whose static part is the ``Tuner``.
 
-One step:
+One step, the same for every estimator:
 
-1. the training loss L(theta) (``tuning.loss.batch_loss`` on the smooth surrogate controller) and
-   its gradient (reverse mode, exact for the surrogate, no clip unless asked); a non-finite
-   gradient skips the step and is counted (``info["finite"]``, ``state.nonfinite``);
-2. the Adam update (after global-norm clipping) gives a candidate theta_c;
-3. **projection** onto {c(theta) >= floor} (the controller's constraint, e.g. the stability
-   margins of Eq. 52/62): Gauss-Newton steps, each solving the linearised problem
-   min ||theta - theta_c||^2 s.t. c(x) + J(x)(theta - x) >= floor + buffer exactly by its dual
-   (a non-negative QP in the few constraints, projected Gauss-Seidel); stops as soon as every
-   constraint holds. A candidate that is already feasible is kept unchanged;
-4. acceptance: if the projected point still violates a constraint (not seen in practice), the
-   step is refused and counted (``state.refused``): every iterate is feasible;
-5. monotone descent (``descent_steps > 0``): the step is halved (and projected again) until the
-   training loss does not rise by more than ``descent_tol``; if no halving does, the step is
-   rejected and counted (``state.rejected``) and Adam's moments restart. This keeps the iterate
-   out of regions where the closed loop is chaotic and the gradient, though exact, says nothing
-   about a finite step (measured: after a gradient spike, an unguarded run climbed from a loss of
-   0.53 to 9; docs/tuning.md).
-
-Why a projection rather than a barrier or an augmented Lagrangian: the constraint is a few smooth
-functions (each loop's max-min margin, differentiable by Danskin's theorem) of ~16 parameters, so
-its linearisation is cheap and accurate, and projecting Adam's step keeps every iterate feasible
-(what the tuner promises) while letting it sit on the boundary when the loss pulls there; a
-barrier keeps it away from the boundary, and a Lagrangian is feasible only in the limit.
+1. the estimate (loss at theta on the batch, gradient); a non-finite estimate leaves theta and
+   the optimizer's state unchanged (counted, ``state.nonfinite``);
+2. the optimizer's update, projected onto {constraint >= floor} (a candidate the projection cannot
+   make feasible is refused: theta and the optimizer's state unchanged, counted);
+3. monotone descent (``Descent.steps > 0``): the step, times the state's trust ``scale``, is
+   halved (and projected again) until the training loss does not rise by more than
+   ``Descent.tol`` (relative); if no halving does, the step is rejected (counted), the optimizer
+   restarts from its initial state and ``scale`` continues below the last halving (else the same
+   batch would give the same rejected step again); an accepted step at alpha sets ``scale`` to
+   min(1, 2 alpha). The loss counts crashed flights, so a step that crashes one more training
+   flight is refused here.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
-from typing import Any
+from typing import Any, NamedTuple, Optional, Union
 
 import jax
 import jax.numpy as jnp
 import optax
 
 import ftcjax
-from ftcjax.stability import StabilityBounds
+from ftcjax.stability import BOUND_SETS, STATES, StabilityBounds
 from ftcjax.types import pytree, static_field
 
 from jax.sharding import PartitionSpec
 
-from .loss import LossConfig, batch_loss, sample_cost, sample_weights
+from .estimators import Antithetic, Estimate, PerSample
+from .objective import Objective, batch_loss, sample_cost
 from .parametrize import Parametrization
-from .settings import TuneSettings
+from .projection import project, projected, restore
 
-__all__ = ["TuneState", "init", "step", "es_step", "step_fn", "project", "train_config", "parametrization",
-           "constraint_fn", "loss_fn", "sample_costs"]
+__all__ = ["Tuner", "Constraint", "Descent", "TuneState", "StepInfo", "adam", "init", "step", "gains_of",
+           "parametrization", "stability_constraint", "sample_costs", "loss_fn", "state_template", "Bound",
+           "TRAIN_SIM"]
 
-_BUFFER = 1e-3          # the projection aims at floor + _BUFFER (relative margin), so that it lands inside
-_DUAL_SWEEPS = 100
-_RESTORE_ITERS = 60
+TRAIN_SIM = ftcjax.SimConfig(dt=2e-3, duration=20.0, log_every=50, sign_eps=0.05, aux_eps=0.01)
+
+
+@dataclasses.dataclass(frozen=True)
+class Constraint:
+    """The controller's declared constraint (``ControllerSpec.constraint``) at a bound set
+    (``ftcjax.stability.BOUND_SETS``) and anti-windup state, kept >= ``floor`` (a relative margin in
+    [0, 1)) by ``iters`` Gauss-Newton steps of the projection."""
+
+    bounds: str = "near_hover"
+    state: str = "unsaturated"
+    floor: float = 0.01
+    iters: int = 8
+
+    def __post_init__(self):
+        if self.bounds not in BOUND_SETS:
+            raise ValueError(f"Constraint.bounds must be one of {BOUND_SETS}, got {self.bounds!r}")
+        if self.state not in STATES:
+            raise ValueError(f"Constraint.state must be one of {STATES}, got {self.state!r}")
+        if not (isinstance(self.floor, (int, float)) and 0 <= self.floor < 1):
+            raise ValueError(f"Constraint.floor must be in [0, 1), got {self.floor!r}")
+        if not (isinstance(self.iters, int) and self.iters >= 1):
+            raise ValueError(f"Constraint.iters must be an int >= 1, got {self.iters!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class Descent:
+    """Monotone descent: up to ``steps - 1`` halvings until the loss rises by at most ``tol``
+    (relative); 0 steps: off."""
+
+    steps: int = 5
+    tol: float = 5e-3
+
+    def __post_init__(self):
+        if not (isinstance(self.steps, int) and 0 <= self.steps <= 20):
+            raise ValueError(f"Descent.steps must be an int in [0, 20], got {self.steps!r}")
+        if not (isinstance(self.tol, (int, float)) and self.tol >= 0):
+            raise ValueError(f"Descent.tol must be a number >= 0, got {self.tol!r}")
+
+
+@functools.lru_cache(maxsize=None)
+def adam(lr: float = 0.08, clip: float = 1.0) -> optax.GradientTransformation:
+    """The default optimizer: global-norm clipping at ``clip``, then Adam at ``lr`` (one object
+    per (lr, clip), so tuners built from the same numbers share one compiled step)."""
+    return optax.chain(optax.clip_by_global_norm(clip), optax.adam(lr))
+
+
+@dataclasses.dataclass(frozen=True)
+class Tuner:
+    """Everything one tuning step depends on (static under jit; see the module docstring).
+    ``sim``: the training simulation (its ``controller`` and ``remat`` fields are set from
+    ``controller`` and the estimator). ``constraint``: applied when the controller declares one
+    (None: unconstrained); a controller without one is tuned unconstrained."""
+
+    controller: str = "proposed"
+    sim: ftcjax.SimConfig = TRAIN_SIM
+    objective: Objective = Objective()
+    estimator: Union[PerSample, Antithetic] = PerSample()
+    optimizer: optax.GradientTransformation = dataclasses.field(default_factory=adam)
+    constraint: Optional[Constraint] = Constraint()
+    descent: Descent = Descent()
+
+    def __post_init__(self):
+        if self.controller not in ftcjax.CONTROLLERS:
+            raise ValueError(f"Tuner.controller must be one of {sorted(ftcjax.CONTROLLERS)}, got {self.controller!r}")
+        for name, cls in (("sim", ftcjax.SimConfig), ("objective", Objective), ("descent", Descent)):
+            if not isinstance(getattr(self, name), cls):
+                raise TypeError(f"Tuner.{name} must be a {cls.__name__}, got {type(getattr(self, name)).__name__}")
+        if not isinstance(self.estimator, (PerSample, Antithetic)):
+            raise TypeError(f"Tuner.estimator must be PerSample or Antithetic, got {type(self.estimator).__name__}")
+        if not isinstance(self.optimizer, optax.GradientTransformation):
+            raise TypeError(f"Tuner.optimizer must be an optax GradientTransformation, got {type(self.optimizer).__name__}")
+        if self.constraint is not None and not isinstance(self.constraint, Constraint):
+            raise TypeError(f"Tuner.constraint must be None or a Constraint, got {type(self.constraint).__name__}")
+        from ftcjax.simulate import validate_config
+        validate_config(self.train_config)
+
+    @property
+    def spec(self):
+        return ftcjax.get_controller(self.controller)
+
+    @property
+    def train_config(self) -> ftcjax.SimConfig:
+        return self.sim.replace(controller=self.controller, remat=self.estimator.remat)
+
+    @property
+    def active_constraint(self) -> Optional[Constraint]:
+        return self.constraint if self.spec.constraint is not None else None
+
+    def replace(self, **changes):
+        return dataclasses.replace(self, **changes)
+
+
+class Bound(NamedTuple):
+    """A constraint bound to the base gains: values theta -> (m,), floor, iters."""
+
+    values: Any
+    floor: float
+    iters: int
+
+
+def parametrization(tuner: Tuner, base) -> Parametrization:
+    return Parametrization(base, tuner.spec.tunable)
+
+
+def stability_constraint(tuner: Tuner, base):
+    """theta -> (m,) values of the controller's constraint (relative margins) at the tuner's bound
+    set, with the untuned fields from ``base``; None when no constraint applies. This is the
+    ``constraint`` to give ``tuning.projected`` in a loop of your own."""
+    c = tuner.active_constraint
+    if c is None:
+        return None
+    par = parametrization(tuner, base)
+    spec = tuner.spec
+
+    def values(theta):
+        g = par.to_gains(theta)
+        b = StabilityBounds.named(c.bounds, g) if c.bounds != "full_envelope" else None
+        return spec.constraint(g, b, c.state)
+    return values
+
+
+def _bound(tuner, base):
+    v = stability_constraint(tuner, base)
+    return None if v is None else Bound(v, tuner.constraint.floor, tuner.constraint.iters)
+
+
+def sample_costs(tuner: Tuner, base, theta, batch, mode: Optional[str] = None):
+    """Per-sample costs (``SampleCosts``) at theta, and with ``mode`` "reverse"/"forward" their
+    gradients G (B, n): ``vmap`` of one sample's rollout, split over the devices by ``shard_map``
+    when the batch divides evenly."""
+    par = parametrization(tuner, base)
+    cfg = tuner.train_config
+
+    def one(th, sc):
+        out = sample_cost(cfg, par.to_gains(th), sc, tuner.objective)
+        return out.J, out
+
+    if mode is None:
+        fn = lambda th, sc: one(th, sc)[1]  # noqa: E731
+    elif mode == "reverse":
+        def fn(th, sc):
+            (_, out), g = jax.value_and_grad(one, has_aux=True)(th, sc)
+            return out, g
+    else:
+        def fn(th, sc):
+            return one(th, sc)[1], jax.jacfwd(lambda t: one(t, sc)[0])(th)
+    local = jax.vmap(fn, in_axes=(None, 0))
+    n_dev = jax.device_count()
+    if n_dev > 1 and ftcjax.batch_size(batch) % n_dev == 0:
+        spec = PartitionSpec("samples")
+        local = jax.shard_map(local, mesh=ftcjax.sample_mesh(), in_specs=(PartitionSpec(), spec), out_specs=spec,
+                              check_vma=False)
+    return local(theta, batch)
+
+
+def loss_fn(tuner: Tuner, base):
+    """(theta, batch) -> (loss, aux): one batch rollout of the training controller
+    (``tuning.objective.batch_loss``), for gradient checks and your own loops."""
+    par = parametrization(tuner, base)
+    cfg = tuner.train_config
+    return lambda theta, batch: batch_loss(cfg, par.to_gains(theta), batch, tuner.objective)
 
 
 @pytree
 class TuneState:
-    """The tuner's state. theta: (n,) parameters (``parametrization``); base: the starting gains
-    (the untuned fields and the dtype); opt: optax state; key: PRNG key (ES); evals: gradient
-    evaluations / batch rollouts spent; steps: steps taken; refused (the projection failed),
-    rejected (no backtracked step lowered the loss), nonfinite: counters; loss: the training loss
-    at theta before the last step (ES: at the new theta); feasible: the current theta keeps the constraint."""
+    """theta: (n,) parameters (``parametrization``); base: the starting gains (the untuned fields
+    and the dtype); opt: the projected optimizer's state (``ProjectedState``); key: PRNG key;
+    evals: batch rollouts spent; steps; rejected (no halving kept the loss down), nonfinite
+    (unusable estimates): counters; loss: the training loss at theta (on the last batch);
+    smallest: the least constraint value at theta (+inf without one); scale: the descent check's
+    trust factor (module docstring). Refused steps are counted in ``opt.refused``."""
 
     theta: jax.Array
     base: Any
@@ -75,353 +231,174 @@ class TuneState:
     key: jax.Array
     evals: jax.Array
     steps: jax.Array
-    refused: jax.Array
     rejected: jax.Array
     nonfinite: jax.Array
     loss: jax.Array
     smallest: jax.Array
-    feasible: jax.Array
-    settings: TuneSettings = static_field(TuneSettings())
+    scale: jax.Array
+    tuner: Tuner = static_field(Tuner())
+
+    @property
+    def refused(self):
+        return self.opt.refused
+
+    @property
+    def feasible(self):
+        c = self.tuner.active_constraint
+        return jnp.asarray(True) if c is None else self.smallest >= c.floor
 
 
-# --------------------------------------------------------------------------------------------
-# The static pieces, derived from the settings.
+class StepInfo(NamedTuple):
+    """What one step did. loss: training loss at the old theta; new_loss: at the new theta; rmse,
+    n_diverged: mean RMSE of the non-crashed training samples and the crashed count at the old
+    theta; grad_norm, robust_grad_norm: the exact and the used gradient; clipped_samples; finite;
+    smallest: least constraint at the new theta; projected, proj_dist, proj_iters: the
+    projection of the optimizer's candidate; refused; rejected; backtracks (halvings); scale: the
+    trust factor after the step."""
 
-def train_config(s: TuneSettings) -> ftcjax.SimConfig:
-    """The training simulation: the surrogate controller, remat for bounded memory."""
-    return ftcjax.SimConfig(dt=s.dt, duration=s.duration, log_every=s.log_every, controller=s.controller,
-                            remat=s.grad_mode == "reverse", sign_eps=s.sign_eps, aux_eps=s.aux_eps,
-                            aux_grad_clip=s.aux_grad_clip)
-
-
-def parametrization(s: TuneSettings, base) -> Parametrization:
-    return Parametrization(base, ftcjax.get_controller(s.controller).tunable)
-
-
-def _bounds(s: TuneSettings, gains):
-    return StabilityBounds.named(s.bounds, gains) if s.bounds != "full_envelope" else None
-
-
-def constraint_fn(s: TuneSettings, base):
-    """theta -> (m,) constraint values (relative margins), or None for a controller without one."""
-    spec = ftcjax.get_controller(s.controller)
-    if spec.constraint is None:
-        return None
-    par = parametrization(s, base)
-
-    def cons(theta):
-        g = par.to_gains(theta)
-        return spec.constraint(g, _bounds(s, g), s.state)
-    return cons
+    loss: jax.Array
+    new_loss: jax.Array
+    rmse: jax.Array
+    n_diverged: jax.Array
+    grad_norm: jax.Array
+    robust_grad_norm: jax.Array
+    clipped_samples: jax.Array
+    finite: jax.Array
+    smallest: jax.Array
+    projected: jax.Array
+    proj_dist: jax.Array
+    proj_iters: jax.Array
+    refused: jax.Array
+    rejected: jax.Array
+    backtracks: jax.Array
+    scale: jax.Array
 
 
-def loss_fn(s: TuneSettings, base):
-    """(theta, batch) -> (loss, aux) of the surrogate controller."""
-    par = parametrization(s, base)
-    cfg = train_config(s)
-    lc = LossConfig(s.w_sat, s.w_effort, s.cvar)
-    return lambda theta, batch: batch_loss(cfg, par.to_gains(theta), batch, lc)
+def _optimizer(tuner, bound):
+    return projected(tuner.optimizer, None if bound is None else bound.values,
+                     0.0 if bound is None else bound.floor, 1 if bound is None else bound.iters)
 
 
-def sample_costs(s: TuneSettings, base, theta, batch, with_grad: bool):
-    """Per-sample costs (and gradients) of the surrogate controller: ``vmap`` of one sample's
-    rollout (its reverse pass costs about what the batch's does), split over the devices by
-    ``shard_map`` when the batch divides evenly. Returns (J (B,), ok (B,), rmse (B,)[, G (B, n)])."""
-    par = parametrization(s, base)
-    cfg = train_config(s)
-    lc = LossConfig(s.w_sat, s.w_effort, s.cvar)
-
-    def one(th, sc):
-        J, ok, rmse = sample_cost(cfg, par.to_gains(th), sc, lc)
-        return J, (ok, rmse)
-
-    if not with_grad:
-        fn = one
-    elif s.grad_mode == "reverse":
-        fn = jax.value_and_grad(one, has_aux=True)
-    else:
-        def fn(th, sc):
-            val = one(th, sc)
-            return val, jax.jacfwd(lambda t: one(t, sc)[0])(th)
-    local = jax.vmap(fn, in_axes=(None, 0))
-    n_dev = jax.device_count()
-    if n_dev > 1 and ftcjax.batch_size(batch) % n_dev == 0:
-        spec = PartitionSpec("samples")
-        local = jax.shard_map(local, mesh=ftcjax.sample_mesh(), in_specs=(PartitionSpec(), spec), out_specs=spec,
-                              check_vma=False)
-    out = local(theta, batch)
-    if with_grad:
-        (J, (ok, rmse)), G = out
-        return J, ok, rmse, G
-    J, (ok, rmse) = out
-    return J, ok, rmse
+@functools.partial(jax.jit, static_argnums=0)
+def _init(tuner: Tuner, gains0, theta, batch, seed):
+    bound = _bound(tuner, gains0)
+    costs = sample_costs(tuner, gains0, theta, batch)
+    loss = tuner.objective.aggregate(costs.J)
+    opt = _optimizer(tuner, bound).init(theta)
+    i0 = jnp.asarray(0, jnp.int32)
+    return TuneState(theta=theta, base=gains0, opt=opt, key=jax.random.PRNGKey(seed + 7), evals=i0, steps=i0,
+                     rejected=i0, nonfinite=i0, loss=loss, smallest=opt.smallest, scale=jnp.ones((), theta.dtype),
+                     tuner=tuner)
 
 
-def _aggregate(s: TuneSettings, J, ok, G=None):
-    """The loss w . J (mean or CVaR over the samples that did not diverge) and, with per-sample
-    gradients G, the exact gradient w . G and the robust one: each sample's gradient clipped to
-    ``sample_clip`` x the median norm of the weighted samples' (0: no clip), so that one sample
-    whose closed loop is chaotic (gradient 1e5 where the others' are ~10) cannot steer the step."""
-    lc = LossConfig(s.w_sat, s.w_effort, s.cvar)
-    J = jnp.where(ok, J, 0.0)
-    w = sample_weights(J, ok, lc)
-    loss = jnp.sum(w * J)
-    if G is None:
-        return loss
-    G = jnp.where(ok[:, None] & jnp.isfinite(G), G, 0.0)
-    exact = w @ G
-    norms = jnp.linalg.norm(G, axis=1)
-    if s.sample_clip > 0:
-        med = jnp.nanmedian(jnp.where(w > 0, norms, jnp.nan))
-        scale = jnp.minimum(1.0, s.sample_clip * med / jnp.maximum(norms, 1e-300))
-    else:
-        scale = jnp.ones_like(norms)
-    robust = (w * scale) @ G
-    return loss, exact, robust, jnp.sum((w > 0) & (scale < 1.0))
+def _check_gains(tuner, gains0):
+    spec = tuner.spec
+    if not isinstance(gains0, spec.gains_cls):
+        raise TypeError(f"gains0 must be {spec.gains_cls.__name__} for controller {tuner.controller!r}, "
+                        f"got {type(gains0).__name__}")
+    gains0.validate()
+    return parametrization(tuner, gains0)           # the checks of the tuned values, eagerly
 
 
-def _optimizer(s: TuneSettings):
-    return optax.chain(optax.clip_by_global_norm(s.clip), optax.adam(s.lr))
+def init(tuner: Tuner, gains0, batch, seed: int = 0) -> TuneState:
+    """The starting state at ``gains0``, restored onto the feasible set when it violates the
+    constraint (``tuning.projection.restore``: the projection, else the ascent of
+    ``ftcjax.stability.nearest_feasible``; ``RestoreError`` names what to change if neither
+    reaches it), the optimizer's state, the PRNG key (seed + 7), and the training loss there on
+    ``batch``."""
+    if not isinstance(tuner, Tuner):
+        raise TypeError(f"tuner must be a Tuner, got {type(tuner).__name__}")
+    if not (isinstance(seed, int) and 0 <= seed < 2 ** 31 - 8):
+        raise ValueError(f"seed must be an int in [0, 2**31 - 8), got {seed!r}")
+    par = _check_gains(tuner, gains0)
+    theta = par.to_theta(gains0)
+    bound = _bound(tuner, gains0)
+    if bound is not None:
+        theta, _, _ = restore(bound.values, theta, bound.floor)
+    return _init(tuner, gains0, theta, batch, jnp.asarray(seed, jnp.uint32))
 
 
-# --------------------------------------------------------------------------------------------
-# The projection onto {c >= floor}.
-
-def _dual_qp(G, r):
-    """argmin_{mu >= 0} 1/2 mu^T G mu - r^T mu (G = J J^T + ridge), projected Gauss-Seidel."""
-    m = r.shape[0]
-    d = jnp.maximum(jnp.diag(G), 1e-30)
-
-    def sweep(_, mu):
-        for i in range(m):
-            mu = mu.at[i].set(jnp.maximum(0.0, mu[i] + (r[i] - G[i] @ mu) / d[i]))
-        return mu
-
-    return jax.lax.fori_loop(0, _DUAL_SWEEPS, sweep, jnp.zeros_like(r))
+def state_template(tuner: Tuner, gains0, batch):
+    """The TuneState's shapes and dtypes (for loading a checkpoint), without running anything."""
+    par = _check_gains(tuner, gains0)
+    theta = jax.ShapeDtypeStruct((len(par.names),), jnp.asarray(par.to_theta(gains0)).dtype)
+    return jax.eval_shape(lambda th, b: _init(tuner, gains0, th, b, jnp.asarray(0, jnp.uint32)), theta, batch)
 
 
-def _linearize(cons, x, eye):
-    """(c(x), J(x)) with one evaluation of the constraint (m reverse passes of its cheap part)."""
-    c, vjp = jax.vjp(cons, x)
-    return c, jax.vmap(lambda e: vjp(e)[0])(eye)
-
-
-def project(cons, theta_c, floor, iters):
-    """The point nearest ``theta_c`` with every ``cons >= floor`` (Gauss-Newton on the linearised
-    problem, at most ``iters`` updates). A feasible ``theta_c`` is returned unchanged; otherwise
-    the iteration runs until it is feasible and its step has converged (quadratic convergence: one
-    or two steps after feasibility). Returns (theta, constraint values there, updates used).
-
-    One loop body (so the constraint is compiled once): linearise at x, stop if done, else update."""
-    target = floor + _BUFFER
-    m = jax.eval_shape(cons, theta_c).shape[0]
-    eye = jnp.eye(m, dtype=theta_c.dtype)
-    tol = 1e-10 if theta_c.dtype == jnp.float64 else 1e-5
-
-    def cond(carry):
-        k, x, c, done, dx = carry
-        return (~done) & (k <= iters)
-
-    def body(carry):
-        k, x, _, _, dx = carry
-        c, J = _linearize(cons, x, eye)
-        feasible = jnp.min(c) >= floor
-        settled = (k == 0) | (dx <= tol * (1.0 + jnp.linalg.norm(x)))
-        done = feasible & settled
-        r = target - c - J @ (theta_c - x)
-        JJ = J @ J.T
-        G = JJ + 1e-12 * jnp.maximum(jnp.max(jnp.diag(JJ)), 1e-30) * eye
-        x_gn = theta_c + J.T @ _dual_qp(G, r)
-        x_new = jnp.where(done | (k == iters), x, x_gn)
-        return k + 1, x_new, c, done, jnp.linalg.norm(x_new - x)
-
-    zero = jnp.zeros((), theta_c.dtype)
-    c_like = jnp.zeros((m,), theta_c.dtype)
-    k, x, c, _, _ = jax.lax.while_loop(cond, body, (jnp.asarray(0, jnp.int32), theta_c, c_like,
-                                                    jnp.asarray(False), zero))
-    return x, c, jnp.maximum(k - 1, 0)
-
-
-def _constrain(s, base, theta_old, theta_c, opt_old, opt_new, smallest_old):
-    """Project the candidate and accept it if feasible; returns (theta, opt, info)."""
-    cons = constraint_fn(s, base)
-    if cons is None:
-        one = jnp.ones((), theta_c.dtype)
-        return theta_c, opt_new, dict(smallest=one, smallest_old=one, projected=jnp.asarray(False),
-                                      proj_dist=0.0 * one, proj_iters=jnp.asarray(0, jnp.int32),
-                                      refused=jnp.asarray(False))
-    x, c, k = project(cons, theta_c, s.margin_floor, s.projection_iters)
-    ok = jnp.all(jnp.isfinite(x)) & (jnp.min(c) >= s.margin_floor)
-    theta = jnp.where(ok, x, theta_old)
-    opt = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), opt_new, opt_old)
-    smallest = jnp.where(ok, jnp.min(c), smallest_old)
-    return theta, opt, dict(smallest=smallest, smallest_old=smallest_old, projected=k > 0,
-                            proj_dist=jnp.linalg.norm(x - theta_c), proj_iters=k, refused=~ok)
-
-
-def _descend(s, base, f, batch, theta_old, opt_old, theta, opt, cinfo, loss_old):
-    """Monotone acceptance: the first alpha in 1, 1/2, ..., 2^-(descent_steps - 1) whose point
-    theta_old + alpha (theta - theta_old), projected again, has a training loss at most
-    loss_old (1 + descent_tol). None found: the step is rejected, theta stays and Adam's moments
-    restart (so the next step is a fresh, gradient-aligned one). Returns (theta, opt, info)."""
-    cons = constraint_fn(s, base)
-    bound = loss_old + s.descent_tol * jnp.abs(loss_old)
+def _descend(tuner, bound, f, theta_old, theta, loss_old, smallest, scale):
+    """The first alpha in scale (1, 1/2, ...) whose point theta_old + alpha (theta - theta_old),
+    projected again, has a finite training loss at most loss_old (1 + tol). Returns (x, loss there,
+    found, halvings, smallest constraint there)."""
+    d = tuner.descent
+    bound_loss = loss_old + d.tol * jnp.abs(loss_old)
 
     def trial(alpha):
         x = theta_old + alpha * (theta - theta_old)
-        if cons is not None:
-            x, c, _ = project(cons, x, s.margin_floor, s.projection_iters)
-            ok = jnp.min(c) >= s.margin_floor
-            smallest = jnp.min(c)
+        if bound is not None:
+            x, c, _ = project(bound.values, x, bound.floor, bound.iters)
+            ok, sm = jnp.min(c) >= bound.floor, jnp.min(c)
         else:
-            ok, smallest = jnp.asarray(True), jnp.ones((), x.dtype)
-        lx = f(x, batch)[0]
-        return x, lx, ok & jnp.isfinite(lx) & (lx <= bound), smallest
-
-    def cond(c):
-        k, _, _, done, _ = c
-        return (~done) & (k < s.descent_steps)
+            ok, sm = jnp.asarray(True), smallest
+        lx = f(x)
+        return x, lx, ok & jnp.isfinite(lx) & (lx <= bound_loss), sm
 
     def body(c):
-        k, _, _, _, _ = c
-        x, lx, ok, sm = trial(jnp.asarray(0.5, theta.dtype) ** k)
+        k = c[0]
+        x, lx, ok, sm = trial(scale * jnp.asarray(0.5, theta.dtype) ** k)
         return k + 1, x, lx, ok, sm
 
     zero = jnp.zeros((), theta.dtype)
-    k, x, lx, ok, sm = jax.lax.while_loop(cond, body, (jnp.asarray(0, jnp.int32), theta_old, zero,
-                                                       jnp.asarray(False), cinfo["smallest"]))
-    moved = ~cinfo["refused"]
-    accepted = ok & moved
-    theta_out = jnp.where(accepted, x, theta_old)
-    fresh = _optimizer(s).init(theta_old)
-    opt_out = jax.tree_util.tree_map(lambda a, b, r: jnp.where(accepted, a, jnp.where(moved, r, b)),
-                                     opt, opt_old, fresh)
-    smallest = jnp.where(accepted, sm, cinfo["smallest_old"])     # not moved: theta_old's margin
-    info = dict(cinfo, smallest=smallest, rejected=moved & ~ok, backtracks=jnp.maximum(k - 1, 0),
-                new_loss=jnp.where(accepted, lx, loss_old))
-    return theta_out, opt_out, info
-
-
-# --------------------------------------------------------------------------------------------
-# init, step, es_step.
-
-@functools.partial(jax.jit, static_argnums=0)
-def _init(s: TuneSettings, gains0, batch, seed):
-    par = parametrization(s, gains0)
-    theta = par.to_theta(gains0)
-    cons = constraint_fn(s, gains0)
-    if cons is not None:        # restore: the nearest feasible point to the starting gains
-        theta, c, _ = project(cons, theta, s.margin_floor, _RESTORE_ITERS)
-        smallest = jnp.min(c)
-        feasible = smallest >= s.margin_floor
-    else:
-        smallest, feasible = jnp.ones((), theta.dtype), jnp.asarray(True)
-    loss, _ = loss_fn(s, gains0)(theta, batch)
-    i0 = jnp.asarray(0, jnp.int32)
-    return TuneState(theta=theta, base=gains0, opt=_optimizer(s).init(theta), key=jax.random.PRNGKey(seed + 7),
-                     evals=i0, steps=i0, refused=i0, rejected=i0, nonfinite=i0, loss=loss, smallest=smallest,
-                     feasible=feasible, settings=s)
-
-
-def init(settings: TuneSettings, gains0, batch) -> TuneState:
-    """The starting state: theta of ``gains0`` projected onto the feasible set (a restore, when
-    ``gains0`` violates the constraint; ``state.feasible`` False if even that failed), Adam's
-    state, the PRNG key (seed + 7), and the training loss there on ``batch``."""
-    settings.validate()
-    spec = ftcjax.get_controller(settings.controller)
-    if not isinstance(gains0, spec.gains_cls):
-        raise TypeError(f"gains0 must be {spec.gains_cls.__name__} for controller {settings.controller!r}, "
-                        f"got {type(gains0).__name__}")
-    gains0.validate()
-    parametrization(settings, gains0)              # the checks of the tuned values, eagerly
-    return _init(settings.compute_key(), gains0, batch, jnp.asarray(settings.seed, jnp.uint32))
-
-
-def _advance(state, theta, opt, loss, finite, cinfo, key=None, evals=1):
-    s = state.settings
-    rejected = cinfo.get("rejected", jnp.asarray(False))
-    return state.replace(theta=theta, opt=opt, key=state.key if key is None else key, evals=state.evals + evals,
-                         steps=state.steps + 1, refused=state.refused + cinfo["refused"].astype(jnp.int32),
-                         rejected=state.rejected + rejected.astype(jnp.int32),
-                         nonfinite=state.nonfinite + (~finite).astype(jnp.int32), loss=loss,
-                         smallest=cinfo["smallest"], feasible=cinfo["smallest"] >= s.margin_floor)
+    k, x, lx, ok, sm = jax.lax.while_loop(lambda c: (~c[3]) & (c[0] < d.steps), body,
+                                          (jnp.asarray(0, jnp.int32), theta_old, zero, jnp.asarray(False), smallest))
+    return x, lx, ok, jnp.maximum(k - 1, 0), sm
 
 
 @jax.jit
 def step(state: TuneState, batch):
-    """One Adam step with the projection and the descent check; returns (state, info). info: loss
-    (at the old theta), rmse, n_diverged, grad_norm (of the exact gradient), robust_grad_norm and
-    clipped_samples (the per-sample clip), finite (a non-finite gradient skips the step),
-    smallest (the least constraint at the new theta), projected, proj_dist, proj_iters, refused,
-    rejected, backtracks, new_loss."""
-    s = state.settings
-    J, ok, rmse, G = sample_costs(s, state.base, state.theta, batch, True)
-    loss, exact, grad, n_clipped = _aggregate(s, J, ok, G)
-    # any non-finite gradient of a sample that counts makes the step non-finite (skipped, counted)
-    finite = jnp.all(jnp.isfinite(G) | ~ok[:, None]) & jnp.isfinite(loss)
-    safe = jnp.where(finite, grad, jnp.zeros_like(grad))
-    updates, opt_new = _optimizer(s).update(safe, state.opt, state.theta)
-    cand = jnp.where(finite, state.theta + updates, state.theta)
-    opt_new = jax.tree_util.tree_map(lambda a, b: jnp.where(finite, a, b), opt_new, state.opt)
-    theta, opt, cinfo = _constrain(s, state.base, state.theta, cand, state.opt, opt_new, state.smallest)
-    if s.descent_steps > 0:
-        f = lambda th, b: (_aggregate(s, *sample_costs(s, state.base, th, b, False)[:2]), None)  # noqa: E731
-        theta, opt, cinfo = _descend(s, state.base, f, batch, state.theta, state.opt, theta, opt, cinfo, loss)
-    new = _advance(state, theta, opt, loss, finite, cinfo)
-    cinfo.pop("smallest_old")
-    n_ok = jnp.maximum(jnp.sum(ok), 1)
-    info = dict(loss=loss, rmse=jnp.sum(jnp.where(ok, rmse, 0.0)) / n_ok, n_diverged=jnp.sum(~ok),
-                grad_norm=jnp.linalg.norm(exact), robust_grad_norm=jnp.linalg.norm(grad), clipped_samples=n_clipped,
-                finite=finite, **cinfo)
-    return new, info
-
-
-@jax.jit
-def es_step(state: TuneState, batch):
-    """One antithetic evolution-strategy step with the same update and projection as ``step``:
-    ``population`` perturbations theta + sigma eps (eps, -eps pairs), rank-based utilities (an
-    infeasible or non-finite candidate ranks last), the gradient estimate fed to Adam. Costs
-    ``population`` batch rollouts (``state.evals``). info as ``step``'s, loss = the best
-    candidate's."""
-    s = state.settings
-    f = loss_fn(s, state.base)
-    cons = constraint_fn(s, state.base)
+    """One step of the state's tuner on ``batch`` (module docstring); returns (state, StepInfo)."""
+    t = state.tuner
+    bound = _bound(t, state.base)
+    opt = _optimizer(t, bound)
     key, sub = jax.random.split(state.key)
-    n = state.theta.shape[0]
-    eps = jax.random.normal(sub, (s.population // 2, n), state.theta.dtype)
-    eps = jnp.concatenate([eps, -eps])
-    cands = state.theta[None, :] + s.es_sigma * eps
-    losses = jax.lax.map(lambda th: f(th, batch)[0], cands)
-    ok = jnp.isfinite(losses)
-    if cons is not None:
-        ok &= jax.vmap(lambda th: jnp.min(cons(th)))(cands) >= s.margin_floor
-    fits = jnp.where(ok, losses, jnp.inf)
-    ranks = jnp.argsort(jnp.argsort(fits)).astype(state.theta.dtype)
-    util = -(ranks - jnp.mean(ranks)) / jnp.maximum(jnp.std(ranks), 1e-12)       # low loss -> high utility
-    grad = -(util @ eps) / (s.population * s.es_sigma)
-    finite = jnp.any(ok)
-    updates, opt_new = _optimizer(s).update(jnp.where(finite, grad, 0.0 * grad), state.opt, state.theta)
-    cand = jnp.where(finite, state.theta + updates, state.theta)
-    theta, opt, cinfo = _constrain(s, state.base, state.theta, cand, state.opt, opt_new, state.smallest)
-    if s.descent_steps > 0:
-        loss_here = jnp.where(jnp.isfinite(state.loss), state.loss, jnp.inf)
-        theta, opt, cinfo = _descend(s, state.base, f, batch, state.theta, state.opt, theta, opt, cinfo, loss_here)
-    cinfo.pop("smallest_old")
-    best = jnp.min(fits)
-    new = _advance(state, theta, opt, cinfo.get("new_loss", best), finite, cinfo, key=key, evals=s.population)
-    info = dict(loss=best, rmse=jnp.nan * best, n_diverged=jnp.sum(~jnp.isfinite(losses)), grad_norm=jnp.linalg.norm(grad),
-                finite=finite, infeasible=jnp.sum(~ok), **cinfo)
+    costs = functools.partial(sample_costs, t, state.base)
+    est: Estimate = t.estimator(costs, state.theta, batch, sub, t.objective, bound)
+    keep = lambda new, old, c: jax.tree_util.tree_map(lambda a, b: jnp.where(c, a, b), new, old)  # noqa: E731
+    grad = jnp.where(est.finite, est.grad, jnp.zeros_like(est.grad))
+    updates, opt_new = opt.update(grad, state.opt, state.theta)
+    opt_new = keep(opt_new, state.opt, est.finite)          # a non-finite estimate: both states unchanged
+    refused = est.finite & (opt_new.refused > state.opt.refused)
+    moved = est.finite & ~refused
+    cand = jnp.where(moved, state.theta + updates, state.theta)
+    smallest = jnp.where(moved, opt_new.smallest, state.smallest)
+    new_loss, backtracks, rejected, evals = est.loss, jnp.asarray(0, jnp.int32), jnp.asarray(False), est.evals
+    scale = state.scale
+    theta = cand
+    if t.descent.steps > 0:
+        f = lambda th: t.objective.aggregate(costs(th, batch).J)  # noqa: E731
+        x, lx, found, backtracks, sm = _descend(t, bound, f, state.theta, cand, est.loss, smallest, state.scale)
+        half = jnp.asarray(0.5, cand.dtype)
+        scale = jnp.where(found, jnp.minimum(1.0, 2 * state.scale * half ** backtracks),
+                          jnp.maximum(state.scale * half ** t.descent.steps, 2.0 ** -30))
+        scale = jnp.where(moved, scale, state.scale)
+        accepted = moved & found
+        rejected = moved & ~found
+        theta = jnp.where(accepted, x, state.theta)
+        smallest = jnp.where(accepted, sm, state.smallest)
+        new_loss = jnp.where(accepted, lx, est.loss)
+        fresh = opt.init(state.theta)._replace(refused=opt_new.refused)
+        opt_new = keep(fresh, opt_new, rejected)             # rejected: the optimizer restarts
+    new = state.replace(theta=theta, opt=opt_new, key=key, evals=state.evals + evals, steps=state.steps + 1,
+                        rejected=state.rejected + rejected.astype(jnp.int32),
+                        nonfinite=state.nonfinite + (~est.finite).astype(jnp.int32),
+                        loss=jnp.where(moved, new_loss, est.loss), smallest=smallest, scale=scale)
+    info = StepInfo(loss=est.loss, new_loss=new.loss, rmse=est.rmse, n_diverged=est.n_crashed,
+                    grad_norm=est.grad_norm, robust_grad_norm=jnp.linalg.norm(grad), clipped_samples=est.clipped,
+                    finite=est.finite, smallest=smallest, projected=opt_new.projected & moved,
+                    proj_dist=jnp.where(moved, opt_new.distance, 0.0), proj_iters=jnp.where(moved, opt_new.iters, 0),
+                    refused=refused, rejected=rejected, backtracks=backtracks, scale=scale)
     return new, info
-
-
-def step_fn(settings: TuneSettings):
-    """The step function of the settings' method: ``step`` (adam) or ``es_step``."""
-    return es_step if settings.method == "es" else step
 
 
 def gains_of(state: TuneState):
     """The gains at the state's theta."""
-    return parametrization(state.settings, state.base).to_gains(state.theta)
-
-
-__all__ += ["gains_of"]
+    return parametrization(state.tuner, state.base).to_gains(state.theta)

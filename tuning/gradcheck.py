@@ -1,18 +1,27 @@
-"""Check the tuner's reverse-mode gradient against central finite differences of the same loss.
+"""Check the tuner's reverse-mode gradient against forward mode and central finite differences.
 
     python -m tuning.gradcheck --horizon 20 --directions 6 --seed 0 --out results/gradcheck
 
-The loss is the tuner's training loss (``tuning.loss.batch_loss``: the Case 2 scenarios of the
+The loss is the tuner's training loss (``tuning.objective.batch_loss``: the Case 2 scenarios of the
 tuner's sampler, the smooth training surrogates ``--sign-eps`` and ``--aux-eps``, no cotangent
 clip unless ``--aux-grad-clip``), float64. Gains are drawn at +-``--spread`` in log around the
 paper's (seed ``--seed``); directions are random unit vectors in the tuner's parameters theta
 (log-gains, and the logit of alpha1). For each direction d: the reverse-mode directional
-derivative grad(L) . d, and (L(theta + h d) - L(theta - h d)) / 2h for each ``--h``.
+derivative grad(L) . d, the forward-mode one (``jax.jvp``, an independent differentiation of the
+same program), and (L(theta + h d) - L(theta - h d)) / 2h for each ``--h``, with their spread
+across h.
 
-Writes DIR/gradcheck.json (per direction: the reverse value, the differences at each h, the
-relative errors |rev - fd|/|fd|, and the settings) and DIR/gradcheck.png. With ``--growth``, also
-the gradient norm at a list of horizons (is the surrogate's sensitivity growing exponentially?).
-Exits with status 1 if the best relative error of some direction exceeds ``--tol``.
+Verdict per direction: the gradient is **wrong** if reverse and forward mode differ by more than
+``--forward-tol`` (relative, default 1e-6: both are exact up to round-off); it agrees with the
+differences if it lies within their range across h widened by ``--tol`` (relative). A direction
+whose differences themselves move by more than ``--tol`` across h has a **rough loss** at that
+scale (the surrogate's closed loop amplifies the step), which says nothing against the gradient.
+
+Writes DIR/gradcheck.json (per direction: reverse, forward, the differences at each h, their
+spread, the relative errors and the verdict; the settings) and DIR/gradcheck.png. With
+``--growth``, also the gradient norm at a list of horizons (is the surrogate's sensitivity growing
+exponentially?).
+Exits with status 1 if some direction fails (wrong gradient, or outside the differences' range).
 """
 
 from __future__ import annotations
@@ -20,6 +29,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import statistics
 import sys
 import time
 
@@ -41,7 +51,8 @@ def _parser():
     a("--sign-eps", type=float, default=0.05, help="observer sign surrogate (default 0.05)")
     a("--aux-eps", type=float, default=0.01, help="anti-windup cube-root surrogate (default 0.01)")
     a("--aux-grad-clip", type=float, default=0.0, help="cotangent clip (default 0: off)")
-    a("--tol", type=float, default=1e-4, help="relative error to pass (default 1e-4)")
+    a("--tol", type=float, default=1e-4, help="relative slack around the differences' range (default 1e-4)")
+    a("--forward-tol", type=float, default=1e-6, help="relative reverse-forward agreement to pass (default 1e-6)")
     a("--growth", default="", help="also the gradient norm at these horizons, e.g. 2,5,10,20")
     a("--controller", default="proposed")
     return p
@@ -57,9 +68,9 @@ def main(argv=None):
         p.error("--h and --growth take comma-separated numbers")
     if not hs or any(h <= 0 for h in hs):
         p.error("--h must be numbers > 0")
-    for name in ("horizon", "dt", "spread", "tol"):
+    for name in ("horizon", "dt", "spread", "tol", "forward_tol"):
         if not getattr(args, name) > 0:
-            p.error(f"--{name} must be > 0")
+            p.error(f"--{name.replace('_', '-')} must be > 0")
     for name in ("samples", "directions", "log_every"):
         if getattr(args, name) < 1:
             p.error(f"--{name.replace('_', '-')} must be >= 1")
@@ -73,7 +84,7 @@ def main(argv=None):
     import numpy as np
     import ftcjax
     from ftcjax.sampling import sample_scenarios
-    from tuning.loss import batch_loss
+    from tuning.objective import batch_loss
     from ftcjax.simulate import validate_config
     from tuning.parametrize import Parametrization
 
@@ -115,20 +126,14 @@ def main(argv=None):
     t_grad = time.time() - t0
     print(f"loss {float(value):.6g}, |grad| {np.linalg.norm(grad):.4g} ({t_grad:.0f} s, horizon {args.horizon} s, "
           f"{args.samples} samples)", flush=True)
-    rows = []
-    for i, d in enumerate(dirs):
-        rev = float(grad @ d)
-        fds = {}
-        for h in hs:
-            dj = jnp.asarray(d * h)
-            fds[h] = (float(f(theta + dj)) - float(f(theta - dj))) / (2 * h)
-        rel = {h: abs(rev - v) / max(abs(v), 1e-300) for h, v in fds.items()}
-        best = min(rel.values())
-        rows.append(dict(direction=i, reverse=rev, fd={f"{h:g}": v for h, v in fds.items()},
-                         rel_error={f"{h:g}": v for h, v in rel.items()}, best_rel_error=best,
-                         fd_spread=(max(fds.values()) - min(fds.values())) / max(abs(np.median(list(fds.values()))), 1e-300)))
-        print(f"direction {i}: reverse {rev:+.8e}  " + "  ".join(f"fd(h={h:g}) {v:+.8e} (rel {rel[h]:.1e})"
-                                                             for h, v in fds.items()), flush=True)
+    fwd = jax.jit(lambda th, d: jax.jvp(lambda t: loss(t, cfg), (th,), (d,))[1])
+    rows = [direction_row(i, float(grad @ d), float(fwd(theta, jnp.asarray(d))),
+                          {h: (float(f(theta + jnp.asarray(d * h))) - float(f(theta - jnp.asarray(d * h)))) / (2 * h)
+                           for h in hs}, args.tol, args.forward_tol) for i, d in enumerate(dirs)]
+    for r in rows:
+        print(f"direction {r['direction']}: reverse {r['reverse']:+.8e} forward {r['forward']:+.8e} "
+              f"(rel {r['forward_rel_error']:.1e}); " + "  ".join(f"fd(h={h}) {v:+.8e}" for h, v in r["fd"].items())
+              + f" (spread {r['fd_spread']:.1e}) -> {r['verdict']}", flush=True)
     norms = []
     for T in growth:
         c = cfg_for(T)
@@ -136,16 +141,42 @@ def main(argv=None):
         norms.append(dict(horizon=T, grad_norm=float(np.linalg.norm(gT)), finite=bool(np.all(np.isfinite(gT)))))
         print(f"horizon {T:g} s: |grad| {norms[-1]['grad_norm']:.4g}", flush=True)
     worst = max(r["best_rel_error"] for r in rows)
+    worst_fwd = max(r["forward_rel_error"] for r in rows)
+    passed = all(r["passed"] for r in rows) and bool(np.all(np.isfinite(grad)))
     out = dict(settings=dict(vars(args), precision="float64", devices=jax.device_count(), names=list(par.names)),
                loss=float(value), grad_norm=float(np.linalg.norm(grad)), grad_finite=bool(np.all(np.isfinite(grad))),
                grad_seconds=t_grad, theta=np.asarray(theta).tolist(), directions=rows, worst_best_rel_error=worst,
-               passed=bool(worst <= args.tol and np.all(np.isfinite(grad))), growth=norms)
+               worst_forward_rel_error=worst_fwd, rough_directions=sum(r["rough"] for r in rows), passed=passed,
+               growth=norms)
     with open(os.path.join(args.out, "gradcheck.json"), "w") as fh:
         json.dump(out, fh, indent=1)
     _figure(out, os.path.join(args.out, "gradcheck.png"))
-    print(f"worst relative error (best h per direction) {worst:.2e} -> {'PASS' if out['passed'] else 'FAIL'} "
-          f"(tol {args.tol:g}); wrote {args.out}/gradcheck.json, gradcheck.png")
+    print(f"reverse vs forward mode: worst relative difference {worst_fwd:.1e} (tol {args.forward_tol:g}); "
+          f"reverse vs differences: worst best-h error {worst:.1e}, {out['rough_directions']} of {len(rows)} "
+          f"directions with a rough loss (differences spread > {args.tol:g}) -> {'PASS' if passed else 'FAIL'}; "
+          f"wrote {args.out}/gradcheck.json, gradcheck.png")
     return 0 if out["passed"] else 1
+
+
+def direction_row(i, rev, fwd, fds, tol, forward_tol):
+    """One direction's record and verdict (module docstring): reverse ``rev``, forward ``fwd``,
+    central differences ``fds`` {h: value}."""
+    vals = list(fds.values())
+    med = statistics.median(vals)
+    scale = max(abs(med), 1e-300)
+    rel = {h: abs(rev - v) / max(abs(v), 1e-300) for h, v in fds.items()}
+    spread = (max(vals) - min(vals)) / scale
+    fwd_rel = abs(rev - fwd) / max(abs(fwd), 1e-300)
+    within = min(vals) - tol * scale <= rev <= max(vals) + tol * scale
+    fwd_ok = fwd_rel <= forward_tol
+    rough = spread > tol
+    verdict = ("wrong gradient (reverse != forward mode)" if not fwd_ok else
+               "outside the differences' range" if not within else
+               "rough loss (the differences move across h); gradient exact" if rough else "exact")
+    return dict(direction=i, reverse=rev, forward=fwd, forward_rel_error=fwd_rel,
+                fd={f"{h:g}": v for h, v in fds.items()}, rel_error={f"{h:g}": v for h, v in rel.items()},
+                best_rel_error=min(rel.values()), fd_spread=spread, rough=rough, within_fd_range=within,
+                forward_ok=fwd_ok, passed=fwd_ok and within, verdict=verdict)
 
 
 def _figure(out, path):

@@ -1,4 +1,11 @@
-"""The tuner's settings: one frozen, hashable dataclass (static under jit), validated by name."""
+"""The command line's settings: one flat, frozen dataclass (what settings.json records and
+``--resume`` checks), validated by name, from which the pieces are built by concern:
+
+* ``tuner()``: the static ``tuning.Tuner`` (simulation, objective, estimator, optimizer,
+  constraint, descent), all a compiled step depends on;
+* ``samples``/``val_samples``/``seed``/``scenario``: the sampler's batches;
+* ``iters``/``val_every``/``ckpt_every``/``val_dt``/``gains``: the host loop.
+"""
 
 from __future__ import annotations
 
@@ -30,7 +37,8 @@ class TuneSettings:
       controller, no surrogate).
     sign_eps, aux_eps: the smooth training surrogates of the observers' sign and of the
       anti-windup cube root (``SimConfig``); aux_grad_clip: opt-in cotangent clip (0: off).
-    cvar: optimise CVaR at this level (e.g. 0.9) instead of the mean; w_sat, w_effort: loss weights.
+    cvar: optimise CVaR at this level (e.g. 0.9) instead of the mean; w_sat, w_effort: loss weights;
+      crash_weight: a crashed flight costs crash_weight x D^2 T (``tuning.objective``).
     bounds, state: bound set (``near_hover``, ``band20``, ``full_envelope``) and anti-windup state
       of the constraint. margin_floor: every iterate keeps every constraint >= this.
     projection_iters: Gauss-Newton steps of the projection onto {constraints >= floor}.
@@ -62,6 +70,7 @@ class TuneSettings:
     cvar: Optional[float] = None
     w_sat: float = 0.01
     w_effort: float = 1e-3
+    crash_weight: float = 1.0
     bounds: str = "near_hover"
     state: str = "unsaturated"
     margin_floor: float = 0.01
@@ -98,6 +107,8 @@ class TuneSettings:
         for name in ("sign_eps", "aux_eps", "aux_grad_clip", "w_sat", "w_effort", "descent_tol", "sample_clip"):
             v = getattr(self, name)
             need(isinstance(v, (int, float)) and math.isfinite(v) and v >= 0, name, "a finite number >= 0")
+        need(isinstance(self.crash_weight, (int, float)) and math.isfinite(self.crash_weight)
+             and self.crash_weight >= 1, "crash_weight", "a finite number >= 1")
         need(0 <= self.margin_floor < 1, "margin_floor", "in [0, 1)")
         need(self.cvar is None or 0 < self.cvar < 1, "cvar", "None or in (0, 1)")
         need(self.scenario in SCENARIOS, "scenario", f"one of {SCENARIOS}")
@@ -116,13 +127,24 @@ class TuneSettings:
         need(self.controller in ftcjax.CONTROLLERS, "controller", f"one of {sorted(ftcjax.CONTROLLERS)}")
         return self
 
-    def compute_key(self):
-        """These settings with every field that only the host loop reads (budget, validation,
-        checkpoints, the sampler's seed and sizes, the starting-gains path) set to a fixed value:
-        what ``TuneState`` keeps as its static part, so that runs differing only in those fields
-        share one compiled step."""
-        return self.replace(iters=1, val_samples=1, val_dt=self.dt, val_every=1, ckpt_every=1, gains=None,
-                            scenario="case2", samples=1, seed=0)
+    def tuner(self):
+        """The static ``tuning.Tuner`` these settings describe."""
+        import ftcjax
+        from .core import Constraint, Descent, Tuner, adam
+        from .estimators import Antithetic, PerSample
+        from .objective import Objective
+        sim = ftcjax.SimConfig(dt=self.dt, duration=self.duration, log_every=self.log_every, sign_eps=self.sign_eps,
+                               aux_eps=self.aux_eps, aux_grad_clip=self.aux_grad_clip)
+        est = (Antithetic(self.population, self.es_sigma) if self.method == "es"
+               else PerSample(self.grad_mode, self.sample_clip))
+        return Tuner(controller=self.controller, sim=sim,
+                     objective=Objective(self.w_sat, self.w_effort, self.cvar, self.crash_weight), estimator=est,
+                     optimizer=adam(self.lr, self.clip),
+                     constraint=Constraint(self.bounds, self.state, self.margin_floor, self.projection_iters),
+                     descent=Descent(self.descent_steps, self.descent_tol))
+
+    def objective(self):
+        return self.tuner().objective
 
     def replace(self, **changes):
         return dataclasses.replace(self, **changes)

@@ -5,9 +5,10 @@
     python -m tuning.tune --method es ...                   # black-box baseline, same rollout budget
 
 Method (``tuning/core.py``): the controller's tunable gains are parametrised so that positivity
-and 2/3 < alpha1 < 1 hold by construction; the loss (``tuning/loss.py``) is the mean (or CVaR,
-``--cvar``) over a training batch (``--samples``, seed ``--seed``) of the time-integrated squared
-position error plus small penalties, on the smooth training surrogate of the controller
+and 2/3 < alpha1 < 1 hold by construction; the objective (``tuning/objective.py``) is the mean (or
+CVaR, ``--cvar``) over a training batch (``--samples``, seed ``--seed``) of the time-integrated
+squared position error plus small penalties, a crashed flight costing more than any flight that
+did not crash (``--crash-weight``), on the smooth training surrogate of the controller
 (``--sign-eps`` for the observers' sign, ``--aux-eps`` for the anti-windup cube root; no
 cotangent clip unless ``--aux-grad-clip``), whose reverse-mode gradient is exact
 (``python -m tuning.gradcheck``); optax Adam with global-norm clipping; then a projection onto
@@ -16,15 +17,18 @@ cotangent clip unless ``--aux-grad-clip``), whose reverse-mode gradient is exact
 (counted, and reported); three in a row stop the run with an error.
 
 Validation: every ``--val-every`` iterations, on a held-out batch drawn with seed ``--seed + 1``
-(``--val-samples``), with the exact non-smooth controller at ``--val-dt``: mean RMSE, CVaR95 of
-the RMSE, loss.
+(``--val-samples``), with the exact non-smooth controller at ``--val-dt``: the objective (crashes
+counted), mean RMSE and CVaR95 of the RMSE over the flights that did not crash, and the crashed
+count. The best iterate is the one with the lowest held-out objective, so gains that crash more
+held-out flights are never chosen over gains that crash fewer. The controller's default gains are
+validated too, and the summary states the change against them as well as against the start.
 
 Resume: ``--resume DIR`` continues from DIR/checkpoint.npz with DIR/settings.json; only
 ``--iters``, ``--val-every`` and ``--ckpt-every`` may be given again (a new budget and reporting);
 any other flag is refused.
 
-Writes DIR/tuned_gains.json (the last iterate), DIR/best_gains.json (lowest validation RMSE so
-far, marked ``best`` in the history), DIR/history.json, DIR/settings.json, DIR/checkpoint.npz,
+Writes DIR/tuned_gains.json (the last iterate), DIR/best_gains.json (lowest held-out objective so
+far, marked ``best`` in the history; its validation in ``history.json``'s last record as ``chosen``), DIR/history.json, DIR/settings.json, DIR/checkpoint.npz,
 DIR/tune_loss.png, DIR/tune_gains.png, DIR/tune_tracking.png. Before starting it uses one XLA
 device per CPU core (``ftcjax.devices.use_all_cores``) unless XLA_FLAGS already sets a count.
 """
@@ -51,7 +55,9 @@ _HELP = dict(
     aux_eps="anti-windup cube-root surrogate for training (0: exact; default 0.01)",
     aux_grad_clip="opt-in clip of the anti-windup states' cotangent (0: off, the default)",
     cvar="optimise CVaR at this level (e.g. 0.9) instead of the mean", w_sat="saturation penalty weight (default 0.01)",
-    w_effort="effort penalty weight (default 1e-3)", bounds="bound set of the stability constraint (default near_hover)",
+    w_effort="effort penalty weight (default 1e-3)",
+    crash_weight="a crashed flight costs this x D^2 T, D the divergence threshold, T the horizon (>= 1; default 1)",
+    bounds="bound set of the stability constraint (default near_hover)",
     state="anti-windup state of the constraint (default unsaturated)",
     margin_floor="every iterate keeps every constraint >= this relative margin (default 0.01)",
     projection_iters="Gauss-Newton steps of the projection (default 8)",
@@ -63,8 +69,10 @@ _HELP = dict(
     es_sigma="ES perturbation in log-gain (default 0.1)", float32="train in float32 (default float64)",
     gains="starting gains JSON (default: the controller's defaults)",
     val_every="iterations between validations (default 10)", ckpt_every="iterations between checkpoints (default 5)")
-_CHOICES = dict(method=("adam", "es"), grad_mode=("reverse", "forward"), state=("unsaturated", "saturating"),
-                bounds=("near_hover", "band20", "full_envelope"), scenario=SCENARIOS)
+def _choices():
+    from ftcjax.stability import BOUND_SETS, STATES
+    return dict(method=("adam", "es"), grad_mode=("reverse", "forward"), state=STATES, bounds=BOUND_SETS,
+                scenario=SCENARIOS)
 
 
 def _parser():
@@ -80,7 +88,7 @@ def _parser():
             p.add_argument(flag, action="store_true", help=_HELP[f.name])
             continue
         typ = {"int": int, "float": float, "str": str, "Optional[float]": float, "Optional[str]": str}[str(f.type)]
-        p.add_argument(flag, type=typ, choices=_CHOICES.get(f.name), help=_HELP[f.name])
+        p.add_argument(flag, type=typ, choices=_choices().get(f.name), help=_HELP[f.name])
     return p
 
 
@@ -103,106 +111,122 @@ class Run:
         import jax.numpy as jnp
         import ftcjax
         from ftcjax.sampling import sample_scenarios
-        from tuning import core
         self.s, self.out, self.progress = settings, out, progress
         os.makedirs(out, exist_ok=True)
-        self.jax, self.jnp, self.core = jax, jnp, core
         self.dtype = jnp.float32 if settings.float32 else jnp.float64
+        self.tuner = settings.tuner()
         spec = ftcjax.get_controller(settings.controller)
-        self.g0 = spec.gains_cls.from_json(settings.gains, self.dtype) if settings.gains else spec.default_gains(self.dtype)
+        self.defaults = spec.default_gains(self.dtype)
+        self.g0 = spec.gains_cls.from_json(settings.gains, self.dtype) if settings.gains else self.defaults
         base = ftcjax.Scenario.named(settings.scenario, self.dtype)
         self.train, _ = sample_scenarios(settings.seed, settings.samples, base)
         self.val, _ = sample_scenarios(settings.seed + 1, settings.val_samples, base)
-        if jax.device_count() > 1:
-            self.train = ftcjax.shard_samples(self.train) if settings.samples % jax.device_count() == 0 else self.train
+        if jax.device_count() > 1 and settings.samples % jax.device_count() == 0:
+            self.train = ftcjax.shard_samples(self.train)
         self.val_cfg = ftcjax.SimConfig(dt=settings.val_dt, duration=settings.duration, log_every=settings.log_every,
                                         controller=settings.controller)
-        self.step = core.step_fn(settings)
-        self.has_constraint = spec.constraint is not None
+        self.has_constraint = self.tuner.active_constraint is not None
 
     # -- validation on the exact controller
     def validate(self, gains):
+        """Held-out objective (crashes counted), mean RMSE and CVaR95 over the flights that did not
+        crash, and the crashed count."""
         import numpy as np
         import ftcjax
-        from tuning.loss import LossConfig, per_sample_cost
+        from tuning.objective import per_sample_cost
         log = ftcjax.rollout_batch(self.val_cfg, gains, self.val)
-        lc = LossConfig(self.s.w_sat, self.s.w_effort, self.s.cvar)
-        J, _ = per_sample_cost(log, self.val, self.val_cfg.dt * self.val_cfg.log_every, lc)
-        ok = ~np.asarray(log.diverged)
-        rmse = np.asarray(ftcjax.metrics.rmse_norm(log))
+        sc, _ = per_sample_cost(log, self.val, self.val_cfg, self.tuner.objective)
+        J, crashed, rmse = (np.asarray(x) for x in sc)
+        ok = ~crashed
+        out = dict(val_loss=float(np.asarray(self.tuner.objective.aggregate(sc.J))), val_diverged=int(crashed.sum()))
         if not ok.any():
-            return dict(val_loss=None, val_rmse=None, val_cvar95=None, val_diverged=int((~ok).sum()))
-        return dict(val_loss=float(np.asarray(J)[ok].mean()), val_rmse=float(rmse[ok].mean()),
-                    val_cvar95=float(ftcjax.metrics.cvar(rmse[ok], 0.95)), val_diverged=int((~ok).sum()))
+            return dict(out, val_rmse=None, val_cvar95=None)
+        return dict(out, val_rmse=float(rmse[ok].mean()), val_cvar95=float(ftcjax.metrics.cvar(rmse[ok], 0.95)))
 
     # -- checkpoints
     def save(self, state, history):
+        import jax
         import numpy as np
-        leaves = self.jax.tree_util.tree_leaves(state)
+        leaves = jax.tree_util.tree_leaves(state)
         tmp = os.path.join(self.out, "checkpoint.tmp.npz")
         np.savez(tmp, **{f"leaf_{i}": np.asarray(l) for i, l in enumerate(leaves)})
         os.replace(tmp, os.path.join(self.out, "checkpoint.npz"))
         _write(os.path.join(self.out, "history.json"), history)
 
     def load(self):
+        import jax
+        import jax.numpy as jnp
         import numpy as np
-        template = self.jax.eval_shape(lambda: self.core.init(self.s, self.g0, self.train))
-        leaves, tdef = self.jax.tree_util.tree_flatten(template)
+        from tuning import core
+        template = core.state_template(self.tuner, self.g0, self.train)
+        leaves, tdef = jax.tree_util.tree_flatten(template)
         d = np.load(os.path.join(self.out, "checkpoint.npz"))
         if len(d.files) != len(leaves):
             raise ValueError(f"{self.out}/checkpoint.npz does not match these settings "
                              f"({len(d.files)} arrays, expected {len(leaves)})")
-        new = [self.jnp.asarray(d[f"leaf_{i}"], dtype=l.dtype) for i, l in enumerate(leaves)]
+        new = [jnp.asarray(d[f"leaf_{i}"], dtype=l.dtype) for i, l in enumerate(leaves)]
         with open(os.path.join(self.out, "history.json")) as fh:
             history = json.load(fh)
-        return self.jax.tree_util.tree_unflatten(tdef, new), history
+        return jax.tree_util.tree_unflatten(tdef, new), history
 
     def _record(self, state, info, t0):
         import numpy as np
         rec = dict(phase=self.s.method if self.s.method == "es" else "tune", iter=int(state.evals),
                    step=int(state.steps), elapsed=time.time() - t0)
-        for k, v in info.items():
+        for k, v in info._asdict().items():
             v = np.asarray(v)
             rec[k] = bool(v) if v.dtype == bool else (int(v) if np.issubdtype(v.dtype, np.integer) else float(v))
         rec["train_loss"] = rec.pop("loss")
-        if not self.has_constraint:
-            rec["smallest"] = None
-        if rec.get("rmse") is not None and not np.isfinite(rec["rmse"]):
-            rec["rmse"] = None
+        for k in ("smallest", "rmse"):
+            if rec.get(k) is not None and not np.isfinite(rec[k]):
+                rec[k] = None
         rec.update(refused_total=int(state.refused), rejected_total=int(state.rejected),
                    nonfinite_total=int(state.nonfinite))
         return rec
 
+    def _start(self, t0):
+        """The initial validations (defaults, and the starting gains when they differ) and the
+        restored start; raises RestoreError (one line, what to change) if it cannot be restored."""
+        import jax.numpy as jnp
+        import numpy as np
+        from tuning import core
+        state = core.init(self.tuner, self.g0, self.train, seed=self.s.seed)    # restore first: fail fast
+        tv = time.time()
+        history = [dict(phase="initial", iter=-1, elapsed=0.0, **self.validate(self.g0))]
+        self.t_val0 = time.time() - tv
+        if self.s.gains:
+            history.append(dict(phase="defaults", iter=-1, elapsed=time.time() - t0, **self.validate(self.defaults)))
+        par = core.parametrization(self.tuner, self.g0)
+        moved = float(jnp.linalg.norm(state.theta - par.to_theta(self.g0)))
+        sm = float(state.smallest)
+        start = dict(phase="start", iter=0, elapsed=time.time() - t0, train_loss=float(state.loss),
+                     restored=moved > 0, restore_distance=moved, smallest=sm if np.isfinite(sm) else None)
+        # the start competes for the best iterate (unmoved: its validation is the initial one)
+        start.update(self.validate(core.gains_of(state)) if moved > 0 else
+                     {k: v for k, v in history[0].items() if k.startswith("val_")})
+        start["best"] = True
+        core.gains_of(state).to_json(os.path.join(self.out, "best_gains.json"))
+        history.append(start)
+        return state, history
+
     def run(self, resume=False):
         import numpy as np
+        from tuning import core
         s = self.s
-        core = self.core
         if resume:
             state, history = self.load()
+            history = [h for h in history if h["phase"] != "chosen"]     # recomputed at the end
             t0 = time.time() - (history[-1]["elapsed"] if history else 0.0)
         else:
             t0 = time.time()
-            history = [dict(phase="initial", iter=-1, elapsed=0.0, **self.validate(self.g0))]
-            self.t_val0 = time.time() - t0
-            state = core.init(s, self.g0, self.train)
-            if not bool(state.feasible):
-                raise RuntimeError("the starting gains violate the constraint and the projection could not "
-                                   "restore it; start from other --gains or a lower --margin-floor")
-            g_start = core.gains_of(state)
-            cons = core.constraint_fn(s, state.base)
-            moved = float(self.jnp.linalg.norm(state.theta - core.parametrization(s, self.g0).to_theta(self.g0)))
-            start = dict(phase="start", iter=0, elapsed=time.time() - t0, train_loss=float(state.loss),
-                         restored=moved > 0, restore_distance=moved,
-                         smallest=float(self.jnp.min(cons(state.theta))) if cons is not None else None)
-            if moved > 0:
-                start.update(self.validate(g_start))
-            history.append(start)
+            state, history = self._start(t0)
             self.save(state, history)
         step_times, t_val = [], getattr(self, "t_val0", 0.0)
         run_nonfinite = 0
+        per_step = s.population + 1 if s.method == "es" else 1
         while int(state.evals) < s.iters:
             t_it = time.time()
-            state, info = self.step(state, self.train)
+            state, info = core.step(state, self.train)
             rec = self._record(state, info, t0)
             step_times.append(time.time() - t_it)
             if not rec["finite"]:
@@ -223,58 +247,84 @@ class Run:
                 tv = time.time()
                 v = self.validate(core.gains_of(state))
                 t_val = time.time() - tv
-                prev = [h["val_rmse"] for h in history if h.get("val_rmse") is not None and h["phase"] in ("tune", "es", "start")]
-                if v["val_rmse"] is not None and (not prev or v["val_rmse"] < min(prev)):
+                prev = [h["val_loss"] for h in history if h.get("val_loss") is not None and h["phase"] in ("tune", "es", "start")]
+                if not prev or v["val_loss"] < min(prev):
                     core.gains_of(state).to_json(os.path.join(self.out, "best_gains.json"))
                     rec["best"] = True
                 rec.update(v)
             history.append(rec)
-            # time left: steps at the median uncompiled step time, plus the validations still due
-            per = float(np.median(step_times[1:])) if len(step_times) > 1 else step_times[0]
-            n_left = -(-(s.iters - int(state.evals)) // (s.population if s.method == "es" else 1))
-            eta = n_left * per + (n_left // s.val_every + (n_left > 0)) * t_val
-            if len(step_times) == 2 and self.progress:
-                sys.stderr.write(f"\nfirst step {step_times[0]:.0f} s (compilation), then {per:.1f} s per step, "
-                                 f"{t_val:.0f} s per validation: about {eta / 60:.0f} min left for {n_left} steps\n")
-            if self.progress:
-                el = rec["elapsed"]
-                sys.stderr.write(f"\r{s.method} {int(state.evals)}/{s.iters} loss {rec['train_loss']:.4g} "
-                                 f"val {_fmt(next((h['val_rmse'] for h in reversed(history) if h.get('val_rmse') is not None), None))} m "
-                                 f"margin {_fmt(rec['smallest'], '+.3f')} refused {rec['refused_total']} "
-                                 f"rejected {rec['rejected_total']} "
-                                 f"elapsed {el:6.0f}s ETA {eta:6.0f}s   ")
-                sys.stderr.flush()
+            self._progress(state, rec, history, step_times, t_val, per_step)
             if rec["step"] % s.ckpt_every == 0 or last:
                 self.save(state, history)
         if self.progress:
             sys.stderr.write("\n")
         gains = core.gains_of(state)
         gains.to_json(os.path.join(self.out, "tuned_gains.json"))
-        if not os.path.exists(os.path.join(self.out, "best_gains.json")):
-            gains.to_json(os.path.join(self.out, "best_gains.json"))
+        history = [h for h in history if h["phase"] != "chosen"] + [self.chosen(history)]
         self.save(state, history)
         return gains, history, state
 
+    def chosen(self, history):
+        """The record of the chosen (best) gains: its held-out validation (from the history)."""
+        src = [h for h in history if h.get("best")][-1]
+        keys = ("val_loss", "val_rmse", "val_cvar95", "val_diverged", "smallest")
+        return dict(phase="chosen", iter=src["iter"], step=src.get("step", 0), **{k: src.get(k) for k in keys})
+
+    def _progress(self, state, rec, history, step_times, t_val, per_step):
+        import numpy as np
+        s = self.s
+        # time left: steps at the median uncompiled step time, plus the validations still due
+        per = float(np.median(step_times[1:])) if len(step_times) > 1 else step_times[0]
+        n_left = -(-(s.iters - int(state.evals)) // per_step)
+        eta = n_left * per + (n_left // s.val_every + (n_left > 0)) * t_val
+        if not self.progress:
+            return
+        if len(step_times) == 2:
+            sys.stderr.write(f"\nfirst step {step_times[0]:.0f} s (compilation), then {per:.1f} s per step, "
+                             f"{t_val:.0f} s per validation: about {eta / 60:.0f} min left for {n_left} steps\n")
+        val = next((h for h in reversed(history) if h.get("val_rmse") is not None), {})
+        sys.stderr.write(f"\r{s.method} {int(state.evals)}/{s.iters} loss {rec['train_loss']:.4g} "
+                         f"val {_fmt(val.get('val_rmse'))} m crashed {val.get('val_diverged', '-')} "
+                         f"margin {_fmt(rec['smallest'], '+.3f')} refused {rec['refused_total']} "
+                         f"rejected {rec['rejected_total']} elapsed {rec['elapsed']:6.0f}s ETA {eta:6.0f}s   ")
+        sys.stderr.flush()
+
+
+def _change(a, b):
+    ch = 100 * (b - a) / a
+    return f"{a:.4f} m -> {b:.4f} m ({abs(ch):.1f} % {'lower' if ch < 0 else 'higher'})"
+
 
 def summary_line(history, s: TuneSettings, state):
-    """The run's result in one sentence (lower / higher said as it is)."""
+    """The run's result in one sentence (lower / higher said as it is), against the starting gains
+    and, when they differ, the controller's defaults; the chosen gains' held-out crashes."""
     first = next(h for h in history if h["phase"] == "initial")
-    vals = [h for h in history if h.get("val_rmse") is not None and h["phase"] != "initial"]
+    defaults = next((h for h in history if h["phase"] == "defaults"), None)
+    chosen = next((h for h in reversed(history) if h["phase"] == "chosen"), None)
+    vals = [h for h in history if h.get("val_rmse") is not None and h["phase"] in ("tune", "es", "start")]
     tune = [h for h in history if h["phase"] in ("tune", "es")]
     margins = [h["smallest"] for h in history if h["phase"] in ("tune", "es", "start") and h.get("smallest") is not None]
+    end = chosen if chosen and chosen.get("val_rmse") is not None else (vals[-1] if vals else None)
     parts = []
-    if vals and first.get("val_rmse"):
-        a, b = first["val_rmse"], vals[-1]["val_rmse"]
-        ch = 100 * (b - a) / a
-        parts.append(f"validation mean RMSE (exact controller, {s.val_samples} held-out samples): {a:.4f} m -> "
-                     f"{b:.4f} m ({abs(ch):.1f} % {'lower' if ch < 0 else 'higher'}); CVaR95 "
-                     f"{_fmt(first.get('val_cvar95'))} -> {_fmt(vals[-1].get('val_cvar95'))} m")
+    if end and first.get("val_rmse"):
+        parts.append(f"held-out mean RMSE (exact controller, {s.val_samples} samples), chosen gains: "
+                     + _change(first["val_rmse"], end["val_rmse"]) + " against the start"
+                     + (f", {_change(defaults['val_rmse'], end['val_rmse'])} against the defaults"
+                        if defaults and defaults.get("val_rmse") else "")
+                     + f"; CVaR95 {_fmt(first.get('val_cvar95'))} -> {_fmt(end.get('val_cvar95'))} m")
     parts.append(f"{len(tune)} steps, {int(state.refused)} refused by the constraint, {int(getattr(state, 'rejected', 0))} "
                  f"rejected by the descent check, {int(state.nonfinite)} non-finite gradients")
     if margins:
         parts.append(f"smallest margin at every iterate >= {min(margins):.4f} (floor {s.margin_floor}); "
                      f"final {margins[-1]:.4f}")
-    return "; ".join(parts)
+    line = "; ".join(parts)
+    n_div = end.get("val_diverged") if end else None
+    if n_div:
+        line += (f"\nWARNING: the chosen gains crash {n_div} of {s.val_samples} held-out flights "
+                 f"(the start: {first.get('val_diverged')})")
+    elif n_div == 0:
+        line += f"\nthe chosen gains crash 0 of {s.val_samples} held-out flights"
+    return line
 
 
 def figures(run: Run, history, out):
@@ -385,11 +435,15 @@ def main(argv=None):
             p.error(f"--gains {s.gains}: {e}")
     _write(os.path.join(out, "settings.json"), dict(settings=s.to_dict(), precision="float32" if s.float32 else "float64",
                                                     **device_summary()))
+    from tuning.projection import RestoreError
     run = Run(s, out, progress=not getattr(args, "no_progress", False))
-    gains, history, state = run.run(resume=bool(getattr(args, "resume", None)))
+    try:
+        gains, history, state = run.run(resume=bool(getattr(args, "resume", None)))
+    except RestoreError as e:
+        p.exit(2, f"{p.prog}: error: {e}\n")
     figures(run, history, out)
-    print(summary_line(history, s, state))
     print(f"wrote {out}/tuned_gains.json, best_gains.json, history.json, checkpoint.npz, tune_*.png")
+    print(summary_line(history, s, state))     # its last line: the chosen gains' held-out crashes
 
 
 if __name__ == "__main__":

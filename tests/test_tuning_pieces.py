@@ -1,0 +1,176 @@
+"""The tuner's pieces: a crash raises the objective, the projection wrapper keeps any optax
+optimizer inside the constraint, every estimator takes the one update path (a non-finite estimate
+leaves both states unchanged), an infeasible start is restored (or refused in one line), and the
+gradient check separates a wrong gradient from a rough loss."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+import ftcjax
+import tuning
+from examples.pd_controller import PDGains
+from tuning.gradcheck import direction_row
+
+jax.config.update("jax_enable_x64", True)
+
+PD_SIM = ftcjax.SimConfig(dt=2.5e-3, duration=0.25, log_every=10, diverge_pos_error=3.0)
+
+
+def _pd_batch():
+    """Two Case 1 hover scenarios: one starts on the reference, one 5 m off it (beyond the 3 m
+    divergence threshold of PD_SIM, so it crashes at the first step)."""
+    sc = ftcjax.Scenario.case1().replace(ref=ftcjax.Reference.step((0.0, 0.0, -1.0)),
+                                         dist=ftcjax.DisturbanceParams.none())
+    sc = sc.replace(x0=sc.x0.replace(pos_w=jnp.asarray([0.0, 0.0, -1.0])))
+    far = sc.replace(x0=sc.x0.replace(pos_w=jnp.asarray([5.0, 0.0, -1.0])))
+    return ftcjax.stack([sc, far])
+
+
+def test_a_crash_raises_the_objective_above_any_flight():
+    """The 5 m start crashes; its cost is D^2 T + its own frozen cost (exactly, to round-off),
+    larger than the surviving flight's; it keeps its weight in the mean (the loss is the mean over
+    both, not the survivor's alone); its per-sample gradient is exactly zero and finite, the
+    survivor's is not zero."""
+    tuner = tuning.Tuner(controller="pd_example", sim=PD_SIM, constraint=None)
+    g = PDGains.default(jnp.float64)
+    batch = _pd_batch()
+    theta = tuning.parametrization(tuner, g).to_theta(g)
+    sc, G = jax.jit(lambda th: tuning.sample_costs(tuner, g, th, batch, "reverse"))(theta)
+    crashed, J, G = np.asarray(sc.crashed), np.asarray(sc.J), np.asarray(G)
+    assert crashed.tolist() == [False, True]
+    D2T = PD_SIM.diverge_pos_error ** 2 * PD_SIM.duration
+    assert tuning.crash_cost(PD_SIM) == D2T
+    log = ftcjax.rollout_batch(PD_SIM.replace(controller="pd_example"), g, batch)
+    raw, _ = tuning.per_sample_cost(log, batch, PD_SIM, tuning.Objective(crash_weight=1.0))
+    assert J[1] >= D2T and J[1] > J[0] and np.isclose(J[1] - D2T, float(raw.J[1]) - D2T, rtol=1e-12)
+    assert np.isclose(float(tuning.Objective().aggregate(sc.J)), J.mean(), rtol=1e-14)
+    assert float(tuning.Objective().aggregate(sc.J)) > D2T / 2       # a crash of 2 flights costs >= D^2 T / 2
+    assert np.all(G[1] == 0) and np.all(np.isfinite(G)) and np.linalg.norm(G[0]) > 0
+    # CVaR: the crashed flight is the tail
+    w = np.asarray(tuning.Objective(cvar=0.5).weights(sc.J))
+    assert w.tolist() == [0.0, 1.0]
+    with pytest.raises(ValueError, match="crash_weight"):
+        tuning.Objective(crash_weight=0.5)
+
+
+def _disk(theta):
+    """1 - ||theta - c||^2 / r^2 >= 0: a disk of radius 1 around c = (2, 0) (relative margin)."""
+    return jnp.stack([1.0 - jnp.sum((theta - jnp.asarray([2.0, 0.0])) ** 2)])
+
+
+@pytest.mark.parametrize("make", [lambda: optax.sgd(0.5), lambda: optax.adam(0.3), lambda: optax.lion(0.3),
+                                  lambda: optax.chain(optax.clip_by_global_norm(1.0), optax.adabelief(0.4))],
+                         ids=["sgd", "adam", "lion", "clip+adabelief"])
+def test_projected_keeps_any_optimizer_inside_the_disk(make):
+    """Descending f(theta) = theta_0 (pulls to theta_0 -> -inf, out of the disk): every iterate of
+    every optimizer keeps the constraint >= floor, and the iterates reach the boundary point
+    (1, 0) where the projected gradient vanishes (the analytic constrained minimum; 1e-3 is the
+    projection's BUFFER in the margin, ~5e-4 in theta)."""
+    floor = 0.0
+    opt = tuning.projected(make(), _disk, floor=floor)
+    theta = jnp.asarray([2.0, 0.5])
+    state = opt.init(theta)
+    upd = jax.jit(opt.update)
+    for _ in range(60):
+        u, state = upd(jnp.asarray([1.0, 0.0]), state, theta)
+        theta = optax.apply_updates(theta, u)
+        assert float(_disk(theta)[0]) >= floor - 1e-12
+    assert int(state.refused) == 0
+    np.testing.assert_allclose(np.asarray(theta), [1.0, 0.0], atol=0.05)
+
+
+def test_projected_keeps_the_stability_margins():
+    """The paper's law under the full-envelope bounds: plain SGD with a step large enough to
+    leave the set at every step (the gradient pushes K_P and K_q up, which the Eq. 52/62 margins
+    bound), wrapped by ``projected``: every iterate keeps every margin >= the floor, checked by
+    ``ftcjax.stability.smallest_margin`` (an independent evaluation of the margins on the gains)."""
+    tuner = tuning.Tuner(constraint=tuning.Constraint(bounds="full_envelope"))
+    g0 = ftcjax.Gains.paper()
+    par = tuning.parametrization(tuner, g0)
+    cons = tuning.stability_constraint(tuner, g0)
+    theta, _, how = tuning.restore(cons, par.to_theta(g0), 0.01)
+    assert how == "ascent"          # the paper's gains fail the full envelope; the projection alone does not restore
+    opt = tuning.projected(optax.sgd(0.5), cons, floor=0.01)
+    state = opt.init(theta)
+    grad = -jnp.zeros_like(theta).at[par.names.index("K_P")].set(1.0).at[par.names.index("K_q")].set(1.0)
+    upd = jax.jit(opt.update)
+    for _ in range(3):
+        u, state = upd(grad, state, theta)
+        theta = optax.apply_updates(theta, u)
+        assert bool(state.projected)
+        assert float(ftcjax.stability.smallest_margin(par.to_gains(theta), None)) >= 0.01 - 1e-9
+
+
+def test_restore_refuses_in_one_line():
+    """A constraint no point satisfies (the disk's margin minus 2, at most -1): RestoreError, one
+    line naming what to change; a start inside is returned unchanged, one outside is projected."""
+    with pytest.raises(tuning.RestoreError) as e:
+        tuning.restore(lambda th: _disk(th) - 2.0, jnp.asarray([0.0, 0.0]), 0.0, iters=20)
+    assert "\n" not in str(e.value) and "margin floor" in str(e.value)
+    x, sm, how = tuning.restore(_disk, jnp.asarray([2.0, 0.5]), 0.0)
+    assert how == "unchanged" and np.array_equal(np.asarray(x), [2.0, 0.5])
+    x, sm, how = tuning.restore(_disk, jnp.asarray([4.0, 0.0]), 0.0)
+    assert how == "projected" and sm >= 0 and abs(float(x[0]) - 3.0) < 1e-3
+
+
+class _BrokenES(tuning.Antithetic):
+    """ES whose estimate is unusable (a stand-in for every candidate failing)."""
+
+    def __call__(self, *a, **k):
+        return super().__call__(*a, **k)._replace(finite=jnp.asarray(False))
+
+
+@pytest.mark.parametrize("estimator", [tuning.PerSample("reverse", 5.0), _BrokenES(2, 0.1)], ids=["adam", "es"])
+def test_a_nonfinite_estimate_leaves_both_states_unchanged(estimator):
+    """The one update path: for a non-finite gradient (reverse mode through the NaN-gradient
+    controller of test_tuning) and for an unusable ES estimate, theta and the projected optimizer's
+    whole state are bitwise unchanged, the step is counted as non-finite, not as refused."""
+    from ftcjax.controllers.open_loop import open_loop_init
+    from tests.test_tuning import _OneGain, _nan_grad_step
+    name = "nan_grad_pieces"
+    ftcjax.register_controller(ftcjax.ControllerSpec(name, open_loop_init, _nan_grad_step, _OneGain,
+                                                     default_gains=_OneGain.default, tunable=("k",)))
+    try:
+        ctrl = name if isinstance(estimator, tuning.PerSample) else "pd_example"
+        g = _OneGain.default(jnp.float64) if ctrl == name else PDGains.default(jnp.float64)
+        tuner = tuning.Tuner(controller=ctrl, sim=PD_SIM.replace(diverge_pos_error=100.0), estimator=estimator,
+                             optimizer=optax.adam(0.1))
+        batch = _pd_batch()
+        st = tuning.init(tuner, g, batch)
+        new, info = tuning.step(st, batch)
+        assert not bool(info.finite) and int(new.nonfinite) == 1 and not bool(info.refused)
+        assert np.array_equal(np.asarray(new.theta), np.asarray(st.theta))
+        for a, b in zip(jax.tree_util.tree_leaves(new.opt), jax.tree_util.tree_leaves(st.opt)):
+            assert np.array_equal(np.asarray(a), np.asarray(b))
+    finally:
+        ftcjax.unregister_controller(name)
+
+
+def test_gradcheck_verdicts():
+    """The verdict separates the three cases on known numbers."""
+    fd_flat = {1e-4: 1.0, 1e-5: 1.0 + 1e-7, 1e-6: 1.0 - 1e-7}
+    fd_rough = {1e-4: 1.01, 1e-5: 0.99, 1e-6: 1.003}
+    assert direction_row(0, 1.0, 1.0 + 1e-9, fd_flat, 1e-4, 1e-6)["verdict"] == "exact"
+    r = direction_row(0, 1.0, 1.0 + 1e-9, fd_rough, 1e-4, 1e-6)
+    assert r["passed"] and r["rough"] and r["verdict"].startswith("rough loss")
+    r = direction_row(0, 1.0, 1.0 + 1e-3, fd_flat, 1e-4, 1e-6)
+    assert not r["passed"] and r["verdict"].startswith("wrong gradient")
+    assert not direction_row(0, 1.1, 1.1, fd_flat, 1e-4, 1e-6)["passed"]
+
+
+def test_gradcheck_records_forward_mode(tmp_path):
+    """The command on the example PD controller (cheap to compile; the paper law's gradient is
+    checked in test_tuning): 1 s, 2 samples, 2 directions, float64: reverse equals forward mode to
+    1e-6 (both exact up to round-off) and the JSON has the forward values."""
+    from tuning import gradcheck
+    rc = gradcheck.main(["--horizon", "1", "--dt", "2.5e-3", "--log-every", "20", "--samples", "2",
+                         "--directions", "2", "--seed", "3", "--controller", "pd_example", "--out", str(tmp_path)])
+    out = json.load(open(tmp_path / "gradcheck.json"))
+    assert rc == 0 and out["passed"]
+    assert all("forward" in r and r["forward_rel_error"] <= 1e-6 for r in out["directions"])
+    assert "worst_forward_rel_error" in out

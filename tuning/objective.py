@@ -1,0 +1,135 @@
+"""The tuning objective: a Monte Carlo tracking cost in which a crashed flight costs the most.
+
+Per sample, from the logged rows (time step dt * log_every, span T = rows x dt_log):
+
+    J = int ||P - P_d||^2 dt                                       (tracking, m^2 s)
+      + w_sat * int sum_i relu(|u_c,i - mid_i| - half_i)^2 dt      (command beyond the limits)
+      + w_effort * int ||u_c - u_hover||^2 dt                      (control effort)
+
+where mid/half are the centre and half-width of each channel's limits (Eq. 10) and u_hover is the
+plant's hover command. Every term comes from ``ftcjax.metrics``.
+
+**Crashes count.** A sample that diverged (``Log.diverged``: it left the valid region of
+``SimConfig.diverge_*`` and was frozen) costs
+
+    J_crash = D^2 T + stop_gradient(J)          (D = SimConfig.diverge_pos_error)
+
+D^2 T is what its tracking term would have been had its error stayed at the divergence threshold
+for the whole horizon, so it is larger than the tracking cost of any flight that did not crash
+(whose error stayed below D throughout); the frozen flight's own cost is added on top (without a
+gradient). J_crash is constant in theta between crashes, so a crashed sample contributes no
+gradient, but it keeps its weight in the batch: a gain set that crashes one more flight of B has a
+loss larger by about D^2 T / B (2e5 / B for Case 2 at D = 100 m, T = 20 s), and both the tuner's
+descent check and its choice of the best iterate refuse it. (Dropping crashed flights, the other
+obvious choice, makes a step that crashes a flight *lower* the mean over the survivors.)
+
+The batch loss is w . J with w from ``Objective.weights``: 1/B on every sample (the mean), or,
+with ``cvar`` = a in (0, 1), 1/k on the k = ceil((1 - a) B) largest (CVaR_a; crashed samples are
+the largest). The weights are piecewise constant in J, so the gradient is w . (per-sample
+gradients).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+
+import ftcjax
+
+__all__ = ["Objective", "SampleCosts", "crash_cost", "per_sample_cost", "sample_cost", "batch_loss"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Objective:
+    """What the tuner minimises (static, hashable): ``w_sat``, ``w_effort`` (weights of the
+    saturation and effort terms, >= 0), ``cvar`` (None: the mean; a in (0, 1): CVaR_a over the
+    samples), ``crash_weight`` (>= 1: a crashed sample costs crash_weight x D^2 T + its own frozen
+    cost; 1 is the bound argued in the module docstring)."""
+
+    w_sat: float = 0.01
+    w_effort: float = 1e-3
+    cvar: Optional[float] = None
+    crash_weight: float = 1.0
+
+    def __post_init__(self):
+        for name in ("w_sat", "w_effort"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"Objective.{name} must be a finite number >= 0, got {v!r}")
+        if self.cvar is not None and not (isinstance(self.cvar, (int, float)) and 0.0 < self.cvar < 1.0):
+            raise ValueError(f"Objective.cvar must be None or in (0, 1), got {self.cvar!r}")
+        if not (isinstance(self.crash_weight, (int, float)) and math.isfinite(self.crash_weight)
+                and self.crash_weight >= 1.0):
+            raise ValueError(f"Objective.crash_weight must be a finite number >= 1, got {self.crash_weight!r}")
+
+    def weights(self, J):
+        """(B,) weights w with loss = w . J: 1/B each (mean) or 1/k on the k largest (CVaR)."""
+        B = J.shape[0]
+        if self.cvar is None:
+            return jnp.full_like(J, 1.0 / B)
+        k = ftcjax.metrics.tail_count(B, self.cvar)
+        thresh = jax.lax.top_k(J, k)[0][-1]
+        top = J >= thresh
+        return jnp.where(top, 1.0, 0.0) / jnp.maximum(jnp.sum(top), 1)
+
+    def aggregate(self, J):
+        """The batch loss w . J of per-sample costs J (B,) (crash penalties already in J)."""
+        return jnp.sum(self.weights(J) * J)
+
+
+class SampleCosts(NamedTuple):
+    """Per-sample results of one rollout batch: J (B,) the cost (crash penalty included),
+    crashed (B,) bool, rmse (B,) position RMSE (m; a crashed sample's is its frozen flight's)."""
+
+    J: jax.Array
+    crashed: jax.Array
+    rmse: jax.Array
+
+
+def crash_cost(cfg) -> float:
+    """D^2 T: a flight whose error sat at the divergence threshold D for the whole horizon T."""
+    return float(cfg.diverge_pos_error) ** 2 * float(cfg.duration)
+
+
+def per_sample_cost(log, scenarios, cfg, objective: Objective = Objective()):
+    """(SampleCosts, parts) of a batched Log flown with ``cfg``: J with the crash penalty (module
+    docstring) and its parts (track, sat, effort: the raw integrals, crashed samples included)."""
+    dt_log = cfg.dt * cfg.log_every
+    span = log.t.shape[-1] * dt_log
+    hover = jnp.stack([scenarios.plant.hover_throttle] + [jnp.zeros_like(scenarios.plant.hover_throttle)] * 3, -1)
+    track = ftcjax.metrics.mse_norm(log) * span
+    sat = ftcjax.metrics.sat_excess(log, scenarios.plant.u_min, scenarios.plant.u_max) * span
+    effort = ftcjax.metrics.effort(log, hover, commanded=True) * span
+    raw = track + objective.w_sat * sat + objective.w_effort * effort
+    crashed = log.diverged
+    penalty = objective.crash_weight * crash_cost(cfg)
+    J = jnp.where(crashed, jax.lax.stop_gradient(raw) + penalty, raw)
+    return SampleCosts(J=J, crashed=crashed, rmse=ftcjax.metrics.rmse_norm(log)), dict(track=track, sat=sat,
+                                                                                      effort=effort)
+
+
+def sample_cost(cfg, gains, scenario, objective: Objective = Objective()):
+    """One sample's SampleCosts (scalars): a single rollout (``ftcjax.rollout``), so that it can
+    be vmapped together with its gradient (per-sample gradients at the cost of one batch reverse
+    pass)."""
+    log = ftcjax.rollout(cfg, gains, scenario)
+    add = lambda tree: jax.tree_util.tree_map(lambda x: x[None], tree)  # noqa: E731
+    sc, _ = per_sample_cost(add(log), add(scenario), cfg, objective)
+    return jax.tree_util.tree_map(lambda x: x[0], sc)
+
+
+def batch_loss(cfg, gains, scenarios, objective: Objective = Objective()):
+    """(loss, aux) for one gain set over a batched scenario; jit/grad-able. aux: n_diverged (the
+    crashed samples, counted in the loss), track (mean tracking part of the flights that did not
+    crash), rmse (their mean RMSE, m)."""
+    log = ftcjax.rollout_batch(cfg, gains, scenarios, micro_batch=0, shard=True)
+    sc, parts = per_sample_cost(log, scenarios, cfg, objective)
+    ok = ~sc.crashed
+    n_ok = jnp.maximum(jnp.sum(ok), 1)
+    aux = dict(n_diverged=jnp.sum(sc.crashed), track=jnp.sum(jnp.where(ok, parts["track"], 0.0)) / n_ok,
+               rmse=jnp.sum(jnp.where(ok, sc.rmse, 0.0)) / n_ok)
+    return objective.aggregate(sc.J), aux
