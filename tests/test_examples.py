@@ -28,3 +28,26 @@ def test_example_controller_flies_and_is_the_readme_text():
     readme = open(os.path.join(ROOT, "README.md")).read()
     body = src[src.index("@pytree"):src.index('if __name__')].strip()
     assert body in readme
+
+
+def test_tuning_example_se3_waypoints_with_lion():
+    """examples/tune_se3_waypoints.py on tiny settings (2 flights of 0.6 s, 2 steps): a waypoint
+    reference with sensor noise, Lion instead of Adam; every accepted step keeps the training loss
+    within the descent check's 0.5 %, the tuned gains differ from the defaults and are SE3Gains."""
+    from examples import tune_se3_waypoints as ex
+    gains, before, after = ex.main(["--samples", "2", "--steps", "2", "--duration", "0.6", "--dt", "2.5e-3"])
+    g0 = ftcjax.get_controller("se3").default_gains()
+    assert isinstance(gains, type(g0)) and float(gains.k_x) != float(g0.k_x)
+    assert np.isfinite(after[0]) and after[1] == 0
+    assert len(open(os.path.join(ROOT, "examples", "tune_se3_waypoints.py")).read().splitlines()) <= 60
+
+
+def test_tuning_example_paper_cvar_full_envelope():
+    """examples/tune_paper_cvar.py on tiny settings (2 flights of 0.5 s, 1 step): the paper's
+    gains restored onto the full-envelope set, then a CVaR step; the tuned gains pass
+    every full-envelope condition (``ftcjax.stability.smallest_margin``, an evaluation of Eq. 17, 52
+    and 62 on the gains, independent of the tuner's theta)."""
+    from examples import tune_paper_cvar as ex
+    gains, m = ex.main(["--samples", "2", "--steps", "1", "--duration", "0.5", "--dt", "2.5e-3"])
+    assert float(m["smallest"]) > 0 and float(ftcjax.stability.smallest_margin(gains, None)) > 0
+    assert len(open(os.path.join(ROOT, "examples", "tune_paper_cvar.py")).read().splitlines()) <= 60

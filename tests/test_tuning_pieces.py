@@ -85,25 +85,28 @@ def test_projected_keeps_any_optimizer_inside_the_disk(make):
 
 
 def test_projected_keeps_the_stability_margins():
-    """The paper's law under the full-envelope bounds: plain SGD with a step large enough to
-    leave the set at every step (the gradient pushes K_P and K_q up, which the Eq. 52/62 margins
-    bound), wrapped by ``projected``: every iterate keeps every margin >= the floor, checked by
-    ``ftcjax.stability.smallest_margin`` (an independent evaluation of the margins on the gains)."""
-    tuner = tuning.Tuner(constraint=tuning.Constraint(bounds="full_envelope"))
+    """The paper's law under the near-hover bounds from the paper's gains (feasible there, margin
+    +0.027): plain SGD with a step large enough to leave the set at every step (the gradient pushes
+    K_P and K_q up, which the Eq. 52/62 margins bound), wrapped by ``projected``: every iterate keeps
+    every margin >= the floor, checked by ``ftcjax.stability.smallest_margin`` (an independent
+    evaluation of the margins on the gains). (The full-envelope restore is exercised by the
+    example examples/tune_paper_cvar.py in test_examples.)"""
+    tuner = tuning.Tuner(constraint=tuning.Constraint(bounds="near_hover"))
     g0 = ftcjax.Gains.paper()
     par = tuning.parametrization(tuner, g0)
     cons = tuning.stability_constraint(tuner, g0)
     theta, _, how = tuning.restore(cons, par.to_theta(g0), 0.01)
-    assert how == "ascent"          # the paper's gains fail the full envelope; the projection alone does not restore
+    assert how == "unchanged"
     opt = tuning.projected(optax.sgd(0.5), cons, floor=0.01)
     state = opt.init(theta)
     grad = -jnp.zeros_like(theta).at[par.names.index("K_P")].set(1.0).at[par.names.index("K_q")].set(1.0)
     upd = jax.jit(opt.update)
+    bounds = ftcjax.stability.StabilityBounds.near_hover()
     for _ in range(3):
         u, state = upd(grad, state, theta)
         theta = optax.apply_updates(theta, u)
         assert bool(state.projected)
-        assert float(ftcjax.stability.smallest_margin(par.to_gains(theta), None)) >= 0.01 - 1e-9
+        assert float(ftcjax.stability.smallest_margin(par.to_gains(theta), bounds)) >= 0.01 - 1e-9
 
 
 def test_restore_refuses_in_one_line():
