@@ -186,6 +186,10 @@ def test_summary_says_higher_when_higher():
 
     line = summary_line(hist, s, St())
     assert "11.1 % higher" in line and "lower" not in line
+    # chosen gains that crash held-out flights: said on the last line
+    hist += [dict(phase="chosen", iter=1, val_rmse=0.2705, val_cvar95=0.5, val_diverged=3)]
+    last = summary_line(hist, s, St()).splitlines()[-1]
+    assert last.startswith("WARNING") and "crash 3 of 2 held-out flights" in last
 
 
 def test_cli_refusals(tmp_path, capsys):

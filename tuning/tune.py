@@ -296,9 +296,12 @@ def _change(a, b):
 
 
 def summary_line(history, s: TuneSettings, state):
-    """The run's result in one sentence (lower / higher said as it is), against the starting gains
-    and, when they differ, the controller's defaults; the chosen gains' held-out crashes."""
+    """The run's result (lower / higher said as it is): the chosen gains' held-out mean RMSE against
+    the starting gains (the controller's defaults, or ``--gains``), against the restored start when
+    the start was restored, and against the defaults when ``--gains`` was given; the chosen gains'
+    held-out crashes on the last line."""
     first = next(h for h in history if h["phase"] == "initial")
+    start = next((h for h in history if h["phase"] == "start"), {})
     defaults = next((h for h in history if h["phase"] == "defaults"), None)
     chosen = next((h for h in reversed(history) if h["phase"] == "chosen"), None)
     vals = [h for h in history if h.get("val_rmse") is not None and h["phase"] in ("tune", "es", "start")]
@@ -307,11 +310,14 @@ def summary_line(history, s: TuneSettings, state):
     end = chosen if chosen and chosen.get("val_rmse") is not None else (vals[-1] if vals else None)
     parts = []
     if end and first.get("val_rmse"):
-        parts.append(f"held-out mean RMSE (exact controller, {s.val_samples} samples), chosen gains: "
-                     + _change(first["val_rmse"], end["val_rmse"]) + " against the start"
-                     + (f", {_change(defaults['val_rmse'], end['val_rmse'])} against the defaults"
-                        if defaults and defaults.get("val_rmse") else "")
-                     + f"; CVaR95 {_fmt(first.get('val_cvar95'))} -> {_fmt(end.get('val_cvar95'))} m")
+        what = "--gains" if s.gains else "the controller's defaults"
+        txt = (f"held-out mean RMSE (exact controller, {s.val_samples} samples) of the chosen gains: "
+               f"{_change(first['val_rmse'], end['val_rmse'])} against the starting gains ({what})")
+        if start.get("restored") and start.get("val_rmse"):
+            txt += f", {_change(start['val_rmse'], end['val_rmse'])} against the restored start"
+        if defaults and defaults.get("val_rmse"):
+            txt += f", {_change(defaults['val_rmse'], end['val_rmse'])} against the defaults"
+        parts.append(txt + f"; CVaR95 {_fmt(first.get('val_cvar95'))} -> {_fmt(end.get('val_cvar95'))} m")
     parts.append(f"{len(tune)} steps, {int(state.refused)} refused by the constraint, {int(getattr(state, 'rejected', 0))} "
                  f"rejected by the descent check, {int(state.nonfinite)} non-finite gradients")
     if margins:
@@ -321,7 +327,7 @@ def summary_line(history, s: TuneSettings, state):
     n_div = end.get("val_diverged") if end else None
     if n_div:
         line += (f"\nWARNING: the chosen gains crash {n_div} of {s.val_samples} held-out flights "
-                 f"(the start: {first.get('val_diverged')})")
+                 f"(the starting gains: {first.get('val_diverged')})")
     elif n_div == 0:
         line += f"\nthe chosen gains crash 0 of {s.val_samples} held-out flights"
     return line
