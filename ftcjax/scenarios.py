@@ -135,7 +135,16 @@ def stack(items):
         if jax.tree_util.tree_structure(it) != t0:
             raise ValueError(f"stack: item {i} has another structure than item 0 (a different reference kind or "
                              "function, controller gains class, or turbulence size?); every item must match")
-    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *items)
+    return jax.tree_util.tree_map(_stack_leaf, *items)
+
+
+def _stack_leaf(*xs):
+    """One leaf's values stacked on the host (``np.stack``, then one transfer), linear in their
+    number; ``jnp.stack`` of n device arrays traces an n-operand concatenation whose compile time
+    grows faster than n (4,096 scenarios took 76-99 s). Typed PRNG keys stay on ``jnp.stack``."""
+    if any(isinstance(x, jax.Array) and jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key) for x in xs):
+        return jnp.stack(xs)
+    return jnp.asarray(np.stack([np.asarray(x) for x in xs]), dtype=jnp.result_type(xs[0]))
 
 
 def batch_size(tree) -> int:

@@ -148,3 +148,18 @@ def test_initial_state_gradient_on_the_smooth_sign():
         e = jnp.zeros((1, 3)).at[0, i].set(h)
         fd = (float(f(p0 + e)) - float(f(p0 - e))) / (2 * h)
         assert abs(g0[0, i] - fd) <= 1e-6 * max(abs(fd), 1e-3), (i, g0[0, i], fd)
+
+
+def test_stack_is_one_host_stack_per_leaf():
+    """``ftcjax.stack`` gives exactly what a leafwise ``jnp.stack`` gives (values, dtypes, shapes)
+    on sampled scenarios with sensors and turbulence, and stacks 2,000 scenarios without tracing an
+    n-operand concatenation (it used to grow superlinearly: 4,096 took 76-99 s; the time is a
+    benchmark figure, not asserted here)."""
+    from ftcjax.sampling import ScenarioRanges, sample_scenarios
+    b, _ = sample_scenarios(0, 6, ftcjax.Scenario.case2(), ScenarioRanges.sensing())
+    items = [ftcjax.index(b, i) for i in range(6)]
+    new = ftcjax.stack(items)
+    old = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *items)
+    for a, c in zip(jax.tree_util.tree_leaves(new), jax.tree_util.tree_leaves(old)):
+        assert a.dtype == c.dtype and a.shape == c.shape and np.array_equal(np.asarray(a), np.asarray(c))
+    assert ftcjax.batch_size(ftcjax.stack([items[0]] * 2000)) == 2000
