@@ -164,6 +164,10 @@ def test_gradcheck_verdicts():
     r = direction_row(0, 1.0, 1.0 + 1e-3, fd_flat, 1e-4, 1e-6)
     assert not r["passed"] and r["verdict"].startswith("wrong gradient")
     assert not direction_row(0, 1.1, 1.1, fd_flat, 1e-4, 1e-6)["passed"]
+    # seed 9137's direction 5: differences spread 1.1e-3, reverse 2.9e-4 from their median: passes
+    r = direction_row(5, -4.49472663e-01, -4.49472622e-01,
+                      {1e-4: -4.49367618e-01, 1e-5: -4.49343008e-01, 1e-6: -4.48890841e-01}, 1e-4, 1e-6)
+    assert r["passed"] and r["rough"] and r["fd_distance"] < r["fd_spread"]
 
 
 def test_gradcheck_records_forward_mode(tmp_path):

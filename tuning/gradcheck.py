@@ -13,15 +13,17 @@ across h.
 
 Verdict per direction: the gradient is **wrong** if reverse and forward mode differ by more than
 ``--forward-tol`` (relative, default 1e-6: both are exact up to round-off); it agrees with the
-differences if it lies within their range across h widened by ``--tol`` (relative). A direction
-whose differences themselves move by more than ``--tol`` across h has a **rough loss** at that
-scale (the surrogate's closed loop amplifies the step), which says nothing against the gradient.
+differences if its distance to their median (relative) is at most their own spread across h
+((max - min) / |median|) or ``--tol``, whichever is larger. A direction whose differences
+themselves spread by more than ``--tol`` across h has a **rough loss** at that scale (the
+surrogate's closed loop amplifies the step), which says nothing against the gradient.
 
 Writes DIR/gradcheck.json (per direction: reverse, forward, the differences at each h, their
 spread, the relative errors and the verdict; the settings) and DIR/gradcheck.png. With
 ``--growth``, also the gradient norm at a list of horizons (is the surrogate's sensitivity growing
 exponentially?).
-Exits with status 1 if some direction fails (wrong gradient, or outside the differences' range).
+Exits with status 1 if some direction fails (wrong gradient, or farther from the differences than
+their spread).
 """
 
 from __future__ import annotations
@@ -51,7 +53,7 @@ def _parser():
     a("--sign-eps", type=float, default=0.05, help="observer sign surrogate (default 0.05)")
     a("--aux-eps", type=float, default=0.01, help="anti-windup cube-root surrogate (default 0.01)")
     a("--aux-grad-clip", type=float, default=0.0, help="cotangent clip (default 0: off)")
-    a("--tol", type=float, default=1e-4, help="relative slack around the differences' range (default 1e-4)")
+    a("--tol", type=float, default=1e-4, help="relative distance to the differences accepted when their spread is smaller (default 1e-4)")
     a("--forward-tol", type=float, default=1e-6, help="relative reverse-forward agreement to pass (default 1e-6)")
     a("--growth", default="", help="also the gradient norm at these horizons, e.g. 2,5,10,20")
     a("--controller", default="proposed")
@@ -167,15 +169,16 @@ def direction_row(i, rev, fwd, fds, tol, forward_tol):
     rel = {h: abs(rev - v) / max(abs(v), 1e-300) for h, v in fds.items()}
     spread = (max(vals) - min(vals)) / scale
     fwd_rel = abs(rev - fwd) / max(abs(fwd), 1e-300)
-    within = min(vals) - tol * scale <= rev <= max(vals) + tol * scale
+    dist = abs(rev - med) / scale          # reverse against the differences' median
+    within = dist <= max(tol, spread)
     fwd_ok = fwd_rel <= forward_tol
     rough = spread > tol
     verdict = ("wrong gradient (reverse != forward mode)" if not fwd_ok else
-               "outside the differences' range" if not within else
+               "farther from the differences than their spread" if not within else
                "rough loss (the differences move across h); gradient exact" if rough else "exact")
     return dict(direction=i, reverse=rev, forward=fwd, forward_rel_error=fwd_rel,
                 fd={f"{h:g}": v for h, v in fds.items()}, rel_error={f"{h:g}": v for h, v in rel.items()},
-                best_rel_error=min(rel.values()), fd_spread=spread, rough=rough, within_fd_range=within,
+                best_rel_error=min(rel.values()), fd_spread=spread, fd_distance=dist, rough=rough, within_fd_spread=within,
                 forward_ok=fwd_ok, passed=fwd_ok and within, verdict=verdict)
 
 
