@@ -1,0 +1,38 @@
+"""The README's tuned-gains tables are rendered from the committed docs/tuned/summary.json (so they
+cannot go stale), and the scorecard is computed from a compare run as documented."""
+
+import json
+import os
+
+import pytest
+
+from experiments.tuned_table import render, summarise
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SUMMARY = os.path.join(ROOT, "docs", "tuned", "summary.json")
+
+
+def test_readme_holds_the_tables_of_summary_json():
+    summary = json.load(open(SUMMARY))
+    readme = open(os.path.join(ROOT, "README.md")).read()
+    assert render(summary) in readme
+    for r in summary["tuned"]:      # every committed tuned gains file is in the scorecard
+        assert os.path.isfile(os.path.join(ROOT, r["gains_file"]))
+
+
+def test_summarise_pairs_each_entry_with_its_defaults():
+    """A two-entry comparison: the change is against the same controller's defaults, the
+    certification table starts from the paper's gains, and margins are computed for the paper's
+    law only (the baseline has no constraint)."""
+    e = lambda m, c, d: dict(rmse_mean=m, rmse_cvar95=c, n_diverged=d)  # noqa: E731
+    comp = dict(settings=dict(seed=2, dt=1e-3, precision="float64", entries=[
+        dict(label="se3", controller="se3", gains_file="docs/tuned/se3.json"),
+        dict(label="se3(default)", controller="se3", gains_file=None),
+        dict(label="proposed(default)", controller="proposed", gains_file=None)]),
+        scenarios=dict(case2=dict(n=8, entries={"se3": e(0.15, 0.3, 0), "se3(default)": e(0.2, 0.4, 1),
+                                                 "proposed(default)": e(0.24, 0.41, 0)})))
+    s = summarise(comp)
+    assert len(s["tuned"]) == 1 and s["tuned"][0]["change_pct"] == pytest.approx(-25.0)
+    assert s["tuned"][0]["margins"] is None
+    assert s["certification"][0]["label"] == "paper's gains" and s["certification"][0]["margins"]["near_hover"] > 0
+    assert "| `docs/tuned/se3.json` | 0.1500 | 0.3000 | 0 | 0.2000, 0.4000, 1 | -25.0 % |" in render(s)
