@@ -158,8 +158,9 @@ def _nan_grad_step(cfg, gains, info, state, x, ref, t):
 
 
 def test_nonfinite_gradients_are_skipped_counted_and_stop_the_run(tmp_path):
-    """Every gradient NaN: each step is skipped and counted, the third in a row stops the run with
-    an error, and no tuned gains are written."""
+    """Every gradient NaN: each step is skipped and counted (not refused, not rejected), theta and
+    the optimizer's whole state stay bitwise the start's, the third in a row stops the run with an
+    error, and no tuned gains are written."""
     from ftcjax.controllers.open_loop import open_loop_init
     name = "nan_grad_test"
     ftcjax.register_controller(ftcjax.ControllerSpec(name, open_loop_init, _nan_grad_step, _OneGain,
@@ -171,7 +172,17 @@ def test_nonfinite_gradients_are_skipped_counted_and_stop_the_run(tmp_path):
         hist = json.load(open(tmp_path / "history.json"))
         tune = [h for h in hist if h["phase"] == "tune"]
         assert len(tune) == 3 and not any(h["finite"] for h in tune) and tune[-1]["nonfinite_total"] == 3
+        assert not any(h["refused"] or h["rejected"] for h in tune)
         assert not os.path.exists(tmp_path / "tuned_gains.json")
+        # theta and the whole optimizer state after 3 skipped steps: bitwise the start's
+        end = np.load(tmp_path / "checkpoint.npz")
+        start = core.init(run.tuner, run.g0, run.train, seed=TINY.seed)
+        leaves = jax.tree_util.tree_leaves(start)
+        names = [str(p) for p, _ in jax.tree_util.tree_flatten_with_path(start)[0]]
+        for i, (nm, leaf) in enumerate(zip(names, leaves)):
+            if "steps" in nm or "nonfinite" in nm or "key" in nm or "evals" in nm:
+                continue
+            assert np.array_equal(end[f"leaf_{i}"], np.asarray(leaf)), nm
     finally:
         ftcjax.unregister_controller(name)
 

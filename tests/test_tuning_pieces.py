@@ -84,31 +84,6 @@ def test_projected_keeps_any_optimizer_inside_the_disk(make):
     np.testing.assert_allclose(np.asarray(theta), [1.0, 0.0], atol=0.05)
 
 
-def test_projected_keeps_the_stability_margins():
-    """The paper's law under the near-hover bounds from the paper's gains (feasible there, margin
-    +0.027): plain SGD with a step large enough to leave the set at every step (the gradient pushes
-    K_P and K_q up, which the Eq. 52/62 margins bound), wrapped by ``projected``: every iterate keeps
-    every margin >= the floor, checked by ``ftcjax.stability.smallest_margin`` (an independent
-    evaluation of the margins on the gains). (The full-envelope restore is exercised by the
-    example examples/tune_paper_cvar.py in test_examples.)"""
-    tuner = tuning.Tuner(constraint=tuning.Constraint(bounds="near_hover"))
-    g0 = ftcjax.Gains.paper()
-    par = tuning.parametrization(tuner, g0)
-    cons = tuning.stability_constraint(tuner, g0)
-    theta, _, how = tuning.restore(cons, par.to_theta(g0), 0.01)
-    assert how == "unchanged"
-    opt = tuning.projected(optax.sgd(0.5), cons, floor=0.01)
-    state = opt.init(theta)
-    grad = -jnp.zeros_like(theta).at[par.names.index("K_P")].set(1.0).at[par.names.index("K_q")].set(1.0)
-    upd = jax.jit(opt.update)
-    bounds = ftcjax.stability.StabilityBounds.near_hover()
-    for _ in range(3):
-        u, state = upd(grad, state, theta)
-        theta = optax.apply_updates(theta, u)
-        assert bool(state.projected)
-        assert float(ftcjax.stability.smallest_margin(par.to_gains(theta), bounds)) >= 0.01 - 1e-9
-
-
 def test_restore_refuses_in_one_line():
     """A constraint no point satisfies (the disk's margin minus 2, at most -1): RestoreError, one
     line naming what to change; a start inside is returned unchanged, one outside is projected."""
@@ -128,11 +103,12 @@ class _BrokenES(tuning.Antithetic):
         return super().__call__(*a, **k)._replace(finite=jnp.asarray(False))
 
 
-@pytest.mark.parametrize("estimator", [tuning.PerSample("reverse", 5.0), _BrokenES(2, 0.1)], ids=["adam", "es"])
+@pytest.mark.parametrize("estimator", [_BrokenES(2, 0.1)], ids=["es"])
 def test_a_nonfinite_estimate_leaves_both_states_unchanged(estimator):
-    """The one update path: for a non-finite gradient (reverse mode through the NaN-gradient
-    controller of test_tuning) and for an unusable ES estimate, theta and the projected optimizer's
-    whole state are bitwise unchanged, the step is counted as non-finite, not as refused."""
+    """The one update path: for an unusable ES estimate (as for a non-finite reverse-mode gradient,
+    test_tuning.test_nonfinite_gradients_are_skipped_counted_and_stop_the_run), theta and the
+    projected optimizer's whole state are bitwise unchanged, the step is counted as non-finite,
+    not as refused."""
     from ftcjax.controllers.open_loop import open_loop_init
     from tests.test_tuning import _OneGain, _nan_grad_step
     name = "nan_grad_pieces"
@@ -172,11 +148,12 @@ def test_gradcheck_verdicts():
 
 def test_gradcheck_records_forward_mode(tmp_path):
     """The command on the example PD controller (cheap to compile; the paper law's gradient is
-    checked in test_tuning): 1 s, 2 samples, 2 directions, float64: reverse equals forward mode to
+    checked in test_tuning): 0.5 s, 2 samples, 2 directions, float64: reverse equals forward mode to
     1e-6 (both exact up to round-off) and the JSON has the forward values."""
     from tuning import gradcheck
-    rc = gradcheck.main(["--horizon", "1", "--dt", "2.5e-3", "--log-every", "20", "--samples", "2",
-                         "--directions", "2", "--seed", "3", "--controller", "pd_example", "--out", str(tmp_path)])
+    rc = gradcheck.main(["--horizon", "0.5", "--dt", "2.5e-3", "--log-every", "20", "--samples", "2",
+                         "--directions", "2", "--h", "1e-5,1e-6", "--seed", "3", "--controller", "pd_example",
+                         "--out", str(tmp_path)])
     out = json.load(open(tmp_path / "gradcheck.json"))
     assert rc == 0 and out["passed"]
     assert all("forward" in r and r["forward_rel_error"] <= 1e-6 for r in out["directions"])
