@@ -7,7 +7,8 @@ Reads the Case 2 rows of an ``experiments.compare`` run (entries labelled as the
 plus ``CONTROLLER(default)`` from ``--with-defaults``) and evaluates, for each tuned gain set of a
 controller with a stability constraint, the smallest relative margin of Eq. 17/52/62 (unsaturated
 state) under each bound set of ``ftcjax.stability.BOUND_SETS``. Writes DIR/summary.json and
-DIR/summary.md; ``render`` gives the README's two tables from summary.json (a test checks that the
+DIR/summary.md; ``render`` gives the README's three tables from summary.json (the third: every
+tuned gain set's mean RMSE, CVaR95 and diverged count on each scenario of the compare run) (a test checks that the
 README holds them as rendered).
 """
 
@@ -58,8 +59,13 @@ def summarise(comparison):
             cert.append(dict(label=r["label"], bounds=BOUND_OF[r["label"]], mean=r["mean"], cvar95=r["cvar95"],
                              n_diverged=r["n_diverged"], margins=r["margins"],
                              change_pct=100 * (r["mean"] - paper["rmse_mean"]) / paper["rmse_mean"]))
+    labels = [r["label"] for r in rows]
+    carry = {name: dict(n=v["n"], entries={lb: dict(mean=v["entries"][lb]["rmse_mean"], cvar95=v["entries"][lb]["rmse_cvar95"],
+                                                    n_diverged=v["entries"][lb]["n_diverged"])
+                                           for lb in labels if lb in v["entries"]})
+             for name, v in comparison["scenarios"].items()}
     return dict(scenario="case2", n=sc["n"], seed=st["seed"], dt=st["dt"], precision=st["precision"],
-                devices=st.get("devices"), tuned=rows, certification=cert)
+                devices=st.get("devices"), tuned=rows, certification=cert, scenarios=carry)
 
 
 def _m(v):
@@ -82,6 +88,17 @@ def render(summary):
         out.append(f"| {r['label']} | {r['bounds'] or '(untuned)'} | {r['mean']:.4f} | {r['cvar95']:.4f} | "
                    f"{r['n_diverged']} | {_m(m.get('near_hover'))} | {_m(m.get('band20'))} | "
                    f"{_m(m.get('full_envelope'))} | {r['change_pct']:+.1f} % |")
+    carry = summary.get("scenarios") or {}
+    if carry:
+        labels = [r["label"] for r in summary["tuned"]]
+        out += ["", "| scenario (samples) | " + " | ".join(labels) + " |", "|---" * (len(labels) + 1) + "|"]
+        for name, v in carry.items():
+            cells = []
+            for lb in labels:
+                e = v["entries"].get(lb)
+                cells.append("-" if e is None else f"{e['mean']:.3f} ({e['cvar95']:.3f})"
+                             + (f", {e['n_diverged']} diverged" if e["n_diverged"] else ""))
+            out.append(f"| {name} ({v['n']}) | " + " | ".join(cells) + " |")
     return "\n".join(out)
 
 

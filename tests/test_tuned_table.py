@@ -30,9 +30,11 @@ def test_summarise_pairs_each_entry_with_its_defaults():
         dict(label="se3(default)", controller="se3", gains_file=None),
         dict(label="proposed(default)", controller="proposed", gains_file=None)]),
         scenarios=dict(case2=dict(n=8, entries={"se3": e(0.15, 0.3, 0), "se3(default)": e(0.2, 0.4, 1),
-                                                 "proposed(default)": e(0.24, 0.41, 0)})))
+                                                 "proposed(default)": e(0.24, 0.41, 0)}),
+                       circle=dict(n=4, entries={"se3": e(0.06, 0.1, 1)})))
     s = summarise(comp)
     assert len(s["tuned"]) == 1 and s["tuned"][0]["change_pct"] == pytest.approx(-25.0)
     assert s["tuned"][0]["margins"] is None
     assert s["certification"][0]["label"] == "paper's gains" and s["certification"][0]["margins"]["near_hover"] > 0
     assert "| `docs/tuned/se3.json` | 0.1500 | 0.3000 | 0 | 0.2000, 0.4000, 1 | -25.0 % |" in render(s)
+    assert "| circle (4) | 0.060 (0.100), 1 diverged |" in render(s)
