@@ -102,6 +102,26 @@ def render(summary):
     return "\n".join(out)
 
 
+def pair_sentences(comparison):
+    """The README's pair lines (paired mean-RMSE differences with their 95 % intervals) from a
+    comparison.json (dict), one line per scenario."""
+    def pair(sc, a, b, key="rmse_mean"):
+        P = comparison["scenarios"][sc]["pairs"]
+        k, sign = f"{a} - {b}", 1
+        if k not in P:
+            k, sign = f"{b} - {a}", -1
+        x = P[k][key]
+        lo, hi = sorted([sign * x["ci95"][0], sign * x["ci95"][1]])
+        return f"{sign * x['diff']:+.4f} m [{lo:+.4f}, {hi:+.4f}]"
+    lines = []
+    for sc in [s for s in ("case2", "case1", "circle", "slalom") if s in comparison["scenarios"]]:
+        parts = [f"proposed − {b}: {pair(sc, 'proposed', b)}" for b in ("bs", "se3", "px4", "apm")]
+        parts.append(f"proposed_full_envelope − proposed(default): {pair(sc, 'proposed_full_envelope', 'proposed(default)')}")
+        parts.append(f"CVaR95 proposed − bs: {pair(sc, 'proposed', 'bs', 'rmse_cvar95')}")
+        lines.append(f"- **{sc}** (mean RMSE differences, 95 % CI): " + "; ".join(parts) + ".")
+    return "\n".join(lines)
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--compare", default="docs/compare/comparison.json", help="an experiments.compare comparison.json")

@@ -6,7 +6,7 @@ import os
 
 import pytest
 
-from experiments.tuned_table import render, summarise
+from experiments.tuned_table import pair_sentences, render, summarise
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SUMMARY = os.path.join(ROOT, "docs", "tuned", "summary.json")
@@ -16,6 +16,8 @@ def test_readme_holds_the_tables_of_summary_json():
     summary = json.load(open(SUMMARY))
     readme = open(os.path.join(ROOT, "README.md")).read()
     assert render(summary) in readme
+    comparison = json.load(open(os.path.join(ROOT, "docs", "compare", "comparison.json")))
+    assert pair_sentences(comparison) in readme        # the "Tuned against tuned" pair lines
     for r in summary["tuned"]:      # every committed tuned gains file is in the scorecard
         assert os.path.isfile(os.path.join(ROOT, r["gains_file"]))
 
