@@ -117,24 +117,29 @@ class PlantParams:
 @pytree
 class NominalCoeffs:
     """All the controller is told of the model (Eq. 12-14): k_t0 ~ kf/m, k_phi0 ~ kf l1/Jxx,
-    k_theta0 ~ kf l2/Jyy, k_psi0 ~ kq/Jzz."""
+    k_theta0 ~ kf l2/Jyy, k_psi0 ~ kq/Jzz; and J0, a (3,) nominal diagonal inertia (kg m^2) for
+    the controllers that model Eq. 8's gyroscopic term W x J W (the paper's law does not: it is
+    part of its lumped Delta M). Only J0's ratios matter to them."""
 
     kt0: jax.Array
     kphi0: jax.Array
     ktheta0: jax.Array
     kpsi0: jax.Array
+    J0: jax.Array
 
     @classmethod
     def paper(cls, dtype=None):
-        """Section V: (10, 400, 400, 300)."""
+        """Section V: (10, 400, 400, 300); J0 = (1.2, 1.5, 2.5) g m^2, a designer's round
+        estimate of the simulated plant's (1.15, 1.55, 2.4) (the paper gives no inertia)."""
         return cls(kt0=_arr(10.0, dtype), kphi0=_arr(400.0, dtype), ktheta0=_arr(400.0, dtype),
-                   kpsi0=_arr(300.0, dtype))
+                   kpsi0=_arr(300.0, dtype), J0=_arr([1.2e-3, 1.5e-3, 2.5e-3], dtype))
 
     @classmethod
     def experiment(cls, dtype=None):
-        """Section VI least-squares identification: (40.3, 1273, 881, 276)."""
+        """Section VI least-squares identification: (40.3, 1273, 881, 276); J0 = (1.5, 2.4, 3.5)
+        g m^2, a round estimate of the experiment plant's (1.45, 2.36, 3.6)."""
         return cls(kt0=_arr(40.3, dtype), kphi0=_arr(1273.0, dtype), ktheta0=_arr(881.0, dtype),
-                   kpsi0=_arr(276.0, dtype))
+                   kpsi0=_arr(276.0, dtype), J0=_arr([1.5e-3, 2.4e-3, 3.5e-3], dtype))
 
     @property
     def K_omega0(self):
@@ -145,6 +150,8 @@ class NominalCoeffs:
         for name in ("kt0", "kphi0", "ktheta0", "kpsi0"):
             _check_shape(f"NominalCoeffs.{name}", getattr(self, name), (), nb)
             _check_positive(f"NominalCoeffs.{name}", getattr(self, name))
+        _check_shape("NominalCoeffs.J0", self.J0, (3,), nb)
+        _check_positive("NominalCoeffs.J0", self.J0)
         check_finite_leaves("NominalCoeffs", self)
         return self
 

@@ -191,47 +191,53 @@ def ref_position(ref: Reference, t):
 
 @pytree
 class RefSample:
-    """The reference at one time: position and its exact derivatives, and the yaw rate."""
+    """The reference at one time: position and its first four exact derivatives (snap, the
+    fourth, is what a flatness-based controller's desired angular acceleration needs), and the
+    yaw rate."""
 
     pos: jax.Array
     vel: jax.Array
     acc: jax.Array
     jerk: jax.Array
     yaw_rate: jax.Array
+    snap: jax.Array
 
 
 def _harmonic(after, amp, w, tau, kind):
-    """(value, d/dt, d2/dt2, d3/dt3) of ``amp sin(w tau)`` (kind "sin") or ``amp (1 - cos(w tau))``
-    ("1-cos") where ``after``, else zeros: one sine and one cosine for all four."""
+    """(value, d/dt, ..., d4/dt4) of ``amp sin(w tau)`` (kind "sin") or ``amp (1 - cos(w tau))``
+    ("1-cos") where ``after``, else zeros: one sine and one cosine for all five."""
     s, c = jnp.sin(w * tau), jnp.cos(w * tau)
+    w2 = w * w
     if kind == "sin":
-        vals = (amp * s, amp * w * c, -amp * w * w * s, -amp * w * w * w * c)
+        vals = (amp * s, amp * w * c, -amp * w2 * s, -amp * w2 * w * c, amp * w2 * w2 * s)
     else:
-        vals = (amp - amp * c, amp * w * s, amp * w * w * c, -amp * w * w * w * s)
+        vals = (amp - amp * c, amp * w * s, amp * w2 * c, -amp * w2 * w * s, -amp * w2 * w2 * c)
     zero = jnp.zeros_like(tau)
     return tuple(jnp.where(after, v, zero) for v in vals)
 
 
 def ref_eval(ref: Reference, t) -> RefSample:
-    """P_d and its first three time derivatives at t (Eq. 69, 70 differentiated by hand; at a
-    switching time the branch active at t, as in ``ref_position``)."""
+    """P_d and its first four time derivatives at t (Eq. 69, 70 differentiated by hand; at a
+    switching time the branch active at t, as in ``ref_position``). A user reference with
+    ``derivatives`` gets its snap as the forward-mode derivative of its jerk."""
     t = jnp.asarray(t, dtype=ref.target.dtype)
     zero = jnp.zeros_like(t)
     yaw = ref.yaw_rate + zero if ref.yaw_fn is None else jnp.asarray(ref.yaw_fn(ref.params, t), t.dtype)
     if ref.kind == "fn":
         if ref.derivatives is not None:
-            pos, vel, acc, jerk = ref.derivatives(ref.params, t)
-            return RefSample(pos=pos, vel=vel, acc=acc, jerk=jerk, yaw_rate=yaw)
+            (pos, vel, acc, jerk), (_, _, _, snap) = jax.jvp(lambda u: tuple(ref.derivatives(ref.params, u)),
+                                                              (t,), (jnp.ones_like(t),))
+            return RefSample(pos=pos, vel=vel, acc=acc, jerk=jerk, yaw_rate=yaw, snap=snap)
         return ref_eval_autodiff(ref, t)
     if ref.kind == "step":
         z3 = jnp.zeros_like(ref.target) + zero
-        return RefSample(pos=ref.target + zero, vel=z3, acc=z3, jerk=z3, yaw_rate=yaw)
+        return RefSample(pos=ref.target + zero, vel=z3, acc=z3, jerk=z3, yaw_rate=yaw, snap=z3)
     p = ref.p
     two_pi = 2.0 * jnp.pi
     if ref.kind == "figure8":
         h, r, ts, a, Tx, b, Ty = p[0], p[1], p[2], p[3], p[4], p[5], p[6]
         e = h * jnp.exp(-r * t)                                                # Eq. (69)
-        zs = (e - h, -r * e, r * r * e, -r * r * r * e)
+        zs = (e - h, -r * e, r * r * e, -r * r * r * e, r * r * r * r * e)
         tau, after = t - ts, t > ts
         xs = _harmonic(after, a, two_pi / Tx, tau, "1-cos")
         ys = _harmonic(after, b, two_pi / Ty, tau, "sin")
@@ -239,15 +245,15 @@ def ref_eval(ref: Reference, t) -> RefSample:
         c, t1, t2, rad, Tc = p[0], p[1], p[2], p[3], p[4]
         climb = t <= t1                                                        # Eq. (70)
         zs = (jnp.where(climb, -c * t * t, -c * t1 * t1 + zero), jnp.where(climb, -2.0 * c * t, zero),
-              jnp.where(climb, -2.0 * c + zero, zero), zero)
+              jnp.where(climb, -2.0 * c + zero, zero), zero, zero)
         tau, after = t - t2, t > t2
         w = two_pi / Tc
         xs = _harmonic(after, rad, w, tau, "1-cos")
         ys = _harmonic(after, rad, w, tau, "sin")
     else:
         raise ValueError(f"Reference.kind must be one of {REFERENCE_KINDS}, got {ref.kind!r}")
-    pos, vel, acc, jerk = (jnp.stack([xs[i], ys[i], zs[i]]) for i in range(4))
-    return RefSample(pos=pos, vel=vel, acc=acc, jerk=jerk, yaw_rate=yaw)
+    pos, vel, acc, jerk, snap = (jnp.stack([xs[i], ys[i], zs[i]]) for i in range(5))
+    return RefSample(pos=pos, vel=vel, acc=acc, jerk=jerk, yaw_rate=yaw, snap=snap)
 
 
 def ref_eval_autodiff(ref: Reference, t) -> RefSample:
@@ -261,10 +267,13 @@ def ref_eval_autodiff(ref: Reference, t) -> RefSample:
     def d2(s):
         return jax.jvp(d1, (s,), (one,))
 
+    def d3(s):
+        return jax.jvp(lambda u: d2(u)[1][1], (s,), (one,))
+
     (pos, vel), (_, acc) = d2(t)
-    jerk = jax.jvp(lambda s: d2(s)[1][1], (t,), (one,))[1]
+    jerk, snap = jax.jvp(d3, (t,), (one,))[1]
     yaw = ref.yaw_rate + 0.0 * t if ref.yaw_fn is None else jnp.asarray(ref.yaw_fn(ref.params, t), t.dtype)
-    return RefSample(pos=pos, vel=vel, acc=acc, jerk=jerk, yaw_rate=yaw)
+    return RefSample(pos=pos, vel=vel, acc=acc, jerk=jerk, yaw_rate=yaw, snap=snap)
 
 
 # --------------------------------------------------------------------------------------------

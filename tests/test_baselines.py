@@ -221,3 +221,127 @@ def test_px4_gradient_finite_at_full_vertical_thrust():
     jac = jax.jacrev(u)(g)
     for name, v in vars(jac).items():
         assert np.all(np.isfinite(np.asarray(v))), name
+
+
+# --- SE(3): desired rate from the flat outputs ---------------------------------------------
+
+from ftcjax.controllers import se3 as se3mod  # noqa: E402
+
+
+def test_se3_desired_rate_and_its_derivative_are_those_of_R_d():
+    """W_d and dW_d of ``desired_attitude`` (nested jvp) against central differences of R_d along
+    the path A(s) = A + dA s + d2A s^2/2, psi(s) = psi + r s: vee(R^T dR) and the skew part of
+    R^T d2R. Central differences at h = 1e-4 err by O(h^2) ~ 1e-8 of the scale plus round-off
+    1e-16/h^2 ~ 1e-8: tolerance 1e-6 (W_d, dW_d are O(1-10) here)."""
+    A = jnp.array([1.2, -0.8, -9.0])
+    dA = jnp.array([3.0, 2.0, -1.5])
+    d2A = jnp.array([-4.0, 6.0, 2.0])
+    psi, r, b3_min, g = 0.4, 0.7, 0.1, 9.81
+    R_d, W_d, dW_d = se3mod.desired_attitude(A, dA, d2A, jnp.asarray(psi), jnp.asarray(r), b3_min, g)
+    rot = lambda s: np.asarray(se3mod.desired_rotation(A + s * dA + 0.5 * s * s * d2A, jnp.asarray(psi + r * s),  # noqa: E731
+                                                       b3_min, g)[0])
+    h = 1e-4
+    R0, Rp, Rm = rot(0.0), rot(h), rot(-h)
+    np.testing.assert_allclose(np.asarray(R_d), R0, atol=1e-15)
+    np.testing.assert_allclose(R0.T @ R0, np.eye(3), atol=1e-12)              # a rotation
+    dR = (Rp - Rm) / (2 * h)
+    d2R = (Rp - 2 * R0 + Rm) / h ** 2
+    vee = lambda S: np.array([S[2, 1], S[0, 2], S[1, 0]])  # noqa: E731
+    np.testing.assert_allclose(np.asarray(W_d), vee(R0.T @ dR), atol=1e-6)
+    M = R0.T @ d2R
+    np.testing.assert_allclose(np.asarray(dW_d), vee(0.5 * (M - M.T)), atol=1e-6)
+    assert np.linalg.norm(np.asarray(W_d)) > 0.1 and np.linalg.norm(np.asarray(dW_d)) > 0.1   # not trivially 0
+
+
+def test_se3_gyroscopic_term_cancels_the_plants():
+    """With J0 equal to the plant's inertia, gyroscopic(J0, W) is exactly minus the plant's
+    angular acceleration with zero moments (Eq. 8: J dW = -W x J W): round-off, 1e-12."""
+    plant = ftcjax.PlantParams.paper()
+    W = jnp.array([3.0, -2.0, 5.0])
+    x = ftcjax.hover_state(plant).replace(omega_b=W, u_a=jnp.zeros(4))
+    d = ftcjax.model.plant_derivative(0.0, x, jnp.zeros(4), plant, DisturbanceParams.none())
+    np.testing.assert_allclose(np.asarray(se3mod.gyroscopic(plant.J, W)), -np.asarray(d.omega_b), rtol=1e-12)
+    assert np.abs(np.asarray(d.omega_b)).max() > 1.0
+
+
+def _circle_from_rest():
+    def circ(p, t):
+        w = 2 * jnp.pi / p["T"]
+        return jnp.stack([p["r"] * (1 - jnp.cos(w * t)), p["r"] * jnp.sin(w * t), -1.0 + 0 * t])
+    plant = ftcjax.PlantParams.paper()
+    return Scenario.case1().replace(dist=DisturbanceParams.none(), ref=Reference.from_fn(circ, dict(r=0.75, T=5.0)),
+                                    x0=ftcjax.hover_state(plant, pos_w=jnp.asarray([0.0, 0.0, -1.0])))
+
+
+def test_se3_first_steps_have_no_command_spike():
+    """A flight at rest whose reference starts on a circle (velocity and acceleration nonzero at
+    t = 0): the moment commands stay inside their limits and change by less than 0.01 per 1 ms
+    step over the first 50 ms. (A one-step difference of R_d from W_d = 0 put a roll command of
+    2.9, three times the limit, at the first step.)"""
+    cfg = SimConfig(dt=1e-3, duration=0.05, controller="se3", log_every=1)
+    sc = _circle_from_rest()
+    log = ftcjax.rollout(cfg, ftcjax.SE3Gains.default(), sc)
+    u = np.asarray(log.u_cmd)
+    assert np.all(np.abs(u[:, 1:]) <= np.asarray(sc.plant.u_max)[1:]), u[:3]
+    assert np.abs(np.diff(u[:, 1:], axis=0)).max() < 1e-2
+
+
+def test_se3_under_sensor_noise_succeeds_on_most_disturbed_flights():
+    """Case 2 drawn with ScenarioRanges.sensing(noise=1) (motion-capture and IMU noise, biases),
+    16 flights of 12 s, float64, dt 2 ms, default gains: at least 14 of 16 (>= 85 %) end within
+    0.5 m of the reference without diverging. Measured on 256 flights of 20 s: 100 %; the
+    finite-difference law it replaced succeeded on 10 %."""
+    from ftcjax.sampling import ScenarioRanges, sample_scenarios
+    scs, _ = sample_scenarios(3, 16, Scenario.case2(), ScenarioRanges.sensing(noise=1.0))
+    cfg = SimConfig(dt=2e-3, duration=12.0, controller="se3", log_every=50)
+    log = ftcjax.rollout_batch(cfg, ftcjax.SE3Gains.default(), scs)
+    ok = ~np.asarray(log.diverged) & (np.asarray(ftcjax.metrics.final_error(log)) < 0.5)
+    assert ok.sum() >= 14, ok
+
+
+def _se3_finite_difference_law():
+    """The formulation this module replaced, kept here as the comparison: W_d and dW_d as one-step
+    differences of R_d (from W_d = 0), no gyroscopic term."""
+    from ftcjax.controllers.registry import ControllerSpec
+
+    def init(cfg, g, info, x0, ref0):
+        psi = bc.initial_yaw(x0.quat)
+        R_d, _ = se3mod.desired_rotation(se3mod._force(g, info, x0, ref0), psi, g.b3_min, info.g)
+        return (psi, R_d, jnp.zeros(3, x0.vel_w.dtype))
+
+    def step(cfg, g, info, s, x, ref, t):
+        psi, R_prev, W_prev = s
+        R_d, A = se3mod.desired_rotation(se3mod._force(g, info, x, ref), psi, g.b3_min, info.g)
+        R = quat.to_rotmat(x.quat)
+        D = R_prev.T @ R_d
+        W_d = se3mod.vee(D - D.T) / (2.0 * cfg.dt)
+        dW_d = (W_d - W_prev) / cfg.dt
+        RtRd = R.T @ R_d
+        e_R = 0.5 * se3mod.vee(R_d.T @ R - R.T @ R_d)
+        W = x.omega_b
+        kR = jnp.stack([g.k_R, g.k_R, g.k_R_yaw])
+        kW = jnp.stack([g.k_W, g.k_W, g.k_W_yaw])
+        dW = -kR * e_R - kW * (W - RtRd @ W_d) - (jnp.cross(W, RtRd @ W_d) - RtRd @ dW_d)
+        u = jnp.concatenate([(-jnp.dot(A, R[:, 2]) / info.kt0)[None], dW / info.K_omega0])
+        return u, (psi + cfg.dt * ref.yaw_rate, R_d, W_d), {}
+
+    return ControllerSpec("se3_finite_difference", init, step, ftcjax.SE3Gains, default_gains=ftcjax.SE3Gains.default,
+                          tunable=ftcjax.SE3Gains.TUNABLE)
+
+
+def test_se3_tracks_the_nominal_circle_at_least_as_well_as_finite_differences():
+    """The experiment's circle without disturbances, 20 s, dt 1 ms, float64: the flat-output law's
+    position RMSE is no larger than that of the finite-difference law it replaced, flown in the
+    same harness (measured: 0.0449 against 0.0484 m)."""
+    from ftcjax.controllers.registry import register_controller, unregister_controller
+    sc = Scenario.circle().replace(dist=DisturbanceParams.none())
+    cfg = SimConfig(dt=1e-3, duration=20.0, controller="se3", log_every=10)
+    new = float(ftcjax.metrics.rmse_norm(ftcjax.rollout(cfg, ftcjax.SE3Gains.default(), sc)))
+    spec = register_controller(_se3_finite_difference_law())
+    try:
+        old = float(ftcjax.metrics.rmse_norm(ftcjax.rollout(cfg.replace(controller=spec.name),
+                                                            ftcjax.SE3Gains.default(), sc)))
+    finally:
+        unregister_controller(spec.name)
+    assert new <= old, (new, old)
+    assert new < 0.06

@@ -167,7 +167,7 @@ def _matched_hover(dtype=None):
     """Hover at the setpoint, no disturbance, nominal coefficients equal to the true plant's."""
     p = PlantParams.paper(dtype)
     c = NominalCoeffs(kt0=p.kf / p.m, kphi0=p.kf * p.l1 / p.J[0], ktheta0=p.kf * p.l2 / p.J[1],
-                      kpsi0=p.kq / p.J[2])
+                      kpsi0=p.kq / p.J[2], J0=p.J)
     sc = ftcjax.Scenario.case1(dtype)
     return sc.replace(dist=DisturbanceParams.none(dtype), coeffs=c,
                       ref=ftcjax.Reference.step(target=(0.0, 0.0, -1.0), dtype=dtype),

@@ -17,6 +17,7 @@ def test_figure8_derivatives(t):
     np.testing.assert_allclose(r.vel, [8 * w1 * np.sin(w1 * tau), 4 * w2 * np.cos(w2 * tau), -1.2 * np.exp(-0.3 * t)], atol=TOL)
     np.testing.assert_allclose(r.acc, [8 * w1 ** 2 * np.cos(w1 * tau), -4 * w2 ** 2 * np.sin(w2 * tau), 0.36 * np.exp(-0.3 * t)], atol=TOL)
     np.testing.assert_allclose(r.jerk, [-8 * w1 ** 3 * np.sin(w1 * tau), -4 * w2 ** 3 * np.cos(w2 * tau), -0.108 * np.exp(-0.3 * t)], atol=TOL)
+    np.testing.assert_allclose(r.snap, [-8 * w1 ** 4 * np.cos(w1 * tau), 4 * w2 ** 4 * np.sin(w2 * tau), 0.0324 * np.exp(-0.3 * t)], atol=TOL)
 
 
 def test_figure8_take_off_and_switch():
@@ -56,7 +57,7 @@ def test_hand_derivatives_match_autodiff(kind):
     ref = getattr(Reference, kind)()
     for t in [0.0, 0.5, 2.0, 3.9, 4.0, 4.0 + 1e-9, 5.5, 6.0, 6.0 + 1e-9, 9.1, 17.3]:
         a, b = ref_eval(ref, t), ref_eval_autodiff(ref, t)
-        for f in ("pos", "vel", "acc", "jerk", "yaw_rate"):
+        for f in ("pos", "vel", "acc", "jerk", "snap", "yaw_rate"):
             np.testing.assert_allclose(np.asarray(getattr(a, f)), np.asarray(getattr(b, f)), atol=TOL,
                                        err_msg=f"{kind} {f} at t={t}")
 
@@ -80,7 +81,7 @@ def test_from_fn_derivatives_equal_the_built_in(t):
     """Nested forward-mode autodiff of a user's function gives the hand-derived derivatives of
     the built-in figure-eight (both exact; float64 round-off of a few sines: 1e-12)."""
     a, b = ref_eval(Reference.from_fn(figure8_fn, FIG8), t), ref_eval(Reference.figure8(), t)
-    for f in ("pos", "vel", "acc", "jerk"):
+    for f in ("pos", "vel", "acc", "jerk", "snap"):
         np.testing.assert_allclose(getattr(a, f), getattr(b, f), atol=1e-12)
 
 
@@ -148,12 +149,12 @@ def test_waypoints_pass_through_with_continuous_derivatives():
     d = 1e-7
     for t in times[1:-1]:
         lo, hi = ref_eval(r, t - d), ref_eval(r, t + d)
-        for f in ("pos", "vel", "acc", "jerk"):
+        for f in ("pos", "vel", "acc", "jerk", "snap"):
             scale = max(1.0, float(np.max(np.abs(np.asarray(getattr(lo, f))))))
             assert float(np.max(np.abs(np.asarray(getattr(lo, f)) - np.asarray(getattr(hi, f))))) < 1e-5 * scale, (t, f)
     for t in (0.7, 2.2, 4.1, 5.9):
         a, b = ref_eval(r, t), ref_eval_autodiff(r, t)
-        for f in ("vel", "acc", "jerk"):
+        for f in ("vel", "acc", "jerk", "snap"):
             np.testing.assert_allclose(getattr(a, f), getattr(b, f), atol=1e-9)
     with pytest.raises(ValueError, match="increasing"):
         Reference.waypoints([0.0, 1.0, 1.0], np.zeros((3, 3)))

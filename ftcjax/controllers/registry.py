@@ -39,10 +39,12 @@ class ControllerInfo:
     """What a controller is told (dynamic leaves: vmapped with the scenarios).
 
     kt0: nominal thrust coefficient k_t0 (Eq. 12).  K_omega0: (3,) nominal (k_phi0, k_theta0,
-    k_psi0) (Eq. 13-14).  u_min, u_max: (4,) channel limits (Eq. 10).  g: gravity, m/s^2."""
+    k_psi0) (Eq. 13-14).  J0: (3,) nominal diagonal inertia (``NominalCoeffs.J0``).
+    u_min, u_max: (4,) channel limits (Eq. 10).  g: gravity, m/s^2."""
 
     kt0: jax.Array
     K_omega0: jax.Array
+    J0: jax.Array
     u_min: jax.Array
     u_max: jax.Array
     g: jax.Array
@@ -51,7 +53,8 @@ class ControllerInfo:
     def from_scenario(cls, sc):
         """The controller's view of a (single-sample) ``Scenario``: its nominal coefficients,
         its plant's input limits and gravity."""
-        return cls(kt0=jnp.asarray(sc.coeffs.kt0), K_omega0=sc.coeffs.K_omega0, u_min=sc.plant.u_min,
+        return cls(kt0=jnp.asarray(sc.coeffs.kt0), K_omega0=sc.coeffs.K_omega0, J0=sc.coeffs.J0,
+                   u_min=sc.plant.u_min,
                    u_max=sc.plant.u_max, g=jnp.asarray(sc.plant.g))
 
 
