@@ -193,7 +193,8 @@ def _save_worst(args, name, res, cfg, gains, base, ranges, np, sweep, writer=Tru
     idx = worst + list(quant.values())
     if not idx:
         return
-    logs = sweep.resimulate(cfg, gains, idx, args.seed, base, ranges)     # every process (collectives)
+    logs = sweep.resimulate(cfg, gains, idx, args.seed, base, ranges,     # every process (collectives)
+                            micro_batch=res.info["micro_batch"], chunk=res.info["chunk"], n=res.info["n"])
     if not writer:
         return
     np.savez_compressed(os.path.join(args.out, f"worst_{name}.npz"), index=np.asarray(idx),

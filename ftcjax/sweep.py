@@ -4,8 +4,9 @@
 ``sampling.sample_scenarios`` stream chunk by chunk (so n is not limited by memory), simulates each
 chunk with ``rollout_batch`` (sharded over every device, micro-batched), and keeps per sample only
 its metrics, its sampled parameters and its position-error norm on the logged time grid (for the
-error envelope). Full trajectories are re-simulated afterwards, alone, for the k worst samples and
-a few quantile samples (a sample is regenerated from its index).
+error envelope). Full trajectories are re-simulated afterwards for the k worst samples and a few
+quantile samples (``resimulate``: a sample is regenerated from its index, within its chunk and at
+its micro-batch position, so the trajectory is bitwise the one scored).
 
 Results do not depend on the chunk size (bitwise on one device: micro-batching) nor, beyond
 round-off (~1e-5 m, the observers' sign amplifies it), on the device count. Multi-host: call
@@ -267,8 +268,43 @@ def load_partial(out_dir, cfg: SimConfig, gains, n: int, seed: int = 0, base=Non
     return _assemble(parts, cfg, gains, n, seed, chunk, success_tol, settle_tol, ranges, 0.0, len(parts), complete, micro_batch)
 
 
-def resimulate(cfg: SimConfig, gains, indices, seed: int = 0, base=None, ranges=None):
-    """Full Logs (batched, in the order of ``indices``) of the given samples of a sweep's stream."""
+def resimulate(cfg: SimConfig, gains, indices, seed: int = 0, base=None, ranges=None, *, micro_batch=0,
+               chunk: int | None = None, n: int | None = None):
+    """Full Logs (batched, in the order of ``indices``) of the given samples of a sweep's stream.
+
+    micro_batch, chunk, n: the sweep's (``SweepResult.info["micro_batch"]``, ``["chunk"]``,
+    ``["n"]``). With them, each sample is drawn within its own chunk (the sampler's vectorised
+    arithmetic rounds by batch layout) and simulated at its sweep position modulo the
+    micro-batch (``rollout_batch``'s reproducibility rule), so its trajectory is bitwise the one
+    the sweep scored on the same devices; samples whose positions collide go into further groups,
+    filled with copies. Without them, or with micro_batch 0 (one vmap per device), the samples
+    are drawn one by one and run as one batch, and agree with the scored run only to round-off
+    (~1e-4 m on the paper's law, whose observers amplify it)."""
     from .scenarios import stack, index
-    scs = [index(sample_scenarios(seed, 1, base, ranges, start=int(i))[0], 0) for i in indices]
-    return rollout_batch(cfg, gains, stack(scs))
+    indices = [int(i) for i in indices]
+    if chunk:
+        starts = sorted({i - i % chunk for i in indices})
+        drawn = {c: sample_scenarios(seed, min(chunk, (n if n else c + chunk) - c), base, ranges, start=c)[0]
+                 for c in starts}
+        scs = [index(drawn[i - i % chunk], i % chunk) for i in indices]
+    else:
+        scs = [index(sample_scenarios(seed, 1, base, ranges, start=i)[0], 0) for i in indices]
+    mb = resolve_micro_batch(micro_batch, len(indices), jax.device_count())
+    if not mb or not scs:
+        return rollout_batch(cfg, gains, stack(scs), micro_batch=mb)
+    slots = []                                                # per group: {position: k}
+    for k, i in enumerate(indices):
+        p = (i % chunk if chunk else i) % mb
+        group = next((g for g in slots if p not in g), None)
+        if group is None:
+            group = {}
+            slots.append(group)
+        group[p] = k
+    order = [g.get(p, next(iter(g.values()))) for g in slots for p in range(mb)]
+    rows = {}
+    for pos, (g, p) in enumerate((gi, p) for gi, g in enumerate(slots) for p in range(mb)):
+        if p in slots[g]:
+            rows[slots[g][p]] = pos
+    log = rollout_batch(cfg, gains, stack([scs[k] for k in order]), micro_batch=mb)
+    pick = np.asarray([rows[k] for k in range(len(indices))])
+    return jax.tree_util.tree_map(lambda x: x[pick], log)

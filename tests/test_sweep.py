@@ -128,6 +128,19 @@ def test_sweep_independent_of_chunk_size():
     np.testing.assert_array_equal(a.err, b.err)
 
 
+def test_resimulated_samples_are_the_scored_ones_bitwise():
+    """resimulate with the sweep's micro-batch and chunk puts each sample at its sweep position
+    modulo the micro-batch, so its trajectory's RMSE is bitwise the scored one: samples from two
+    chunks, three of them colliding on one position (chunk 5, groups of 3), in a shuffled order."""
+    g = ftcjax.Gains.paper()
+    res = sweep.run_sweep(CFG, g, 7, seed=4, chunk=5, micro_batch=3)
+    idx = [6, 1, 4, 3, 0]
+    logs = sweep.resimulate(CFG, g, idx, seed=4, micro_batch=res.info["micro_batch"], chunk=res.info["chunk"],
+                              n=res.info["n"])
+    np.testing.assert_array_equal(np.asarray(ftcjax.metrics.rmse_norm(logs)), res.metrics["rmse"][idx])
+    np.testing.assert_array_equal(np.asarray(ftcjax.metrics.error_norm(logs)).astype(np.float32), res.err[idx])
+
+
 def test_sweep_runs_a_baseline():
     """run_sweep takes any registered controller with its own gains pytree (here SE(3)): finite
     metrics, float dtype recorded from the gains."""
