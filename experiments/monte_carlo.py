@@ -279,3 +279,16 @@ def figures(results, args):
 
 if __name__ == "__main__":
     sys.exit(main())
+
+
+def faults_table(summary: dict) -> str:
+    """The README's sensing-and-faults table from a summary.json whose sweep sampled faults."""
+    rows = ["| controller | success | diverged | RMSE mean (m) | p95 | success, no fault | "
+            f"success, motor at ≤ {round(100 * next(iter(summary['controllers'].values()))['faults']['eff_max'])} % |",
+            "|---|---|---|---|---|---|---|"]
+    for name, s in summary["controllers"].items():
+        f = s["faults"]
+        rows.append(f"| {name} | {100 * s['success_rate']:.1f} % | {s['n_diverged']} | {s['rmse']['mean']:.3f} | "
+                    f"{s['rmse']['p95']:.3f} | {100 * f['healthy']['success_rate']:.1f} % | "
+                    f"{100 * f['faulted_below']['success_rate']:.1f} % ({f['faulted_below']['n']} samples) |")
+    return "\n".join(rows)

@@ -5,12 +5,13 @@
 Runs Case 1 (step, wind at 8 s, CoM offset: proposed, no_do, bs, no_aux), Case 2 (take-off +
 figure-8, Eq. 69: proposed, bs, no_do) and the circle (Eq. 70, experiment coefficients on the
 550 g plant of PlantParams.experiment: proposed, bs), and beside them the baselines
-(``ftcjax.baselines``, default gains): apm, px4 and se3 in Cases 1 and 2, apm (the paper's
+(``ftcjax.controllers``, default gains): apm, px4 and se3 in Cases 1 and 2, apm (the paper's
 experimental comparison) in the circle. Writes DIR/results.json (same schema for every
 controller; ``baselines`` ranks them by RMSE), DIR/trajectories.npz and figures in the spirit of
 the paper's Figs. 2-6, 9-10 plus one position figure per case against the baselines. The paper's
-claims are evaluated as numbers in results.json["claims"], at dt and again at dt/2
-(``--no-dt-check`` skips the second; the baselines are not rerun). Default: float64, dt = 0.5 ms.
+claims are judged in results.json["claims"] as verdicts (holds, fails, not separable:
+``experiments.claims``) at dt and again at dt/2, each against a floor from the same run
+(``--no-dt-check`` skips the rerun; the baselines are not rerun). Default: float64, dt = 0.5 ms.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ import time
 
 import numpy as np
 
+from experiments.claims import PAPER, claims
 from experiments.common import Progress, add_common_args, prepare_out, resolve_gains, setup_precision, write_json
 
 CASES = {
@@ -28,7 +30,6 @@ CASES = {
     "case2": dict(duration=28.0, controllers=("proposed", "bs", "no_do", "apm", "px4", "se3")),
     "circle": dict(duration=26.0, controllers=("proposed", "bs", "apm")),
 }
-PAPER = ("proposed", "no_do", "bs", "no_aux")
 
 
 def run_case(ftcjax, case, controllers, dt, dtype, gains, log_every, progress=None):
@@ -53,33 +54,6 @@ def summarise(ftcjax, logs):
         s["rmse_norm_after_10s"] = float(metrics.rmse_norm(log, t_from=10.0))
         res[c] = s
     return res
-
-
-def claims(r):
-    """The paper's claims as checks on the numbers (docs/readings.md, The simulations); over the paper's
-    variants only (the baselines are reported beside them in results.json["baselines"])."""
-    r = {case: {k: v for k, v in res.items() if k in PAPER} for case, res in r.items()}
-    c1, c2 = r["case1"], r["case2"]
-    out = {}
-    z = c1["proposed"]["steady_abs_error"][2]
-    out["case1_proposed_steady_z_below_1cm"] = {"holds": z < 0.01, "value_m": z}
-    zb = c1["bs"]["steady_abs_error"][2]
-    out["case1_bs_steady_z_below_1cm"] = {"holds": zb < 0.01, "value_m": zb}
-    p, b = c1["proposed"]["steady_abs_error"][:2], c1["bs"]["steady_abs_error"][:2]
-    out["case1_proposed_steady_xy_below_bs"] = {"holds": bool(p[0] < b[0] and p[1] < b[1]),
-                                                "proposed_m": p, "bs_m": b}
-    worst = max(c1, key=lambda k: np.linalg.norm(c1[k]["steady_abs_error"]))
-    out["case1_no_do_worst_under_wind"] = {"holds": worst == "no_do", "worst": worst,
-                                           "steady_norm_m": {k: float(np.linalg.norm(v["steady_abs_error"])) for k, v in c1.items()}}
-    dp, dn = c1["proposed"]["desaturation_time"], c1["no_aux"]["desaturation_time"]
-    out["case1_no_aux_saturates_ut_longer"] = {"holds": dn > dp, "proposed_s": dp, "no_aux_s": dn}
-    for key in ("rmse_norm", "rmse_norm_after_10s"):
-        v = {k: c2[k][key] for k in ("proposed", "bs", "no_do")}
-        out[f"case2_{key}_proposed_lt_bs_lt_no_do"] = {"holds": v["proposed"] < v["bs"] < v["no_do"], "values_m": v}
-    allres = [s for case in r.values() for s in case.values()]
-    out["no_variant_diverges"] = {"holds": not any(s["diverged"] for s in allres)}
-    out["no_nan_anywhere"] = {"holds": all(s["finite"] for s in allres)}
-    return out
 
 
 def figures(ftcjax, logs, out_dir, plant_limits):
@@ -257,7 +231,7 @@ def main(argv=None):
     logs = {case: run_case(ftcjax, case, spec["controllers"], args.dt, dtype, gains, args.log_every, prog)
             for case, spec in CASES.items()}
     results = {case: summarise(ftcjax, L) for case, L in logs.items()}
-    results["claims"] = claims(results)
+    t_log = args.dt * args.log_every
     results["baselines"] = {case: {"ranking_by_rmse_norm": sorted(results[case], key=lambda c: results[case][c]["rmse_norm"]),
                                    "rmse_norm_m": {c: results[case][c]["rmse_norm"] for c in results[case]}}
                             for case in CASES}
@@ -266,10 +240,14 @@ def main(argv=None):
                                                  args.dt / 2, dtype, gains, 2 * args.log_every, prog))
                 for case in ("case1", "case2")}
         half["circle"] = results["circle"]
-        ch = claims(half)
+        runs = {case: results[case] for case in CASES}
+        ch = claims(half, other=runs, t_log=t_log)
+        results["claims"] = claims(runs, other=half, t_log=t_log)
         results["dt_check"] = {"dt": args.dt / 2, "claims": ch,
-                               "same_conclusions": all(ch[k]["holds"] == results["claims"][k]["holds"] for k in ch),
+                               "same_conclusions": all(ch[k]["verdict"] == results["claims"][k]["verdict"] for k in ch),
                                "case1": half["case1"], "case2": half["case2"]}
+    else:
+        results["claims"] = claims({case: results[case] for case in CASES}, t_log=t_log)
     results["settings"] = {"dt": args.dt, "dtype": "float32" if args.float32 else "float64",
                            "integrator": "rk4", "log_every": args.log_every,
                            "gains": gains["proposed"].to_dict(), "gains_file": args.gains,
@@ -290,7 +268,7 @@ def main(argv=None):
     print(f"\nresults in {args.out}/results.json ({results['settings']['wall_time_s']} s, "
           f"{results['settings']['dtype']}, dt={args.dt})")
     for k, v in results["claims"].items():
-        print(f"  {'HOLDS' if v['holds'] else 'FAILS'}  {k}")
+        print(f"  {v['verdict'].upper():13s}  {k}")
     if "dt_check" in results:
         print(f"  same conclusions at dt/2: {results['dt_check']['same_conclusions']}")
     for case in CASES:

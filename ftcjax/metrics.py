@@ -12,7 +12,7 @@ import jax.numpy as jnp
 from .types import Log
 
 __all__ = ["position_rmse", "mse_norm", "rmse_norm", "error_norm", "max_error", "final_error", "max_abs_error",
-           "final_abs_error", "steady_abs_error", "sat_fraction", "sat_any_fraction", "sat_excess", "effort",
+           "final_abs_error", "steady_abs_error", "steady_abs_error_std", "sat_fraction", "sat_any_fraction", "sat_excess", "effort",
            "desaturation_time", "settling_time", "summary", "CHANNELS", "tail_count", "cvar"]
 
 CHANNELS = ("ut", "uphi", "utheta", "upsi")
@@ -80,6 +80,17 @@ def steady_abs_error(log: Log, window: float = 5.0):
     t_end = log.t[..., -1:]
     w = (log.t >= t_end - window - 1e-9).astype(log.t.dtype)
     return _wmean(jnp.abs(log.pos_error), w)
+
+
+def steady_abs_error_std(log: Log, window: float = 5.0):
+    """(..., 3) standard deviation of |P - P_d| over the last ``window`` seconds: the steady
+    error's fluctuation (the observers' chatter), against which a difference of two steady
+    errors is judged."""
+    t_end = log.t[..., -1:]
+    w = (log.t >= t_end - window - 1e-9).astype(log.t.dtype)
+    a = jnp.abs(log.pos_error)
+    m = _wmean(a, w)
+    return jnp.sqrt(_wmean((a - m[..., None, :]) ** 2, w))
 
 
 def _saturated(log: Log):
@@ -164,6 +175,7 @@ def summary(log: Log, steady_window: float = 5.0) -> dict:
         "rmse_norm": float(rmse_norm(log)),
         "final_abs_error": lst(final_abs_error(log)),
         "steady_abs_error": lst(steady_abs_error(log, steady_window)),
+        "steady_abs_error_std": lst(steady_abs_error_std(log, steady_window)),
         "max_abs_error": lst(max_abs_error(log)),
         "sat_fraction": {c: float(v) for c, v in zip(CHANNELS, sf)},
         "desaturation_time": float(desaturation_time(log)),

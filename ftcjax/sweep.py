@@ -41,7 +41,7 @@ from .sampling import PARAM_NAMES, ScenarioRanges, sample_scenarios
 from .simulate import resolve_micro_batch, rollout_batch, validate_config
 from .types import SimConfig
 
-__all__ = ["METRICS", "SweepResult", "sample_metrics", "run_sweep", "statistics", "resimulate", "settings_key",
+__all__ = ["METRICS", "SweepResult", "sample_metrics", "run_sweep", "statistics", "fault_statistics", "resimulate", "settings_key",
            "load_partial"]
 
 METRICS = ("rmse", "max_error", "final_error", "settling_time", "sat_any_fraction", "effort")
@@ -114,7 +114,27 @@ def statistics(res: SweepResult) -> dict:
         out[name] = dict(mean=float(v.mean()), std=float(v.std()),
                          **{f"p{q}": float(np.percentile(v, q)) for q in QUANTILES},
                          cvar95=float(M.cvar(v, 0.95)), max=float(v.max()))
+    faults = fault_statistics(res)
+    if faults is not None:
+        out["faults"] = faults
     return out
+
+
+def fault_statistics(res: SweepResult, eff_max: float = 0.7):
+    """Success and RMSE of the samples without a motor fault, with one, and with the faulted
+    motor at or below ``eff_max`` effectiveness; None when no sample has a fault."""
+    motor = res.params[:, PARAM_NAMES.index("fault_motor")]
+    eff = res.params[:, PARAM_NAMES.index("fault_eff")]
+    hit = motor >= 0
+    if not hit.any():
+        return None
+
+    def part(mask):
+        ok = mask & ~res.metrics["diverged"]
+        return dict(n=int(mask.sum()), success_rate=float(res.success[mask].mean()) if mask.any() else None,
+                    n_diverged=int((mask & res.metrics["diverged"]).sum()),
+                    rmse_mean=float(res.metrics["rmse"][ok].mean()) if ok.any() else None)
+    return dict(healthy=part(~hit), faulted=part(hit), eff_max=eff_max, faulted_below=part(hit & (eff <= eff_max)))
 
 
 def _check(cfg, n, chunk, seed, success_tol):

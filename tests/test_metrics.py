@@ -39,3 +39,18 @@ def test_metrics_closed_forms():
     b = _log(np.stack([err, 2 * err]), np.stack([u, u]), np.stack([us, us]), np.stack([t, t]))
     np.testing.assert_allclose(metrics.max_abs_error(b)[1], [2.0, 4.0, 0.0])
     np.testing.assert_allclose(metrics.desaturation_time(b), [3.0, 3.0])
+
+
+def test_steady_error_std_is_numpys_over_the_window():
+    """The fluctuation of |e| over the last 5 s equals NumPy's population std of the same rows
+    (t >= 5 s on a 1 s grid: 6 rows); a constant error has none. Float round-off: 1e-12."""
+    t = np.linspace(0, 10, 11)
+    rng = np.random.default_rng(0)
+    err = rng.normal(size=(11, 3))
+    err[:, 2] = -0.3
+    log = _log(err, np.ones((11, 4)), np.ones((11, 4)), t)
+    want = np.abs(err[5:]).std(axis=0)
+    np.testing.assert_allclose(metrics.steady_abs_error_std(log, 5.0), want, rtol=1e-12, atol=1e-15)
+    assert float(metrics.steady_abs_error_std(log, 5.0)[2]) < 1e-15
+    b = _log(np.stack([err, 2 * err]), np.ones((2, 11, 4)), np.ones((2, 11, 4)), np.stack([t, t]))
+    np.testing.assert_allclose(metrics.steady_abs_error_std(b, 5.0)[1], 2 * want, rtol=1e-12)

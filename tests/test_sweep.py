@@ -296,3 +296,28 @@ def test_sweep_refuses_chunks_of_another_sweep(tmp_path):
     with pytest.raises(ValueError, match="other settings"):
         sweep.run_sweep(cfg, ftcjax.Gains.paper(), 2, seed=9, chunk=2, micro_batch=1, out_dir=str(tmp_path),
                         resume=True)
+
+
+def test_fault_statistics_split_and_the_readme_table():
+    """fault_statistics splits success and RMSE by the sampled fault (counted by hand on a
+    synthetic result), and the README's sensing-and-faults table is the committed summary."""
+    n = 6
+    P = np.zeros((n, len(PARAM_NAMES)))
+    P[:, PARAM_NAMES.index("fault_motor")] = [-1, -1, 0, 2, 3, -1]
+    P[:, PARAM_NAMES.index("fault_eff")] = [1.0, 1.0, 0.6, 0.9, 0.5, 1.0]
+    div = np.array([False, False, False, False, True, False])
+    rmse = np.array([0.1, 0.2, 0.3, 0.4, 9.0, 0.3])
+    res = sweep.SweepResult(metrics={"rmse": rmse, "diverged": div}, params=P, t=np.zeros(2), err=np.zeros((n, 2)),
+                            success=np.array([True, True, False, True, False, False]), info={})
+    f = sweep.fault_statistics(res)
+    h, b = f["healthy"], f["faulted_below"]
+    assert (h["n"], h["n_diverged"], b["n"], b["n_diverged"], b["success_rate"]) == (3, 0, 2, 1, 0.0)
+    np.testing.assert_allclose([h["success_rate"], h["rmse_mean"], b["rmse_mean"]], [2 / 3, 0.2, 0.3], rtol=1e-12)
+    P[:, PARAM_NAMES.index("fault_motor")] = -1
+    assert sweep.fault_statistics(res) is None
+    from experiments.monte_carlo import faults_table
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    with open(os.path.join(root, "docs", "mc_sensing_faults", "summary.json")) as fh:
+        summary = json.load(fh)
+    with open(os.path.join(root, "README.md")) as fh:
+        assert faults_table(summary) in fh.read()

@@ -1,0 +1,78 @@
+"""Three-valued verdicts of the paper's claims (experiments.claims) and the README's tables of the
+paper run, tied to the committed results."""
+
+import copy
+import json
+import os
+
+import numpy as np
+
+from experiments.claims import baselines_table, claims, combine, table, verdict
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+RESULTS = os.path.join(ROOT, "docs", "paper_results.json")
+
+
+def test_verdict_and_combine():
+    assert verdict(0.3, 0.1) == "holds" and verdict(-0.3, 0.1) == "fails"
+    assert verdict(0.1, 0.1) == "not separable" and verdict(-0.05, 0.1) == "not separable"
+    assert verdict(float("nan"), 0.1) == "fails"
+    assert verdict(1e-12, 0.0) == "holds"                    # no floor: any margin decides
+    assert combine(["holds", "holds"]) == "holds"
+    assert combine(["holds", "not separable"]) == "not separable"
+    assert combine(["not separable", "fails"]) == "fails"
+
+
+def _runs():
+    with open(RESULTS) as f:
+        r = json.load(f)
+    return {case: r[case] for case in ("case1", "case2", "circle")}
+
+
+def test_a_difference_inside_the_chatter_is_not_separable():
+    """Case 1's x/y claim on the committed run, with BS's steady x error moved: by less than the
+    chatter (the larger steady-error std of the two) it is not separable; far below the proposed
+    value it fails; far above on both axes it holds. The floor is the run's own number."""
+    r = _runs()
+    p, b = r["case1"]["proposed"], r["case1"]["bs"]
+    floor = max(p["steady_abs_error_std"][0], b["steady_abs_error_std"][0])
+    for shift, want in ((0.5 * floor, "not separable"), (-10 * floor - 1e-3, "fails")):
+        q = copy.deepcopy(r)
+        q["case1"]["bs"]["steady_abs_error"][0] = p["steady_abs_error"][0] + shift
+        q["case1"]["bs"]["steady_abs_error"][1] = p["steady_abs_error"][1] + 1.0
+        assert claims(q)["case1_proposed_steady_xy_below_bs"]["verdict"] == want, shift
+    q = copy.deepcopy(r)
+    for i in range(2):
+        q["case1"]["bs"]["steady_abs_error"][i] = p["steady_abs_error"][i] + 1.0
+    assert claims(q)["case1_proposed_steady_xy_below_bs"]["verdict"] == "holds"
+
+
+def test_the_other_dt_widens_the_floor():
+    """An RMSE ordering whose gap is smaller than the RMSE's change from dt to dt/2 is not
+    separable; without the other run (floor 0) the same numbers decide."""
+    r = _runs()
+    half = copy.deepcopy(r)
+    gap = r["case2"]["bs"]["rmse_norm"] - r["case2"]["proposed"]["rmse_norm"]
+    half["case2"]["bs"]["rmse_norm"] += 2 * gap
+    name = "case2_rmse_norm_proposed_lt_bs_lt_no_do"
+    assert claims(r)[name]["verdict"] == "holds"
+    assert claims(r, other=half)[name]["verdict"] == "not separable"
+
+
+def test_every_claim_has_a_verdict_and_the_readme_tables_are_the_committed_run():
+    with open(RESULTS) as f:
+        res = json.load(f)
+    for run in (res["claims"], res["dt_check"]["claims"]):
+        for name, c in run.items():
+            assert c["verdict"] in ("holds", "fails", "not separable"), name
+            assert c["holds"] == (c["verdict"] == "holds")
+    # recomputing the verdicts from the stored per-case numbers gives the stored verdicts
+    half = {**{k: res["dt_check"][k] for k in ("case1", "case2")}, "circle": res["circle"]}
+    t_log = res["settings"]["dt"] * res["settings"]["log_every"]
+    again = claims(_runs(), other=half, t_log=t_log)
+    assert {k: v["verdict"] for k, v in again.items()} == {k: v["verdict"] for k, v in res["claims"].items()}
+    with open(os.path.join(ROOT, "README.md")) as f:
+        readme = f.read()
+    assert table(res) in readme
+    assert baselines_table(res) in readme
+    np.testing.assert_equal(res["settings"]["dtype"], "float64")
