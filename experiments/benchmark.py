@@ -156,7 +156,7 @@ def worker_flops(args):
     def one(sc):
         ref0 = ftcjax.ref_eval(sc.ref, jnp.zeros((), dtype))
         cs = spec.init(cfg, g, ftcjax.ControllerInfo.from_scenario(sc), sc.x0, ref0)
-        carry = LoopCarry(plant=sc.x0, ctrl=cs, diverged=jnp.asarray(False))
+        carry = LoopCarry(plant=sc.x0, ctrl=cs, diverged=jnp.asarray(False), invalid=jnp.asarray(False))
         return closed_loop_step(cfg, g, sc, carry, jnp.asarray(3, jnp.int32))[0]
 
     comp = jax.jit(jax.vmap(one)).lower(scs).compile()

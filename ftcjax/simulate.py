@@ -189,13 +189,15 @@ def _sum_all(x):
 @pytree
 class LoopCarry:
     """What the closed loop carries from step to step, for one sample: the true plant state,
-    the controller's state, the divergence flag, and the sensor model's buffer of past
-    measurements (None without a sensor model)."""
+    the controller's state, the divergence flag, the sensor model's buffer of past
+    measurements (None without a sensor model), and whether the divergence came from a
+    non-finite input (None is read as False)."""
 
     plant: PlantState
     ctrl: Any
     diverged: jax.Array
     sensor: Any = None
+    invalid: Any = None
 
 
 def closed_loop_step(cfg: SimConfig, gains, sc: Scenario, carry: LoopCarry, k, exo=None):
@@ -221,7 +223,10 @@ def closed_loop_step(cfg: SimConfig, gains, sc: Scenario, carry: LoopCarry, k, e
         return plant_derivative(tt, xx, u, sc.plant, sc.dist, cfg.com_model, cfg.motor_clip, wind, sc.faults)
 
     x_next = integrate(f, t, x, jnp.asarray(cfg.dt, dtype), cfg.integrator, winds)
-    bad = ~(_all_finite(x_next) & _all_finite(cs_next))
+    # A non-finite reference, measurement or command (a user's reference that turns NaN) flags
+    # the sample like a divergence: some laws map NaN inputs to finite commands and fly on.
+    bad_in = ~_all_finite((ref.pos, ref.vel, ref.acc, ref.yaw_rate, x_meas, u_c))
+    bad = bad_in | ~(_all_finite(x_next) & _all_finite(cs_next))
     sq = lambda v: dot_last(v, v)  # noqa: E731   (squared norms against squared limits)
     bad |= sq(jnp.where(bad, 0.0, x_next.pos_w - ref.pos)) > cfg.diverge_pos_error ** 2
     bad |= sq(jnp.where(bad, 0.0, x_next.vel_w)) > cfg.diverge_speed ** 2
@@ -229,11 +234,14 @@ def closed_loop_step(cfg: SimConfig, gains, sc: Scenario, carry: LoopCarry, k, e
     div_next = div | bad
     x_next = _tree_select(div_next, x, x_next)
     cs_next = _tree_select(div_next, cs, cs_next)
-    rec = Log(t=t, state=x, ref_pos=ref.pos, ref_vel=ref.vel, u_cmd=u_c, u_sat=u, ctrl=diag, diverged=div,
-              diverged_t=div)
+    inv = jnp.asarray(False) if carry.invalid is None else carry.invalid
+    inv_next = inv | (bad_in & ~div)
+    finite_or_0 = lambda v: jnp.where(jnp.isfinite(v), v, jnp.zeros_like(v))  # noqa: E731  (the log stays finite)
+    rec = Log(t=t, state=x, ref_pos=finite_or_0(ref.pos), ref_vel=finite_or_0(ref.vel), u_cmd=finite_or_0(u_c),
+              u_sat=finite_or_0(u), ctrl=diag, diverged=div, diverged_t=div, invalid=inv)
     if buf is not None:
         buf = _tree_select(div_next, carry.sensor, buf)
-    return LoopCarry(plant=x_next, ctrl=cs_next, diverged=div_next, sensor=buf), rec
+    return LoopCarry(plant=x_next, ctrl=cs_next, diverged=div_next, sensor=buf, invalid=inv_next), rec
 
 
 def _rollout_impl(cfg: SimConfig, gains, sc: Scenario) -> Log:
@@ -247,7 +255,8 @@ def _rollout_impl(cfg: SimConfig, gains, sc: Scenario) -> Log:
         buf0 = sensor_init(sc.sensors, sc.x0)
         x0_meas = jax.tree_util.tree_map(lambda b: b[0], buf0)
     cs0 = spec.init(cfg, gains, ControllerInfo.from_scenario(sc), x0_meas, exo0[1])
-    carry0 = (LoopCarry(plant=sc.x0, ctrl=cs0, diverged=jnp.asarray(False), sensor=buf0), exo0)
+    carry0 = (LoopCarry(plant=sc.x0, ctrl=cs0, diverged=jnp.asarray(False), sensor=buf0,
+                        invalid=jnp.asarray(False)), exo0)
 
     def step(carry_exo, k):
         carry, exo = carry_exo
@@ -282,7 +291,7 @@ def _rollout_impl(cfg: SimConfig, gains, sc: Scenario) -> Log:
     # The final row, at t = duration: the controller's output there, no further step.
     _, last = closed_loop_step(cfg, gains, sc, carry[0], jnp.asarray(cfg.n_steps, jnp.int32), carry[1])
     r = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b[None]], 0), recs, last)
-    return r.replace(diverged=carry[0].diverged)
+    return r.replace(diverged=carry[0].diverged, invalid=carry[0].invalid)
 
 
 _rollout_jit = jax.jit(_rollout_impl, static_argnums=0)

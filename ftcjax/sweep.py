@@ -63,7 +63,8 @@ def sample_metrics(log, scenarios, settle_tol=0.1, t_from=None):
     return dict(rmse=np.asarray(M.rmse_norm(log, t_from)), max_error=np.asarray(M.max_error(log, t_from)),
                 final_error=np.asarray(M.final_error(log)), settling_time=np.asarray(M.settling_time(log, settle_tol)),
                 sat_any_fraction=np.asarray(M.sat_any_fraction(log)),
-                effort=np.asarray(M.effort(log, hover_inputs(scenarios))), diverged=np.asarray(log.diverged))
+                effort=np.asarray(M.effort(log, hover_inputs(scenarios))), diverged=np.asarray(log.diverged),
+                invalid=np.asarray(log.invalid if log.invalid is not None else np.zeros_like(log.diverged)))
 
 
 @dataclasses.dataclass
@@ -106,6 +107,8 @@ def statistics(res: SweepResult) -> dict:
     error below the tolerance) - plain floats, never NaN (None when no sample is left)."""
     ok = ~res.metrics["diverged"]
     out = dict(n=int(ok.size), n_diverged=int((~ok).sum()), success_rate=float(np.mean(res.success)))
+    if "invalid" in res.metrics:                      # of the diverged: a non-finite input (reference, measurement)
+        out["n_invalid_input"] = int(np.sum(res.metrics["invalid"]))
     for name in METRICS:
         v = np.asarray(res.metrics[name], np.float64)[ok]
         if v.size == 0:
@@ -195,6 +198,7 @@ def _load_chunk(out_dir, start, key):
 def _assemble(parts, cfg, gains, n, seed, chunk, success_tol, settle_tol, ranges, wall, resumed, complete,
               micro_batch):
     metrics = {k: np.concatenate([p[k] for p in parts]) for k in METRICS + ("diverged",)}
+    metrics["invalid"] = np.concatenate([p.get("invalid", np.zeros_like(p["diverged"])) for p in parts])
     success = (~metrics["diverged"]) & (metrics["final_error"] < success_tol)
     done = int(metrics["rmse"].size)
     info = dict(n=n, n_done=done, complete=complete, resumed_chunks=resumed, seed=seed, chunk=chunk,

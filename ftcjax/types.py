@@ -87,6 +87,9 @@ class Log:
     diverged: () bool, the sample left the valid region (see ``SimConfig``) at some time; from
               that time its state is frozen, so a diverged sample never produces NaN.
     diverged_t: (N,) bool, divergence flag at each logged time.
+    invalid:  () bool, the sample was flagged because a non-finite input reached the controller
+              (reference, measurement) or it commanded a non-finite input; ``diverged`` is then
+              True as well. Non-finite reference and command values are logged as 0.
     """
 
     t: jax.Array
@@ -98,6 +101,7 @@ class Log:
     ctrl: Any
     diverged: jax.Array
     diverged_t: jax.Array
+    invalid: Any = None
 
     @property
     def pos_error(self):

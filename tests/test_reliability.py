@@ -163,3 +163,37 @@ def test_stack_is_one_host_stack_per_leaf():
     for a, c in zip(jax.tree_util.tree_leaves(new), jax.tree_util.tree_leaves(old)):
         assert a.dtype == c.dtype and a.shape == c.shape and np.array_equal(np.asarray(a), np.asarray(c))
     assert ftcjax.batch_size(ftcjax.stack([items[0]] * 2000)) == 2000
+
+
+# --- a reference that turns NaN mid-flight ----------------------------------------------------
+
+def _nan_after(p, t):
+    """A hover point that turns NaN after p["t0"] s."""
+    return jnp.where(t > p["t0"], jnp.nan, 1.0) * jnp.array([1.0, 0.0, -1.0])
+
+
+def test_a_nan_reference_flags_the_sample_everywhere():
+    """A user reference that turns NaN at 0.3 s: the sample is flagged diverged and invalid (the
+    reason), its log stays finite (so RMSE is a number), in rollout, rollout_batch (beside a
+    healthy sample, which is untouched), a sweep (counted, left out of the statistics) and the
+    tuner's loss (a crash, finite loss). The paper's law maps NaN inputs to finite commands, so
+    without the input check it would fly on and report NaN as a result."""
+    import ftcjax.sweep as sweep
+    import tuning
+    base = ftcjax.Scenario.case2()
+    bad = base.replace(ref=ftcjax.Reference.from_fn(_nan_after, {"t0": 0.3}))
+    good = base.replace(ref=ftcjax.Reference.from_fn(_nan_after, {"t0": 1e9}))
+    cfg = ftcjax.SimConfig(dt=2e-3, duration=0.6, log_every=25)
+    log = ftcjax.rollout(cfg, ftcjax.Gains.paper(), bad)
+    assert bool(log.diverged) and bool(log.invalid)
+    assert np.isfinite(float(ftcjax.metrics.rmse_norm(log)))
+    assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree_util.tree_leaves(log.replace(ctrl={})))
+    logs = ftcjax.rollout_batch(cfg, ftcjax.Gains.paper(), ftcjax.stack([bad, good]))
+    assert np.asarray(logs.diverged).tolist() == [True, False] and np.asarray(logs.invalid).tolist() == [True, False]
+    # a sweep whose base scenario has this reference: every sample flagged, counted by reason
+    res = sweep.run_sweep(cfg, ftcjax.Gains.paper(), 2, seed=0, base=bad, chunk=2, micro_batch=2)
+    st = sweep.statistics(res)
+    assert st["n_diverged"] == 2 and st["n_invalid_input"] == 2 and st["rmse"] is None
+    # the tuner's loss: a crash (finite penalty), not NaN
+    loss, aux = tuning.objective.batch_loss(cfg, ftcjax.Gains.paper(), ftcjax.stack([bad, good]))
+    assert np.isfinite(float(loss)) and int(aux["n_diverged"]) == 1
