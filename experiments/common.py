@@ -117,6 +117,88 @@ def prepare_out(p: argparse.ArgumentParser, out: str, files=()):
             p.error(f"--out {out}: {f} is a folder, so the results could not be written there")
 
 
+_HELD = {}
+
+
+def hold_folder(p: argparse.ArgumentParser, out: str, what: str = "sweep"):
+    """Take ``out``'s one-writer lock for the rest of the process: ``fcntl.flock`` on out/.lock,
+    which holds "pid N on HOST" while held. A folder another live process holds is refused in one
+    line naming the holder. The operating system releases a dead process's lock, so a lock file
+    left by a process that died is taken over (its holder is named on stderr). Cleared at exit."""
+    import atexit
+    import fcntl
+    import socket
+    out = os.path.abspath(out)
+    if out in _HELD:
+        return
+    path = os.path.join(out, ".lock")
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError as e:
+        p.error(f"--out {out}: cannot create its lock file {path} ({e.strerror or e})")
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        holder = os.read(fd, 200).decode(errors="replace").strip() or "another process"
+        os.close(fd)
+        p.error(f"--out {out}: another {what} is writing there ({holder}); wait for it or choose another folder")
+    prev = os.read(fd, 200).decode(errors="replace").strip()
+    if prev:
+        sys.stderr.write(f"note: {out} had a stale lock ({prev}, no longer running); taken over\n")
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, f"pid {os.getpid()} on {socket.gethostname()}".encode(), 0)
+    _HELD[out] = fd
+
+    def release():
+        try:
+            os.ftruncate(fd, 0)
+            os.close(fd)
+        except OSError:
+            pass
+        _HELD.pop(out, None)
+    atexit.register(release)
+    return release
+
+
+def refuse_other_run(p: argparse.ArgumentParser, out: str, overwrite: bool, files=(), folders=()):
+    """Before anything is written: refuse a fresh run into ``out`` when it holds another run's
+    ``files`` or non-empty ``folders`` (one line: what is there and how to go on), unless
+    ``overwrite``, in which case those are removed."""
+    import shutil
+    found = [f for f in files if os.path.exists(os.path.join(out, f))]
+    found += [d for d in folders if os.path.isdir(os.path.join(out, d)) and os.listdir(os.path.join(out, d))]
+    if not found:
+        return
+    if not overwrite:
+        p.error(f"--out {out}: holds another run ({', '.join(found)}); continue it with --resume {out}, "
+                "choose another folder, or pass --overwrite to replace it")
+    for f in found:
+        path = os.path.join(out, f)
+        try:
+            shutil.rmtree(path) if os.path.isdir(path) else os.remove(path)
+        except OSError as e:
+            p.error(f"--overwrite: cannot remove {path} ({e.strerror or e})")
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (what batch schedulers send), handled like Ctrl-C."""
+
+
+def handle_sigterm():
+    """Until the returned function is called, SIGTERM raises ``Terminated`` (a KeyboardInterrupt)
+    in the main thread, so a command's Ctrl-C path (partial results, resumable) runs for it too;
+    exit status 143. The returned function restores the previous handler."""
+    import signal
+    import threading
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+
+    def raise_terminated(signum, frame):
+        raise Terminated()
+    previous = signal.signal(signal.SIGTERM, raise_terminated)
+    return lambda: signal.signal(signal.SIGTERM, previous)
+
+
 def resolve_gains(p: argparse.ArgumentParser, spec: str | None, controllers, dtype):
     """{controller: gains} for the --gains argument, every file read and checked now.
 

@@ -22,7 +22,8 @@ import os
 import sys
 import time
 
-from experiments.common import (Progress, add_common_args, add_micro_batch_arg, add_sim_args, prepare_out,
+from experiments.common import (Progress, Terminated, add_common_args, add_micro_batch_arg, add_sim_args,
+                                handle_sigterm, hold_folder, prepare_out, refuse_other_run,
                                 resolve_gains, scenario_from_arg,
                                 scenario_help, setup_precision, sim_config, write_json)
 
@@ -34,6 +35,9 @@ def parse(argv=None):
     p.add_argument("--resume", default=None, metavar="DIR",
                    help="continue the sweep saved in DIR (its settings.json; finished chunks are reused, "
                         "the result equals an uninterrupted run); no other flag may be given")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace the sweep already in --out (without it, a fresh sweep into a folder that holds "
+                        "one is refused before anything is written)")
     p.add_argument("--controllers", default="proposed,bs,no_do",
                    help="comma-separated controller names (ftcjax.CONTROLLERS; default proposed,bs,no_do)")
     p.add_argument("--samples", type=int, default=10000, help="number of sampled scenarios (default 10000)")
@@ -108,6 +112,18 @@ def main(argv=None):
     writer = args.process_id == 0
     if writer:
         prepare_out(p, args.out, files=("summary.json", "samples.npz", "settings.json"))
+        hold_folder(p, args.out)                                   # one writer per folder
+        if not args.resume:
+            refuse_other_run(p, args.out, args.overwrite, files=("settings.json", "summary.json", "samples.npz"),
+                             folders=("chunks",))
+    restore_sigterm = handle_sigterm()
+    try:
+        return _run(p, args, names, writer)
+    finally:
+        restore_sigterm()
+
+
+def _run(p, args, names, writer):
     dtype = setup_precision(args)
     if args.coordinator:
         from ftcjax.devices import init_multihost
@@ -134,7 +150,7 @@ def main(argv=None):
     if args.no_turbulence:
         ranges = dataclasses.replace(ranges, n_turb=0)
     cfgs = {c: sim_config(p, args, controller=c) for c in names}
-    settings = {k: v for k, v in vars(args).items() if k not in ("resume", "coordinator", "process_id")}
+    settings = {k: v for k, v in vars(args).items() if k not in ("resume", "coordinator", "process_id", "overwrite")}
     if not args.resume and writer:
         write_json(os.path.join(args.out, "settings.json"), dict(settings=settings))
     summary = {"complete": False, "settings": dict(settings, precision="float32" if args.float32 else "float64",
@@ -143,7 +159,7 @@ def main(argv=None):
     results = {}
     kw = dict(n=args.samples, seed=args.seed, base=base, ranges=ranges, chunk=args.chunk, success_tol=args.tol,
               micro_batch=args.micro_batch)
-    current = None
+    current, terminated = None, False
     try:
         for name in names:
             current = name
@@ -161,8 +177,10 @@ def main(argv=None):
             print(_stats_line(name, stats, res.info["wall_s"], res.info["samples_per_s"]), flush=True)
             _save_worst(args, name, res, cfg, gains, base, ranges, np, sweep, writer)
         current = None
-    except KeyboardInterrupt:
-        sys.stderr.write("\ninterrupted: writing the partial summary of the finished chunks\n")
+    except KeyboardInterrupt as e:
+        terminated = isinstance(e, Terminated)
+        sys.stderr.write(f"\n{'terminated (SIGTERM)' if terminated else 'interrupted'}: writing the partial "
+                         "summary of the finished chunks\n")
     finally:
         if current is not None:       # interrupted in this controller: what its finished chunks say
             part = sweep.load_partial(os.path.join(args.out, "chunks", current), cfgs[current], gains_of[current], **kw)
@@ -176,7 +194,7 @@ def main(argv=None):
     if not summary["complete"]:
         print(f"wrote the partial {args.out}/summary.json (complete: false); continue with "
               f"python -m experiments.monte_carlo --resume {args.out}")
-        return 130
+        return 143 if terminated else 130
     if not writer:
         return 0
     np.savez_compressed(os.path.join(args.out, "samples.npz"), param_names=np.asarray(PARAM_NAMES),

@@ -321,3 +321,67 @@ def test_fault_statistics_split_and_the_readme_table():
         summary = json.load(fh)
     with open(os.path.join(root, "README.md")) as fh:
         assert faults_table(summary) in fh.read()
+
+
+# --- one writer per folder, no silent overwrite, SIGTERM ---------------------------------------
+
+def test_a_second_writer_and_a_fresh_sweep_over_another_are_refused(tmp_path, capsys):
+    """A folder whose lock another process holds is refused in one line naming the holder; a
+    lock file left by a dead process is taken over; a fresh sweep into a folder holding another
+    sweep is refused before anything is written (settings.json byte for byte unchanged) unless
+    --overwrite, which replaces it."""
+    import subprocess
+    import sys
+    from experiments import monte_carlo
+    held = tmp_path / "held"
+    held.mkdir()
+    holder = subprocess.Popen([sys.executable, "-c", "import fcntl, os, sys, time\n"
+                               f"fd = os.open({str(held / '.lock')!r}, os.O_RDWR | os.O_CREAT)\n"
+                               "fcntl.flock(fd, fcntl.LOCK_EX); os.write(fd, b'pid 4242 on testhost')\n"
+                               "print('held', flush=True); time.sleep(60)"], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        with pytest.raises(SystemExit):
+            monte_carlo.main(MC + ["--out", str(held)])
+        err = capsys.readouterr().err.strip().splitlines()[-1]
+        assert "another sweep is writing there (pid 4242 on testhost)" in err, err
+        assert not (held / "settings.json").exists()
+    finally:
+        holder.kill()
+        holder.wait()
+    # the holder died: its lock file remains, the lock does not
+    assert monte_carlo.main(MC + ["--out", str(held)]) == 0
+    assert "stale lock (pid 4242 on testhost" in capsys.readouterr().err
+    before = (held / "settings.json").read_bytes()
+    with pytest.raises(SystemExit):
+        monte_carlo.main(MC[:-1] + ["--seed", "1", "--out", str(held)])
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "holds another run" in err and "--overwrite" in err, err
+    assert (held / "settings.json").read_bytes() == before
+    assert monte_carlo.main(MC + ["--seed", "1", "--overwrite", "--out", str(held)]) == 0
+    assert json.loads((held / "settings.json").read_text())["settings"]["seed"] == 1
+
+
+def test_sigterm_writes_a_partial_summary_and_resumes(tmp_path):
+    """SIGTERM after the first finished chunk: exit status 143, summary.json marked incomplete,
+    and --resume finishes the sweep with the finished chunks reused."""
+    import signal
+    import time
+    cut = tmp_path / "cut"
+    b = _mc(MC + ["--out", str(cut)])
+    chunks = cut / "chunks" / "proposed"
+    t0 = time.time()
+    while not (chunks.is_dir() and any(f.endswith(".npz") and f[0] != "." for f in os.listdir(chunks))):
+        assert b.poll() is None and time.time() - t0 < 240, b.communicate()
+        time.sleep(0.02)
+    b.send_signal(signal.SIGTERM)
+    out, err = b.communicate(timeout=120)
+    assert b.returncode == 143, err[-2000:]
+    assert "terminated (SIGTERM)" in err
+    s = json.loads((cut / "summary.json").read_text())
+    assert s["complete"] is False
+    c = _mc(["--resume", str(cut)])
+    out, err = c.communicate(timeout=300)
+    assert c.returncode == 0, err[-2000:]
+    s = json.loads((cut / "summary.json").read_text())
+    assert s["complete"] and s["controllers"]["proposed"]["resumed_chunks"] >= 1
