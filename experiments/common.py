@@ -247,12 +247,36 @@ def resolve_gains(p: argparse.ArgumentParser, spec: str | None, controllers, dty
 
 
 def write_json(path, obj):
-    """Write JSON atomically (a temporary file, then a rename)."""
+    """Write JSON atomically (a temporary file, then a rename; the temporary is removed if the
+    write fails)."""
     os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
     tmp = f"{path}.tmp"
-    with open(tmp, "w") as fh:
-        json.dump(obj, fh, indent=2, sort_keys=False)
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "w") as fh:
+            json.dump(obj, fh, indent=2, sort_keys=False)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+
+
+def file_system_errors(prog: str):
+    """Decorator for a command's main: an OSError (a full disk, a folder removed under it, a
+    permission) ends the command with one line naming the path and the cause, exit status 1,
+    no traceback."""
+    import functools
+
+    def wrap(main):
+        @functools.wraps(main)
+        def run(*a, **kw):
+            try:
+                return main(*a, **kw)
+            except OSError as e:
+                where = e.filename or "a file"
+                raise SystemExit(f"{prog}: error: {where}: {e.strerror or e}") from None
+        return run
+    return wrap
 
 
 class Progress:

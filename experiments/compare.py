@@ -31,7 +31,7 @@ import os
 import sys
 import time
 
-from experiments.common import (Progress, add_micro_batch_arg, prepare_out, scenario_help, setup_precision,
+from experiments.common import (Progress, file_system_errors, add_micro_batch_arg, prepare_out, scenario_help, setup_precision,
                                 write_json)
 
 DURATION = {"case1": 20.0, "case2": 20.0, "circle": 26.0, "slalom": 20.0}
@@ -172,6 +172,7 @@ def figure(results, comp, path):
     plt.close(fig)
 
 
+@file_system_errors("experiments.compare")
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter,
                                 epilog=__doc__.split("\n\n", 1)[1])

@@ -23,7 +23,7 @@ import sys
 import time
 
 from experiments.common import (Progress, Terminated, add_common_args, add_micro_batch_arg, add_sim_args,
-                                handle_sigterm, hold_folder, prepare_out, refuse_other_run,
+                                file_system_errors, handle_sigterm, hold_folder, prepare_out, refuse_other_run,
                                 resolve_gains, scenario_from_arg,
                                 scenario_help, setup_precision, sim_config, write_json)
 
@@ -107,6 +107,7 @@ def _stats_line(name, stats, wall=None, sps=None):
             + (f"; {wall:.1f} s, {sps:.1f} samples/s" if wall is not None else ""))
 
 
+@file_system_errors("experiments.monte_carlo")
 def main(argv=None):
     p, args, names = parse(argv)
     writer = args.process_id == 0
@@ -190,7 +191,12 @@ def _run(p, args, names, writer):
                 summary["controllers"][current] = stats
         summary["complete"] = current is None and len(results) == len(names)
         if writer:
-            write_json(os.path.join(args.out, "summary.json"), summary)
+            try:
+                write_json(os.path.join(args.out, "summary.json"), summary)
+            except OSError as e:       # a full disk: say so once (the chunks written so far are kept)
+                if current is None:
+                    raise
+                sys.stderr.write(f"could not write {e.filename or args.out}: {e.strerror or e}\n")
     if not summary["complete"]:
         print(f"wrote the partial {args.out}/summary.json (complete: false); continue with "
               f"python -m experiments.monte_carlo --resume {args.out}")

@@ -23,7 +23,8 @@ import time
 import numpy as np
 
 from experiments.claims import PAPER, claims
-from experiments.common import Progress, add_common_args, prepare_out, resolve_gains, setup_precision, write_json
+from experiments.common import (Progress, add_common_args, file_system_errors, prepare_out, resolve_gains, setup_precision,
+                                write_json)
 
 CASES = {
     "case1": dict(duration=20.0, controllers=("proposed", "no_do", "bs", "no_aux", "apm", "px4", "se3")),
@@ -200,6 +201,7 @@ def figures(ftcjax, logs, out_dir, plant_limits):
     return files
 
 
+@file_system_errors("experiments.paper")
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_common_args(p, "results/paper")

@@ -30,6 +30,7 @@ import dataclasses
 import hashlib
 import json
 import os
+import sys
 import time
 
 import jax
@@ -178,21 +179,40 @@ def _chunk_path(out_dir, start):
 
 def _save_chunk(out_dir, start, key, part):
     tmp = os.path.join(out_dir, f".{start:010d}.tmp.npz")
-    np.savez(tmp, key=np.asarray(key), **part)
-    os.replace(tmp, _chunk_path(out_dir, start))
+    try:
+        np.savez(tmp, key=np.asarray(key), **part)
+        os.replace(tmp, _chunk_path(out_dir, start))
+    except BaseException:                              # a full disk, an interrupt: no stray temporary
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
 
 
-def _load_chunk(out_dir, start, key):
-    """The saved chunk at ``start``, None if there is none; ValueError if it was written by a
-    sweep with other settings."""
+def _load_chunk(out_dir, start, key, m=None):
+    """The saved chunk at ``start``, None if there is none or it cannot be read (truncated,
+    corrupt, or missing arrays: named in a one-line warning on stderr, then recomputed);
+    ValueError if it was written by a sweep with other settings."""
     path = _chunk_path(out_dir, start)
     if not os.path.exists(path):
         return None
-    with np.load(path) as d:
-        if str(d["key"]) != key:
-            raise ValueError(f"{path} was written by a sweep with other settings (hash {str(d['key'])}, "
-                             f"this sweep {key}); use another output folder or remove it")
-        return {k: d[k] for k in d.files if k != "key"}
+    try:
+        with np.load(path) as d:
+            stored = str(d["key"])
+            part = {k: d[k] for k in d.files if k != "key"}       # reads (and CRC-checks) every array
+        missing = [k for k in METRICS + ("diverged", "params", "err", "t") if k not in part]
+        if missing:
+            raise ValueError(f"missing {', '.join(missing)}")
+        if m is not None and any(len(part[k]) != m for k in METRICS + ("diverged", "params", "err")):
+            raise ValueError(f"holds another number of samples than the chunk's {m}")
+    except Exception as e:   # BadZipFile, a bad CRC, EOFError, OSError, a pickle refused, a short array
+        if isinstance(e, OSError) and not os.access(path, os.R_OK):
+            raise
+        sys.stderr.write(f"warning: chunk {path} is unreadable ({type(e).__name__}: {e}); recomputing it\n")
+        return None
+    if stored != key:
+        raise ValueError(f"{path} was written by a sweep with other settings (hash {stored}, "
+                         f"this sweep {key}); use another output folder or remove it")
+    return part
 
 
 def _assemble(parts, cfg, gains, n, seed, chunk, success_tol, settle_tol, ranges, wall, resumed, complete,
@@ -247,7 +267,7 @@ def run_sweep(cfg: SimConfig, gains, n: int, seed: int = 0, base=None, ranges: S
     n_div = 0
     for start in range(0, n, chunk):
         m = min(chunk, n - start)
-        part = _load_chunk(out_dir, start, key) if (out_dir and resume) else None
+        part = _load_chunk(out_dir, start, key, m) if (out_dir and resume) else None
         if part is not None:
             resumed += 1
         else:

@@ -385,3 +385,48 @@ def test_sigterm_writes_a_partial_summary_and_resumes(tmp_path):
     assert c.returncode == 0, err[-2000:]
     s = json.loads((cut / "summary.json").read_text())
     assert s["complete"] and s["controllers"]["proposed"]["resumed_chunks"] >= 1
+
+
+def test_corrupt_chunks_are_recomputed_on_resume(tmp_path, capsys):
+    """A truncated chunk and one with a flipped byte (bad CRC) are each named in a one-line
+    warning and recomputed on resume; the result equals the uninterrupted sweep's bitwise."""
+    cfg = dataclasses.replace(CFG, duration=0.2)
+    g = ftcjax.Gains.paper()
+    full = sweep.run_sweep(cfg, g, 6, seed=1, chunk=2, micro_batch=2, out_dir=str(tmp_path))
+    names = sorted(f for f in os.listdir(tmp_path) if f.endswith(".npz"))
+    a, b = tmp_path / names[0], tmp_path / names[1]
+    a.write_bytes(a.read_bytes()[:200])                               # truncated
+    raw = bytearray(b.read_bytes())
+    i = raw.find(b"rmse.npy") + 200                                    # inside the rmse array's data
+    raw[i] ^= 0xFF
+    b.write_bytes(bytes(raw))
+    again = sweep.run_sweep(cfg, g, 6, seed=1, chunk=2, micro_batch=2, out_dir=str(tmp_path), resume=True)
+    err = capsys.readouterr().err
+    assert f"chunk {a} is unreadable" in err and f"chunk {b} is unreadable" in err, err
+    assert again.info["resumed_chunks"] == 1
+    for k in sweep.METRICS + ("diverged",):
+        np.testing.assert_array_equal(full.metrics[k], again.metrics[k])
+
+
+def test_a_full_disk_is_one_line_and_leaves_no_temporary(tmp_path, monkeypatch, capsys):
+    """The disk fills while a chunk is written: the command ends with one line naming the file
+    and the cause (exit status non-zero, no traceback), and no temporary file is left behind."""
+    import errno
+    from experiments import monte_carlo
+    real = np.savez
+
+    def full_disk(path, *a, **kw):
+        with open(path, "wb") as fh:
+            fh.write(b"partial")
+        raise OSError(errno.ENOSPC, "No space left on device", str(path))
+
+    monkeypatch.setattr(np, "savez", full_disk)
+    out = tmp_path / "o"
+    with pytest.raises(SystemExit) as e:
+        monte_carlo.main(MC + ["--out", str(out)])
+    monkeypatch.setattr(np, "savez", real)
+    msg = str(e.value.code)
+    assert msg.startswith("experiments.monte_carlo: error: ") and "No space left on device" in msg, msg
+    assert ".tmp.npz" in msg and "\n" not in msg
+    left = [os.path.join(d, f) for d, _, fs in os.walk(out) for f in fs if "tmp" in f]
+    assert not left, left

@@ -42,6 +42,7 @@ import os
 import sys
 import time
 
+from experiments.common import file_system_errors
 from tuning.settings import RESUMABLE, SCENARIOS, TuneSettings
 
 _HELP = dict(
@@ -415,6 +416,7 @@ def settings_from_args(p, args):
     return s
 
 
+@file_system_errors("tuning.tune")
 def main(argv=None):
     p = _parser()
     args = p.parse_args(argv)
