@@ -264,7 +264,7 @@ def write_json(path, obj):
 def file_system_errors(prog: str):
     """Decorator for a command's main: an OSError (a full disk, a folder removed under it, a
     permission) ends the command with one line naming the path and the cause, exit status 1,
-    no traceback."""
+    no traceback; so does a log that would not fit in memory (``ftcjax.memory``)."""
     import functools
 
     def wrap(main):
@@ -275,6 +275,10 @@ def file_system_errors(prog: str):
             except OSError as e:
                 where = e.filename or "a file"
                 raise SystemExit(f"{prog}: error: {where}: {e.strerror or e}") from None
+            except MemoryError as e:
+                if type(e).__name__ != "LogMemoryError":
+                    raise
+                raise SystemExit(f"{prog}: error: {e}") from None
         return run
     return wrap
 

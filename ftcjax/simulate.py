@@ -471,6 +471,9 @@ def rollout_batch(cfg: SimConfig, gains, scenarios: Scenario, *, gains_batched: 
     # Inside a user's jit or grad (traced inputs) the shard_map alone splits the batch; the
     # placement of concrete inputs and the gather of the outputs happen only outside.
     traced = any(not is_concrete(l) for l in jax.tree_util.tree_leaves((gains, scenarios)))
+    if not traced:                  # refuse a log that cannot fit before anything is allocated
+        from .memory import check_log_memory
+        check_log_memory(cfg, gains, scenarios, Bp, gains_batched)
     if n_dev > 1 and not traced:
         scenarios = shard_samples(scenarios, mesh)
         gains = shard_samples(gains, mesh) if gains_batched else gains

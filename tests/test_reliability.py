@@ -197,3 +197,25 @@ def test_a_nan_reference_flags_the_sample_everywhere():
     # the tuner's loss: a crash (finite penalty), not NaN
     loss, aux = tuning.objective.batch_loss(cfg, ftcjax.Gains.paper(), ftcjax.stack([bad, good]))
     assert np.isfinite(float(loss)) and int(aux["n_diverged"]) == 1
+
+
+# --- the log's memory, checked before allocating -----------------------------------------------
+
+def test_log_memory_estimate_is_exact_and_a_log_too_large_is_refused(monkeypatch):
+    """log_bytes_per_sample equals the bytes of the Log rollout_batch returns (per sample); with
+    the available memory patched down, rollout_batch refuses before allocating, naming the
+    estimate and what to change, and a sweep refuses the same way."""
+    from ftcjax import memory
+    import ftcjax.sweep as sweep
+    scs = ftcjax.stack([ftcjax.Scenario.case2()] * 3)
+    cfg = ftcjax.SimConfig(dt=2e-3, duration=0.2, log_every=5)
+    log = ftcjax.rollout_batch(cfg, ftcjax.Gains.paper(), scs)
+    actual = sum(x.nbytes for x in jax.tree_util.tree_leaves(log))
+    assert memory.log_bytes_per_sample(cfg, ftcjax.Gains.paper(), scs) * 3 == actual
+    monkeypatch.setattr(memory, "available_bytes", lambda device=None: 10 * actual)
+    with pytest.raises(memory.LogMemoryError, match=r"raise log_every \(now 5\), shorten duration"):
+        ftcjax.rollout_batch(cfg, ftcjax.Gains.paper(), ftcjax.stack([ftcjax.Scenario.case2()] * 64),
+                             micro_batch=0, shard=False)
+    with pytest.raises(memory.LogMemoryError, match="GB"):
+        sweep.run_sweep(cfg, ftcjax.Gains.paper(), 64, seed=0, chunk=64, micro_batch=0)
+    ftcjax.rollout_batch(cfg, ftcjax.Gains.paper(), scs, micro_batch=0, shard=False)   # 3 samples still fit
