@@ -11,6 +11,7 @@ import time
 
 
 def add_common_args(p: argparse.ArgumentParser, default_out: str):
+    add_plugin_arg(p)
     p.add_argument("--out", default=default_out, help=f"output folder (default {default_out})")
     p.add_argument("--float32", action="store_true",
                    help="run in float32 (default float64: the sliding-mode observers and the stiff "
@@ -19,6 +20,35 @@ def add_common_args(p: argparse.ArgumentParser, default_out: str):
                    help="JSON file of gains (to_json format, e.g. tuning.tune's tuned_gains.json); "
                         "with several controllers, NAME=FILE[,NAME=FILE...]; a plain FILE applies to every "
                         "controller whose gains class it holds, and must fit at least one")
+    return p
+
+
+class _ImportPlugin(argparse.Action):
+    """--plugin MODULE: import it now (during parsing), so the controllers it registers exist
+    before any name is checked; the names are kept in the namespace (a list)."""
+
+    def __call__(self, parser, namespace, value, option_string=None):
+        import_plugins(parser, [value])
+        setattr(namespace, self.dest, list(getattr(namespace, self.dest) or []) + [value])
+
+
+def import_plugins(p: argparse.ArgumentParser, modules):
+    """Import each module (dotted name, from the current folder too), refusing one that fails in
+    one line."""
+    import importlib
+    if os.getcwd() not in sys.path and "" not in sys.path:
+        sys.path.insert(0, os.getcwd())
+    for m in modules or ():
+        try:
+            importlib.import_module(m)
+        except Exception as e:  # noqa: BLE001  (the user's module: report whatever it raised)
+            p.error(f"--plugin {m}: could not import it ({type(e).__name__}: {e})")
+
+
+def add_plugin_arg(p: argparse.ArgumentParser):
+    p.add_argument("--plugin", action=_ImportPlugin, default=[], metavar="MODULE",
+                   help="import this module first (repeatable), e.g. one that registers your controllers "
+                        "with ftcjax.register_controller (examples.pd_controller)")
     return p
 
 

@@ -31,7 +31,7 @@ import os
 import sys
 import time
 
-from experiments.common import (Progress, file_system_errors, add_micro_batch_arg, prepare_out, scenario_help, setup_precision,
+from experiments.common import (Progress, add_micro_batch_arg, add_plugin_arg, file_system_errors, prepare_out, scenario_help, setup_precision,
                                 write_json)
 
 DURATION = {"case1": 20.0, "case2": 20.0, "circle": 26.0, "slalom": 20.0}
@@ -176,6 +176,7 @@ def figure(results, comp, path):
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter,
                                 epilog=__doc__.split("\n\n", 1)[1])
+    add_plugin_arg(p)
     p.add_argument("--out", default="results/compare", help="output folder (default results/compare)")
     p.add_argument("--entries", default=None, help="LABEL=CONTROLLER[:GAINS.json],...")
     p.add_argument("--gains", default=None, help="CONTROLLER=GAINS.json,... (label = the controller)")

@@ -23,7 +23,7 @@ import sys
 import time
 
 from experiments.common import (Progress, Terminated, add_common_args, add_micro_batch_arg, add_sim_args,
-                                file_system_errors, handle_sigterm, hold_folder, prepare_out, refuse_other_run,
+                                file_system_errors, handle_sigterm, hold_folder, import_plugins, prepare_out, refuse_other_run,
                                 resolve_gains, scenario_from_arg,
                                 scenario_help, setup_precision, sim_config, write_json)
 
@@ -77,6 +77,7 @@ def parse(argv=None):
             saved = json.load(fh)["settings"]
         args = argparse.Namespace(**{**vars(args), **saved})
         args.out, args.resume = folder, True
+        import_plugins(p, args.plugin)                     # the sweep's own --plugin modules
     else:
         args.resume = False
     for name in ("samples", "chunk", "log_every", "keep_worst"):

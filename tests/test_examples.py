@@ -51,3 +51,27 @@ def test_tuning_example_paper_cvar_full_envelope():
     gains, m = ex.main(["--samples", "2", "--steps", "1", "--duration", "0.5", "--dt", "2.5e-3"])
     assert float(m["smallest"]) > 0 and float(ftcjax.stability.smallest_margin(gains, None)) > 0
     assert len(open(os.path.join(ROOT, "examples", "tune_paper_cvar.py")).read().splitlines()) <= 60
+
+
+def test_command_line_tools_take_a_plugin_controller(tmp_path, capsys):
+    """--plugin imports the user's module before any name is checked: the README's command runs
+    a sweep of the example controller registered in examples/pd_controller.py (in a fresh
+    process, where nothing has imported it); a module that does not import is refused in one
+    line naming it."""
+    import json
+    import subprocess
+    import sys
+    import pytest
+    from experiments import monte_carlo
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1", JAX_ENABLE_X64="1")
+    out = tmp_path / "mc"
+    r = subprocess.run([sys.executable, "-m", "experiments.monte_carlo", "--plugin", "examples.pd_controller",
+                        "--controllers", "pd_example", "--samples", "2", "--chunk", "2", "--duration", "0.2",
+                        "--dt", "2e-3", "--log-every", "10", "--keep-worst", "0", "--no-turbulence", "--out", str(out)],
+                       cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    s = json.loads((out / "summary.json").read_text())
+    assert s["complete"] and s["controllers"]["pd_example"]["n"] == 2
+    with pytest.raises(SystemExit):
+        monte_carlo.main(["--plugin", "no_such_module_xyz", "--out", str(tmp_path / "x")])
+    assert "--plugin no_such_module_xyz: could not import it" in capsys.readouterr().err

@@ -35,10 +35,13 @@ import statistics
 import sys
 import time
 
+from experiments.common import add_plugin_arg
+
 
 def _parser():
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_plugin_arg(p)
     a = p.add_argument
     a("--out", default="results/gradcheck", help="output folder (default results/gradcheck)")
     a("--horizon", type=float, default=20.0, help="simulated seconds (default 20, the tuner's)")

@@ -42,7 +42,7 @@ import os
 import sys
 import time
 
-from experiments.common import file_system_errors
+from experiments.common import add_plugin_arg, file_system_errors
 from tuning.settings import RESUMABLE, SCENARIOS, TuneSettings
 
 _HELP = dict(
@@ -79,6 +79,7 @@ def _choices():
 def _parser():
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter,
                                 epilog=__doc__.split("\n\n", 1)[1], argument_default=argparse.SUPPRESS)
+    add_plugin_arg(p)
     p.add_argument("--out", help="output folder (default results/tune)")
     p.add_argument("--resume", help="continue the run saved in this folder (its settings are reused; "
                                     f"only {', '.join('--' + r.replace('_', '-') for r in RESUMABLE)} may change)")
@@ -391,7 +392,7 @@ def figures(run: Run, history, out):
 
 def settings_from_args(p, args):
     """TuneSettings from parsed arguments (fresh run) or from DIR/settings.json (``--resume``)."""
-    given = {k: v for k, v in vars(args).items() if k not in ("out", "resume", "no_progress")}
+    given = {k: v for k, v in vars(args).items() if k not in ("out", "resume", "no_progress", "plugin")}
     if getattr(args, "resume", None):
         path = os.path.join(args.resume, "settings.json")
         if not os.path.isfile(path) or not os.path.isfile(os.path.join(args.resume, "checkpoint.npz")):
