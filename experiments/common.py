@@ -109,8 +109,26 @@ def scenario_from_arg(p: argparse.ArgumentParser, name: str, dtype):
         try:
             with open(name) as fh:
                 d = json.load(fh)
+        except OSError as e:
+            p.error(f"--scenario {name}: cannot read it ({e.strerror or e})")
+        except ValueError as e:
+            p.error(f"--scenario {name}: not valid JSON ({e})")
+        form = 'an object {"times": [t0, t1, ...], "points": [[x, y, z], ...]}'
+        if not isinstance(d, dict):
+            p.error(f"--scenario {name}: must hold {form}, got a JSON {type(d).__name__}")
+        missing = [k for k in ("times", "points") if k not in d]
+        unknown = sorted(set(d) - {"times", "points"})
+        if missing or unknown:
+            p.error(f"--scenario {name}: must hold {form}; " + "; ".join(
+                ([f"missing {', '.join(missing)}"] if missing else []) + ([f"unknown {', '.join(unknown)}"] if unknown else [])))
+        for k in ("times", "points"):
+            flat = d[k] if k == "times" else [c for row in (d[k] if isinstance(d[k], list) else [None]) for c in
+                                                (row if isinstance(row, list) else [row])]
+            if not isinstance(d[k], list) or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in flat):
+                p.error(f"--scenario {name}: {k} must be a list of numbers" + (" (rows [x, y, z])" if k == "points" else ""))
+        try:
             ref = ftcjax.Reference.waypoints(d["times"], d["points"], dtype=dtype)
-        except (OSError, ValueError, KeyError, TypeError) as e:
+        except (ValueError, TypeError) as e:
             p.error(f"--scenario {name}: {e}")
         return ftcjax.Scenario.case2(dtype).replace(ref=ref)
     p.error(f"--scenario must be one of {', '.join(ftcjax.scenarios.SCENARIO_NAMES)} or a FILE.json, got {name!r}")

@@ -51,7 +51,13 @@ class SensorParams:
              att_bias=0.0, rate_bias=0.0, delay=0, buffer=None, seed=0, dtype=None):
         """Scalars broadcast to the three axes; ``buffer`` defaults to ``delay``."""
         v = lambda x: jnp.broadcast_to(_arr(x, dtype), (3,))  # noqa: E731
-        buffer = int(delay) if buffer is None else int(buffer)
+        for name, x in (("delay", delay), ("buffer", buffer)):
+            if x is None:
+                continue
+            a = np.asarray(x)
+            if a.dtype == bool or not np.issubdtype(a.dtype, np.number) or not np.all(a == np.round(a)) or np.any(a < 0):
+                raise ValueError(f"SensorParams.make: {name} must be a whole number of steps >= 0, got {x!r}")
+        buffer = int(np.max(delay)) if buffer is None else int(buffer)
         return cls(pos_std=v(pos_std), vel_std=v(vel_std), att_std=v(att_std), rate_std=v(rate_std),
                    pos_bias=v(pos_bias), vel_bias=v(vel_bias), att_bias=v(att_bias), rate_bias=v(rate_bias),
                    delay=jnp.asarray(delay, jnp.int32), key=jax.random.PRNGKey(seed), buffer=buffer).validate()

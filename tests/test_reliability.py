@@ -219,3 +219,30 @@ def test_log_memory_estimate_is_exact_and_a_log_too_large_is_refused(monkeypatch
     with pytest.raises(memory.LogMemoryError, match="GB"):
         sweep.run_sweep(cfg, ftcjax.Gains.paper(), 64, seed=0, chunk=64, micro_batch=0)
     ftcjax.rollout_batch(cfg, ftcjax.Gains.paper(), scs, micro_batch=0, shard=False)   # 3 samples still fit
+
+
+def test_waypoint_files_and_sensor_delays_refused_by_name(tmp_path, capsys):
+    """Waypoint files: string times, unknown keys, missing points and a top-level list are each
+    refused in one line saying what the file must hold; SensorParams refuses a fractional or
+    negative delay by name instead of truncating it."""
+    import argparse
+    from experiments.common import scenario_from_arg
+    p = argparse.ArgumentParser(prog="t")
+    cases = [({"times": ["0", 1], "points": [[0, 0, 0], [1, 0, 0]]}, "times must be a list of numbers"),
+             ({"times": [0, 1], "points": [[0, 0, 0], [1, 0, 0]], "speed": 2}, "unknown speed"),
+             ({"times": [0, 1]}, "missing points"),
+             ([[0, 0, 0]], "got a JSON list")]
+    for i, (content, want) in enumerate(cases):
+        f = tmp_path / f"w{i}.json"
+        f.write_text(json.dumps(content))
+        with pytest.raises(SystemExit):
+            scenario_from_arg(p, str(f), jnp.float64)
+        err = capsys.readouterr().err.strip().splitlines()[-1]
+        assert want in err and str(f) in err, err
+    ok = tmp_path / "ok.json"
+    ok.write_text(json.dumps({"times": [0, 2], "points": [[0, 0, 0], [1, 0, -1]]}))
+    assert scenario_from_arg(p, str(ok), jnp.float64).ref.kind == "fn"
+    for bad in (2.7, -1, True):
+        with pytest.raises(ValueError, match="delay must be a whole number of steps >= 0"):
+            ftcjax.SensorParams.make(delay=bad)
+    assert int(ftcjax.SensorParams.make(delay=2.0).buffer) == 2

@@ -223,7 +223,8 @@ class Run:
             t0 = time.time()
             state, history = self._start(t0)
             self.save(state, history)
-        step_times, t_val = [], getattr(self, "t_val0", 0.0)
+        step_times = []
+        val_times = [self.t_val0] if hasattr(self, "t_val0") else []     # the first includes compilation
         run_nonfinite = 0
         per_step = s.population + 1 if s.method == "es" else 1
         while int(state.evals) < s.iters:
@@ -248,14 +249,14 @@ class Run:
             if rec["step"] % s.val_every == 0 or last:
                 tv = time.time()
                 v = self.validate(core.gains_of(state))
-                t_val = time.time() - tv
+                val_times.append(time.time() - tv)
                 prev = [h["val_loss"] for h in history if h.get("val_loss") is not None and h["phase"] in ("tune", "es", "start")]
                 if not prev or v["val_loss"] < min(prev):
                     core.gains_of(state).to_json(os.path.join(self.out, "best_gains.json"))
                     rec["best"] = True
                 rec.update(v)
             history.append(rec)
-            self._progress(state, rec, history, step_times, t_val, per_step)
+            self._progress(state, rec, history, step_times, val_times, per_step)
             if rec["step"] % s.ckpt_every == 0 or last:
                 self.save(state, history)
         if self.progress:
@@ -272,23 +273,29 @@ class Run:
         keys = ("val_loss", "val_rmse", "val_cvar95", "val_diverged", "smallest")
         return dict(phase="chosen", iter=src["iter"], step=src.get("step", 0), **{k: src.get(k) for k in keys})
 
-    def _progress(self, state, rec, history, step_times, t_val, per_step):
+    def _progress(self, state, rec, history, step_times, val_times, per_step):
         import numpy as np
         s = self.s
-        # time left: steps at the median uncompiled step time, plus the validations still due
-        per = float(np.median(step_times[1:])) if len(step_times) > 1 else step_times[0]
+        # Time left: steps at the median uncompiled step time, plus the validations still due at
+        # the median uncompiled validation time. The first step and the first validation of a
+        # process compile (a resumed run's too), so no ETA is shown before a second step.
+        per = float(np.median(step_times[1:])) if len(step_times) > 1 else float("nan")
+        t_val = float(np.median(val_times[1:])) if len(val_times) > 1 else (val_times[0] if val_times else 0.0)
         n_left = -(-(s.iters - int(state.evals)) // per_step)
         eta = n_left * per + (n_left // s.val_every + (n_left > 0)) * t_val
         if not self.progress:
             return
         if len(step_times) == 2:
+            vt = f"{t_val:.0f} s per validation" if len(val_times) > 1 else \
+                f"the first validation {t_val:.0f} s (with compilation)"
             sys.stderr.write(f"\nfirst step {step_times[0]:.0f} s (compilation), then {per:.1f} s per step, "
-                             f"{t_val:.0f} s per validation: about {eta / 60:.0f} min left for {n_left} steps\n")
+                             f"{vt}: at most about {eta / 60:.0f} min left for {n_left} steps\n")
         val = next((h for h in reversed(history) if h.get("val_rmse") is not None), {})
         sys.stderr.write(f"\r{s.method} {int(state.evals)}/{s.iters} loss {rec['train_loss']:.4g} "
                          f"val {_fmt(val.get('val_rmse'))} m crashed {val.get('val_diverged', '-')} "
                          f"margin {_fmt(rec['smallest'], '+.3f')} refused {rec['refused_total']} "
-                         f"rejected {rec['rejected_total']} elapsed {rec['elapsed']:6.0f}s ETA {eta:6.0f}s   ")
+                         f"rejected {rec['rejected_total']} elapsed {rec['elapsed']:6.0f}s ETA "
+                         + (f"{eta:6.0f}s   " if np.isfinite(eta) else "     - s   "))
         sys.stderr.flush()
 
 
