@@ -94,15 +94,13 @@ def forward_hlo(float64=False, micro_batch=64):
     jax.config.update("jax_enable_x64", bool(float64))
     import jax.numpy as jnp
     import ftcjax
-    from ftcjax import simulate
+    from ftcjax import batching
     dtype = jnp.float64 if float64 else jnp.float32
     B = max(micro_batch, 1)
     sc = ftcjax.Scenario.case2(dtype)
     scs = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (B,) + x.shape), sc)
     cfg = ftcjax.SimConfig(dt=1e-3, duration=0.1, log_every=100)
-    g, scs = simulate._canonical(ftcjax.Gains.paper(dtype), scs)
-    mesh = simulate.sample_mesh(jax.devices()[:1])
-    lowered = simulate._rollout_batch_jit.lower(cfg, g, scs, False, micro_batch, mesh)
+    lowered = batching.lower_rollout_batch(cfg, ftcjax.Gains.paper(dtype), scs, micro_batch)
     return lowered.compile().as_text(), B
 
 

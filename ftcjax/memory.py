@@ -62,10 +62,10 @@ def _spec(tree, drop_axis):
 
 @functools.lru_cache(maxsize=64)
 def _per_sample(cfg, gains_spec, sc_spec, treedefs):
-    from .simulate import _rollout_impl
+    from .closed_loop import rollout_impl
     g = jax.tree_util.tree_unflatten(treedefs[0], gains_spec)
     s = jax.tree_util.tree_unflatten(treedefs[1], sc_spec)
-    out = jax.eval_shape(functools.partial(_rollout_impl, cfg), g, s)
+    out = jax.eval_shape(functools.partial(rollout_impl, cfg), g, s)
     return int(sum(int(np.prod(x.shape)) * x.dtype.itemsize for x in jax.tree_util.tree_leaves(out)))
 
 

@@ -82,22 +82,23 @@ def test_open_loop_matches_solve_ivp():
     assert err.max() < 1e-6, err.max()
 
 
-def test_rk4_order_four():
+@pytest.mark.parametrize("name,T,dts", [("rk4", 1.0, (0.02, 0.01, 0.005)), ("heun", 1.0, (0.01, 0.005, 0.0025)),
+                                         ("euler", 0.5, (0.002, 0.001))])
+def test_each_integrator_has_its_declared_order(name, T, dts):
+    """Halving dt divides each integrator's global error by 2^order, the order its object declares
+    (``Integrator.order``), against solve_ivp at 1e-13; +-0.4 allows the next-order terms at
+    these steps. Its stage times are the distinct times it evaluates f at."""
+    from ftcjax.integrators import INTEGRATORS
+    integ = INTEGRATORS[name]
     f, x0 = _constant_input_problem()
-    T = 1.0
     ref = _reference_solution(f, x0, T, 1e-13, 1e-14)
-    errs = [np.abs(_fixed_step(f, x0, T, dt, "rk4") - ref).max() for dt in (0.02, 0.01, 0.005)]
+    errs = [np.abs(_fixed_step(f, x0, T, dt, integ) - ref).max() for dt in dts]
     orders = np.log2(np.asarray(errs[:-1]) / np.asarray(errs[1:]))
-    # Halving dt must divide the error by ~16; 3.6-4.4 allows the O(dt^5) terms at these steps.
-    assert np.all((orders > 3.6) & (orders < 4.4)), (errs, orders)
-
-
-def test_euler_order_one():
-    f, x0 = _constant_input_problem()
-    T = 0.5
-    ref = _reference_solution(f, x0, T, 1e-13, 1e-14)
-    errs = [np.abs(_fixed_step(f, x0, T, dt, "euler") - ref).max() for dt in (0.002, 0.001)]
-    assert 0.8 < np.log2(errs[0] / errs[1]) < 1.2
+    assert np.all(np.abs(orders - integ.order) < 0.4), (name, errs, orders)
+    seen = []
+    integ.step(lambda t, x: (seen.append(float(t)), f(t, x))[1], 1.0, x0, 0.1)
+    assert sorted(set(seen)) == [float(v) for v in integ.stage_times(1.0, 0.1)]
+    assert len(seen) == integ.evaluations
 
 
 def test_hover_stays_put():

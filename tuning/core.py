@@ -38,6 +38,7 @@ import jax.numpy as jnp
 import optax
 
 import ftcjax
+from ftcjax.controllers import ControllerSpec
 from ftcjax.stability import BOUND_SETS, STATES, StabilityBounds
 from ftcjax.types import pytree, static_field
 
@@ -106,17 +107,22 @@ class Tuner:
     ``controller`` and the estimator). ``constraint``: applied when the controller declares one
     (None: unconstrained); a controller without one is tuned unconstrained."""
 
-    controller: str = "proposed"
+    controller: Union[str, ControllerSpec] = "proposed"
     sim: ftcjax.SimConfig = TRAIN_SIM
     objective: Objective = Objective()
     estimator: Union[PerSample, Antithetic] = PerSample()
     optimizer: optax.GradientTransformation = dataclasses.field(default_factory=adam)
     constraint: Optional[Constraint] = Constraint()
     descent: Descent = Descent()
+    # The spec ``controller`` names, resolved at construction: part of the tuner's hash, so a
+    # name registered again with another spec gets its own compiled step.
+    resolved_spec: Optional[ControllerSpec] = dataclasses.field(default=None, repr=False)
 
     def __post_init__(self):
-        if self.controller not in ftcjax.CONTROLLERS:
-            raise ValueError(f"Tuner.controller must be one of {sorted(ftcjax.CONTROLLERS)}, got {self.controller!r}")
+        if not (isinstance(self.controller, ControllerSpec) or self.controller in ftcjax.CONTROLLERS):
+            raise ValueError(f"Tuner.controller must be one of {sorted(ftcjax.CONTROLLERS)} or a ControllerSpec, "
+                             f"got {self.controller!r}")
+        object.__setattr__(self, "resolved_spec", ftcjax.get_controller(self.controller))
         for name, cls in (("sim", ftcjax.SimConfig), ("objective", Objective), ("descent", Descent)):
             if not isinstance(getattr(self, name), cls):
                 raise TypeError(f"Tuner.{name} must be a {cls.__name__}, got {type(getattr(self, name)).__name__}")
@@ -131,11 +137,11 @@ class Tuner:
 
     @property
     def spec(self):
-        return ftcjax.get_controller(self.controller)
+        return self.resolved_spec
 
     @property
     def train_config(self) -> ftcjax.SimConfig:
-        return self.sim.replace(controller=self.controller, remat=self.estimator.remat)
+        return self.sim.replace(controller=self.resolved_spec, remat=self.estimator.remat)
 
     @property
     def active_constraint(self) -> Optional[Constraint]:

@@ -94,24 +94,17 @@ class ControllerSpec:
 CONTROLLERS: dict[str, ControllerSpec] = {}
 
 
-# Names registered before in this process, with the spec they held. Compiled rollouts are keyed by
-# the SimConfig, which names the controller: a name that comes back with another spec would
-# reuse programs compiled for the old one, so JAX's caches are cleared then.
-_USED: dict = {}
-
-
 def register_controller(spec: ControllerSpec) -> ControllerSpec:
-    """Add ``spec`` to the registry; a name already taken is refused (ValueError). A name that
-    was unregistered and now comes back with a different spec clears JAX's compilation caches
-    (``jax.clear_caches``), so no program compiled for the old spec is reused."""
+    """Add ``spec`` to the registry; a name already taken is refused (ValueError). The engine
+    resolves a name to its spec at the API boundary and keys its compiled programs by the spec
+    itself, so a name unregistered and registered again with another spec never reuses a program
+    compiled for the old one (nothing is cleared)."""
     if not isinstance(spec, ControllerSpec):
         raise TypeError(f"register_controller takes a ControllerSpec, got {type(spec).__name__}")
     if spec.name in CONTROLLERS:
         raise ValueError(f"a controller named {spec.name!r} is already registered; choose another name "
                          "(or unregister_controller it first)")
-    if spec.name in _USED and _USED[spec.name] is not spec:
-        jax.clear_caches()
-    CONTROLLERS[spec.name] = _USED[spec.name] = spec
+    CONTROLLERS[spec.name] = spec
     return spec
 
 
@@ -122,7 +115,10 @@ def unregister_controller(name: str) -> ControllerSpec:
     return CONTROLLERS.pop(name)
 
 
-def get_controller(name: str) -> ControllerSpec:
+def get_controller(name) -> ControllerSpec:
+    """The registered spec of ``name`` (a ``ControllerSpec`` is returned as it is)."""
+    if isinstance(name, ControllerSpec):
+        return name
     if name not in CONTROLLERS:
         raise ValueError(f"controller must be one of {sorted(CONTROLLERS)}, got {name!r}")
     return CONTROLLERS[name]
