@@ -49,6 +49,12 @@ class PaperVariant:
     observers: bool = True
     anti_windup: bool = True
 
+    @property
+    def certified(self) -> bool:
+        """Theorems 6 and 7 cover the law with both its observers and its anti-windup systems
+        (any alpha1, BS's 1 included): only then does the law carry the stability constraint."""
+        return self.observers and self.anti_windup
+
 
 VARIANTS = {
     "proposed": PaperVariant(),
@@ -138,9 +144,80 @@ def paper_init(cfg, gains: Gains, info: ControllerInfo, x0: PlantState, ref0: Re
                       chi_t=jnp.asarray(chi_t, dtype), chi_M=jnp.asarray(chi_M, dtype))
 
 
+def position_step(gains: Gains, cs: PaperState, x: PlantState, ref: RefSample, a1, a2, dt):
+    """Step 1, the position loop: the desired velocity and its finite-time filter.
+    Returns (V_t at the next sample, dV_t/dt)."""
+    P_e = x.pos_w - ref.pos                                                # Eq. (24)
+    V_d = ref.vel - gains.K_P * vsig(P_e, a1)                              # Eq. (25)
+    return ft_filter_update(cs.V_t, V_d, gains.K_Vf, a2, dt)               # Eq. (26)
+
+
+def thrust_step(gains: Gains, info: ControllerInfo, cs: PaperState, x: PlantState, dV_t, DF_hat, xi_t, a1, a2,
+                aux_eps):
+    """Step 2, the velocity loop: the thrust vector, its magnitude (with the anti-windup state)
+    and its direction. Returns (V_e, u_t,c, R_3d)."""
+    e3 = jnp.array([0.0, 0.0, 1.0], x.vel_w.dtype)
+    V_e = x.vel_w - cs.V_t                                                 # Eq. (27)
+    U_vc = -info.g * e3 + dV_t - DF_hat - gains.K_V * vsig(V_e, a2)        # Eq. (28)
+    U_vd = U_vc.at[2].set(jnp.minimum(U_vc[2], -gains.T_bar))              # Eq. (31)
+    n_U = safe_norm(U_vd)                                                  # >= T_bar by (31)
+    u_tc = (n_U + smooth_sig(xi_t, 2.0 * a1 - 1.0, aux_eps)) / info.kt0    # Eq. (29)
+    return V_e, u_tc, -U_vd / n_U                                          # R_3d, Eq. (29)
+
+
+def attitude_step(gains: Gains, cs: PaperState, x: PlantState, omega_t, a1, a2, dt):
+    """Step 3, the attitude loop against the filtered thrust direction q_t. Returns (q_e,w,
+    omega_d, omega_tf at the next sample, d omega_tf/dt)."""
+    q_e = quat.mul(quat.conj(cs.q_t), x.quat)                              # q_e = q_t^-1 (x) q
+    q_ew, q_ev = q_e[0], q_e[1:]
+    omega_ed = -gains.K_q * sign_pm(q_ew) * vsig(q_ev, a1)                 # Eq. (39)
+    omega_d = quat.rotate_inv(q_e, omega_t) + omega_ed                     # Eq. (38)
+    omega_tf_next, domega_tf = ft_filter_update(cs.omega_tf, omega_d, gains.K_omegaf, a2, dt)  # (40)
+    return q_ew, omega_d, omega_tf_next, domega_tf
+
+
+def rate_step(gains: Gains, info: ControllerInfo, cs: PaperState, x: PlantState, domega_tf, DM_hat, xi_M, a1, a2,
+              aux_eps):
+    """Step 4, the angular-rate loop. Returns (omega_e, u_M,c (3,))."""
+    omega_e = x.omega_b - cs.omega_tf                                      # Eq. (41)
+    U_Mc = (-gains.K_omega * vsig(omega_e, a2) - DM_hat + domega_tf
+            + smooth_sig(xi_M, 2.0 * a1 - 1.0, aux_eps))                   # Eq. (42)
+    return omega_e, U_Mc / info.K_omega0                                   # Eq. (42)
+
+
+def anti_windup_update(cfg, gains: Gains, cs: PaperState, U_t1, U_M1, V_e, R3d, omega_e, xi_t, xi_M, a1):
+    """The auxiliary systems in cubic coordinates (chi = xi^3 / 3), one explicit Euler step driven
+    by the saturation excesses U_t1 (Eq. 30) and U_M1 (Eq. 43). Returns (chi_t, chi_M) next."""
+    dt = cfg.dt
+    pV = norm_pow(V_e, 2.0 / a1 - 2.0)
+    f_chit = (cfg.f_chi_t_sign * pV * dot_last(V_e, R3d) * U_t1
+              + sig(jnp.abs(U_t1), 1.0 + a1))                               # Eq. (30), sign: docs/readings.md
+    dchi_t = (-gains.K_chit * sig(xi_t, a1 + 2.0) - gains.K_chitf * f_chit * xi_t
+              + sig(U_t1, a1) * xi_t * xi_t)                               # Eq. (30)
+    pw = norm_pow(omega_e, 2.0 / a1 - 2.0)
+    f_chiM = pw * omega_e * U_M1 + sig(jnp.abs(U_M1), 1.0 + a1)             # Eq. (43)
+    dchi_M = (-gains.K_chiM * sig(xi_M, a1 + 2.0) - gains.K_chiMf * f_chiM * xi_M
+              + sig(U_M1, a1) * xi_M * xi_M)                               # Eq. (43)
+    return cs.chi_t + dt * dchi_t, cs.chi_M + dt * dchi_M
+
+
+def observers_update(cfg, gains: Gains, info: ControllerInfo, cs: PaperState, x: PlantState, u):
+    """The disturbance observers (Eq. 21, 22) driven by the saturated inputs through the nominal
+    model (Eq. 14). Returns (obs_V, obs_w) next."""
+    e3 = jnp.array([0.0, 0.0, 1.0], x.vel_w.dtype)
+    U_V = -quat.rotate(x.quat, e3) * info.kt0 * u[0]                       # Eq. (14)
+    U_M = info.K_omega0 * u[1:]                                            # Eq. (14)
+    obs_V = observer_update(cs.obs_V, x.vel_w, U_V + info.g * e3, gains.K_1d, gains.K_2d, cfg.dt,
+                            cfg.sign_eps)                                  # Eq. (21)
+    obs_w = observer_update(cs.obs_w, x.omega_b, U_M, gains.K_3d, gains.K_4d, cfg.dt,
+                            cfg.sign_eps)                                  # Eq. (22)
+    return obs_V, obs_w
+
+
 def paper_step(cfg, gains: Gains, info: ControllerInfo, cs: PaperState, x: PlantState, ref: RefSample, t, *,
                variant: PaperVariant = PaperVariant()):
-    """One controller sample: the channel commands and the next controller state.
+    """One controller sample along the paper's Steps 1-4: the channel commands and the next
+    controller state.
 
     Args:
       cfg: SimConfig (static): dt, f_chi_t_sign, sign_eps, aux_eps, aux_grad_clip.
@@ -150,85 +227,33 @@ def paper_step(cfg, gains: Gains, info: ControllerInfo, cs: PaperState, x: Plant
     Returns:
       (u_c (4,) commands before saturation, next PaperState, diagnostics dict).
     """
-    use_do = variant.observers
-    use_aux = variant.anti_windup
     dt = cfg.dt
-    g = info.g
     dtype = x.vel_w.dtype
-    e3 = jnp.array([0.0, 0.0, 1.0], dtype)
     a1 = gains.alpha1 if variant.alpha1 is None else variant.alpha1
     a2, ac2, a3 = exponents(a1)
-    kt0, Kw0 = info.kt0, info.K_omega0
-    DF_hat = cs.obs_V.d_hat if use_do else jnp.zeros(3, dtype)
-    DM_hat = cs.obs_w.d_hat if use_do else jnp.zeros(3, dtype)
+    DF_hat = cs.obs_V.d_hat if variant.observers else jnp.zeros(3, dtype)
+    DM_hat = cs.obs_w.d_hat if variant.observers else jnp.zeros(3, dtype)
     if cfg.aux_grad_clip > 0:     # training only: bounded reverse-mode sensitivities (SimConfig)
         c = jnp.asarray(cfg.aux_grad_clip, dtype)
         cs = cs.replace(chi_t=clip_cotangent(cs.chi_t, c), chi_M=clip_cotangent(cs.chi_M, c))
     xi_t = aux_root(cfg, cs.chi_t)
     xi_M = aux_root(cfg, cs.chi_M)
 
-    # Step 1: position loop.
-    P_e = x.pos_w - ref.pos                                                # Eq. (24)
-    V_d = ref.vel - gains.K_P * vsig(P_e, a1)                              # Eq. (25)
-    V_t_next, dV_t = ft_filter_update(cs.V_t, V_d, gains.K_Vf, a2, dt)     # Eq. (26)
-
-    # Step 2: velocity loop, thrust magnitude and direction.
-    V_e = x.vel_w - cs.V_t                                                 # Eq. (27)
-    U_vc = -g * e3 + dV_t - DF_hat - gains.K_V * vsig(V_e, a2)             # Eq. (28)
-    U_vd = U_vc.at[2].set(jnp.minimum(U_vc[2], -gains.T_bar))              # Eq. (31)
-    n_U = safe_norm(U_vd)                                                  # >= T_bar by (31)
-    u_tc = (n_U + smooth_sig(xi_t, 2.0 * a1 - 1.0, cfg.aux_eps)) / kt0     # Eq. (29)
-    R3d = -U_vd / n_U                                                      # Eq. (29)
-
-    # Quaternion filter of the thrust direction.
+    V_t_next, dV_t = position_step(gains, cs, x, ref, a1, a2, dt)                           # Step 1
+    V_e, u_tc, R3d = thrust_step(gains, info, cs, x, dV_t, DF_hat, xi_t, a1, a2, cfg.aux_eps)  # Step 2
     omega_t, gamma = thrust_direction_rate(cs.q_t, R3d, gains.K_gamma, a3, ref.yaw_rate)  # (33)
-    q_t_next = quat_filter_update(cs.q_t, omega_t, dt)                     # Eq. (32)
-
-    # Step 3: attitude loop.
-    q_e = quat.mul(quat.conj(cs.q_t), x.quat)                              # q_e = q_t^-1 (x) q
-    q_ew, q_ev = q_e[0], q_e[1:]
-    omega_ed = -gains.K_q * sign_pm(q_ew) * vsig(q_ev, a1)                 # Eq. (39)
-    omega_d = quat.rotate_inv(q_e, omega_t) + omega_ed                     # Eq. (38)
-    omega_tf_next, domega_tf = ft_filter_update(cs.omega_tf, omega_d, gains.K_omegaf, a2, dt)  # (40)
-
-    # Step 4: angular-rate loop.
-    omega_e = x.omega_b - cs.omega_tf                                      # Eq. (41)
-    U_Mc = (-gains.K_omega * vsig(omega_e, a2) - DM_hat + domega_tf
-            + smooth_sig(xi_M, 2.0 * a1 - 1.0, cfg.aux_eps))               # Eq. (42)
-    u_Mc = U_Mc / Kw0                                                      # Eq. (42)
+    q_t_next = quat_filter_update(cs.q_t, omega_t, dt)                                      # Eq. (32)
+    q_ew, omega_d, omega_tf_next, domega_tf = attitude_step(gains, cs, x, omega_t, a1, a2, dt)  # Step 3
+    omega_e, u_Mc = rate_step(gains, info, cs, x, domega_tf, DM_hat, xi_M, a1, a2, cfg.aux_eps)  # Step 4
     u_c = jnp.concatenate([u_tc[None], u_Mc])
 
     # Saturation as the plant applies it (Eq. 10): the observers and the auxiliary systems see it.
     u = jnp.clip(u_c, info.u_min, info.u_max)
-    U_t1 = kt0 * (u[0] - u_tc)                                             # Eq. (30)
-    U_M1 = Kw0 * (u[1:] - u_Mc)                                            # Eq. (43)
-
-    # Auxiliary (anti-windup) systems in cubic coordinates.
-    if use_aux:
-        pV = norm_pow(V_e, 2.0 / a1 - 2.0)
-        f_chit = (cfg.f_chi_t_sign * pV * dot_last(V_e, R3d) * U_t1
-                  + sig(jnp.abs(U_t1), 1.0 + a1))                           # Eq. (30), sign: docs/readings.md
-        dchi_t = (-gains.K_chit * sig(xi_t, a1 + 2.0) - gains.K_chitf * f_chit * xi_t
-                  + sig(U_t1, a1) * xi_t * xi_t)                           # Eq. (30)
-        pw = norm_pow(omega_e, 2.0 / a1 - 2.0)
-        f_chiM = pw * omega_e * U_M1 + sig(jnp.abs(U_M1), 1.0 + a1)         # Eq. (43)
-        dchi_M = (-gains.K_chiM * sig(xi_M, a1 + 2.0) - gains.K_chiMf * f_chiM * xi_M
-                  + sig(U_M1, a1) * xi_M * xi_M)                           # Eq. (43)
-        chi_t_next = cs.chi_t + dt * dchi_t
-        chi_M_next = cs.chi_M + dt * dchi_M
-    else:
-        chi_t_next, chi_M_next = cs.chi_t, cs.chi_M
-
-    # Disturbance observers with the saturated inputs (Eq. 14, 21, 22).
-    if use_do:
-        U_V = -quat.rotate(x.quat, e3) * kt0 * u[0]                        # Eq. (14)
-        U_M = Kw0 * u[1:]                                                  # Eq. (14)
-        obs_V = observer_update(cs.obs_V, x.vel_w, U_V + g * e3, gains.K_1d, gains.K_2d, dt,
-                                cfg.sign_eps)                              # Eq. (21)
-        obs_w = observer_update(cs.obs_w, x.omega_b, U_M, gains.K_3d, gains.K_4d, dt,
-                                cfg.sign_eps)                              # Eq. (22)
-    else:
-        obs_V, obs_w = cs.obs_V, cs.obs_w
+    U_t1 = info.kt0 * (u[0] - u_tc)                                        # Eq. (30)
+    U_M1 = info.K_omega0 * (u[1:] - u_Mc)                                  # Eq. (43)
+    chi_t_next, chi_M_next = (anti_windup_update(cfg, gains, cs, U_t1, U_M1, V_e, R3d, omega_e, xi_t, xi_M, a1)
+                              if variant.anti_windup else (cs.chi_t, cs.chi_M))
+    obs_V, obs_w = observers_update(cfg, gains, info, cs, x, u) if variant.observers else (cs.obs_V, cs.obs_w)
 
     nxt = PaperState(obs_V=obs_V, obs_w=obs_w, V_t=V_t_next, q_t=q_t_next,
                      omega_tf=omega_tf_next, chi_t=chi_t_next, chi_M=chi_M_next)
@@ -264,5 +289,5 @@ for _name, _v in VARIANTS.items():
     register_controller(ControllerSpec(
         _name, functools.partial(paper_init, variant=_v), functools.partial(paper_step, variant=_v), Gains,
         default_gains=Gains.paper, tunable=tuple(n for n in PAPER_TUNED if n not in _UNUSED[_name]),
-        constraint=(functools.partial(stability_constraint, variant=_v) if _name in ("proposed", "bs") else None),
+        constraint=(functools.partial(stability_constraint, variant=_v) if _v.certified else None),
         description=_DESCRIPTIONS[_name]))
