@@ -10,10 +10,11 @@ from __future__ import annotations
 
 import dataclasses
 
-import numpy as np
 import jax
 import jax.numpy as jnp
+import numpy as np
 
+from .gain_transforms import Interval
 from .types import pytree, is_concrete
 
 __all__ = ["PlantParams", "NominalCoeffs", "DisturbanceParams", "Gains", "GainsJSON", "check_finite_leaves"]
@@ -305,7 +306,10 @@ class Gains(GainsJSON):
     T_bar: the vertical guard of Eq. (31), m/s^2 (docs/readings.md: 1 = k_t0 u_t,min).
     xi_t0, xi_M0 (3,): initial auxiliary states xi_t(0), xi_M(0). xi = 0 is an equilibrium of
       Eq. (30)/(43) (docs/readings.md), so the default is 0.01, which lets the anti-windup act.
+    TRANSFORMS: how a tuner moves alpha1 (the interval (2/3, 1]); every other gain is positive.
     """
+
+    TRANSFORMS = {"alpha1": Interval(2.0 / 3.0, 1.0)}
 
     alpha1: jax.Array
     K_P: jax.Array
