@@ -25,8 +25,8 @@ from experiments.common import prepare_out, setup_precision, write_json
 GROUPS = {
     "none (exact)": [],
     "commands: xi^(2 alpha1 - 1) in u_t,c and U_M,c (Eq. 29, 42)": [
-        ("smooth_sig(xi_t, 2.0 * a1 - 1.0, cfg.aux_eps)", "smooth_sig(jax.lax.stop_gradient(xi_t), 2.0 * a1 - 1.0, cfg.aux_eps)"),
-        ("smooth_sig(xi_M, 2.0 * a1 - 1.0, cfg.aux_eps)", "smooth_sig(jax.lax.stop_gradient(xi_M), 2.0 * a1 - 1.0, cfg.aux_eps)")],
+        ("smooth_sig(xi_t, 2.0 * a1 - 1.0, aux_eps)", "smooth_sig(jax.lax.stop_gradient(xi_t), 2.0 * a1 - 1.0, aux_eps)"),
+        ("smooth_sig(xi_M, 2.0 * a1 - 1.0, aux_eps)", "smooth_sig(jax.lax.stop_gradient(xi_M), 2.0 * a1 - 1.0, aux_eps)")],
     "decay: K_chi |xi|^(alpha1 + 2) (Eq. 30, 43)": [
         ("-gains.K_chit * sig(xi_t, a1 + 2.0)", "-gains.K_chit * sig(jax.lax.stop_gradient(xi_t), a1 + 2.0)"),
         ("-gains.K_chiM * sig(xi_M, a1 + 2.0)", "-gains.K_chiM * sig(jax.lax.stop_gradient(xi_M), a1 + 2.0)")],
@@ -40,15 +40,23 @@ GROUPS = {
 GROUPS["all three terms of the chi dynamics"] = sum((GROUPS[k] for k in list(GROUPS)[2:5]), [])
 
 
+# The functions of one controller step, rebuilt together so that paper_step calls the edited ones.
+STEP_FUNCTIONS = ("position_step", "thrust_step", "attitude_step", "rate_step", "anti_windup_update",
+                  "observers_update", "paper_step")
+
+
 def variant_step(paper, edits):
-    """paper_step rebuilt with the textual edits applied (each must occur exactly once)."""
-    src = inspect.getsource(paper.paper_step)
+    """paper_step rebuilt with the textual edits applied to the step's functions (each edit must
+    occur exactly once among them)."""
+    srcs = {f: inspect.getsource(getattr(paper, f)) for f in STEP_FUNCTIONS}
     for old, new in edits:
-        if src.count(old) != 1:
-            raise RuntimeError(f"the controller's source changed: {old!r} found {src.count(old)} times")
-        src = src.replace(old, new)
+        hits = [f for f in srcs if old in srcs[f]]
+        if len(hits) != 1 or srcs[hits[0]].count(old) != 1:
+            raise RuntimeError(f"the controller's source changed: {old!r} found in {hits}")
+        srcs[hits[0]] = srcs[hits[0]].replace(old, new)
     ns = dict(paper.__dict__)
-    exec(compile(src, paper.__file__, "exec"), ns)
+    for f in STEP_FUNCTIONS:
+        exec(compile(srcs[f], paper.__file__, "exec"), ns)
     return ns["paper_step"]
 
 
@@ -81,13 +89,13 @@ def main(argv=None):
     rows = []
     for i, (label, edits) in enumerate(GROUPS.items()):
         name = f"overflow_ablation_{i}"         # one name per variant: its own compiled program
-        spec = ftcjax.ControllerSpec(name, base.init, functools.partial(variant_step(paper, edits),
-                                                                       variant=paper.PaperVariant()),
+        variant = paper.PaperVariant(sign_eps=0.05)
+        spec = ftcjax.ControllerSpec(name, functools.partial(paper.paper_init, variant=variant),
+                                     functools.partial(variant_step(paper, edits), variant=variant),
                                      ftcjax.Gains, default_gains=ftcjax.Gains.paper, tunable=base.tunable)
         ftcjax.register_controller(spec)
         try:
-            cfg = ftcjax.SimConfig(dt=args.dt, duration=args.horizon, log_every=50, remat=True, sign_eps=0.05,
-                                   controller=name)
+            cfg = ftcjax.SimConfig(dt=args.dt, duration=args.horizon, log_every=50, remat=True, controller=name)
             t0 = time.time()
             v, gr = jax.jit(jax.value_and_grad(lambda th: batch_loss(cfg, par.to_gains(th), scs)[0]))(par.to_theta(g0))
             rows.append(dict(cut=label, loss=float(v), grad_norm=float(jnp.linalg.norm(gr)),

@@ -10,8 +10,8 @@ Quick use::
 
 from . import controllers, devices, faults, metrics, numerics, quaternion, sampling, sensors, stability, sweep, turbulence
 from .controllers import (BASELINES, CONTROLLERS, APMGains, ControllerInfo, ControllerSpec, OpenLoopGains,
-                          PaperState, PX4Gains, SE3Gains, exponents, get_controller, register_controller,
-                          unregister_controller)
+                          PaperState, PaperVariant, PX4Gains, SE3Gains, exponents, get_controller,
+                          paper_controller, register_controller, unregister_controller)
 from .model import hover_state, plant_derivative
 from .params import DisturbanceParams, Gains, NominalCoeffs, PlantParams
 from .faults import FaultParams
@@ -35,5 +35,5 @@ __all__ = [
     "integrate", "metrics", "numerics", "plant_derivative", "quaternion", "ref_eval", "ref_position",
     "register_controller", "resolve_micro_batch", "rollout", "rollout_batch", "sample_mesh", "sampling", "shard_samples", "stability",
     "stack", "sweep", "turbulence",
-    "tree_cast",
+    "tree_cast", "paper_controller", "PaperVariant",
 ]

@@ -38,6 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import metrics as M
+from .controllers.registry import controller_label
 from .sampling import PARAM_NAMES, ScenarioRanges, sample_scenarios
 from .simulate import resolve_micro_batch, rollout_batch, validate_config
 from .types import SimConfig
@@ -165,7 +166,9 @@ def settings_key(cfg, gains, seed, base, ranges, chunk, settle_tol, t_from, micr
     """A hash of everything that determines a sweep's per-sample results (the simulation
     settings, the gains, the sample stream and the chunking)."""
     h = hashlib.sha256()
-    h.update(json.dumps(dict(cfg=dataclasses.asdict(cfg), seed=int(seed), ranges=dataclasses.asdict(ranges),
+    cfg_d = {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg)}
+    cfg_d.update(controller=controller_label(cfg.controller), integrator=str(getattr(cfg.integrator, "name", cfg.integrator)))
+    h.update(json.dumps(dict(cfg=cfg_d, seed=int(seed), ranges=dataclasses.asdict(ranges),
                              chunk=int(chunk), settle_tol=float(settle_tol), t_from=t_from,
                              micro_batch=micro_batch), sort_keys=True, default=str).encode())
     _digest(h, gains)
@@ -223,7 +226,7 @@ def _assemble(parts, cfg, gains, n, seed, chunk, success_tol, settle_tol, ranges
     done = int(metrics["rmse"].size)
     info = dict(n=n, n_done=done, complete=complete, resumed_chunks=resumed, seed=seed, chunk=chunk,
                 micro_batch=micro_batch,
-                controller=cfg.controller, dt=cfg.dt, duration=cfg.duration, log_every=cfg.log_every,
+                controller=controller_label(cfg.controller), dt=cfg.dt, duration=cfg.duration, log_every=cfg.log_every,
                 integrator=cfg.integrator, success_tol=success_tol, settle_tol=settle_tol,
                 dtype=str(jnp.asarray(jax.tree_util.tree_leaves(gains)[0]).dtype), wall_s=wall,
                 samples_per_s=done / max(wall, 1e-9), sample_steps_per_s=done * cfg.n_steps / max(wall, 1e-9),

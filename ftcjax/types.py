@@ -116,22 +116,14 @@ class SimConfig:
     dt: controller sample time and plant integration step, s (zero-order hold on the inputs).
     duration: simulated time, s; must be a multiple of dt.
     controller: controller name (``ftcjax.CONTROLLERS``): ``proposed``, ``bs``, ``no_do``,
-      ``no_aux`` (the paper's law and its variants), ``open_loop``, and the baselines.
+      ``no_aux`` (the paper's law and its variants), ``open_loop``, and the baselines; or a
+      ``ControllerSpec`` (e.g. ``paper_controller("proposed", sign_eps=0.05)``: the paper law's
+      own options, its training surrogates among them, live in its spec).
     integrator: the plant's fixed-step scheme: ``rk4`` (default), ``heun`` (2nd order, 2
       evaluations) or ``euler`` (docs/performance.md has their errors on the paper's cases).
     log_every: record every this many steps (the Log has duration/(dt log_every) + 1 rows).
     com_model: CoM-offset moment, ``literal`` (Eq. 67 as printed, docs/readings.md), ``physical`` or ``none``.
     motor_clip: clip motor throttles to [0, 1] (not in the paper).
-    f_chi_t_sign: sign of the cross term of f_chi_t in Eq. (30): +1 printed (default), -1
-      proof-consistent.
-    sign_eps: smooth surrogate of the observers' sign (Eq. 21-22) for training: 0 = exact.
-    aux_eps: smooth surrogate of the anti-windup states' cube root for training (xi solves
-      xi^3 + aux_eps^2 xi = 3 chi instead of xi = cbrt(3 chi), Eq. 30/43): 0 = exact. The exact
-      root has slope 1/xi^2 at xi ~ 0, which makes long-horizon reverse-mode gradients overflow.
-    aux_grad_clip: for training, clip the reverse-mode cotangent of the auxiliary states chi_t,
-      chi_M to [-c, c] at every step (0 = off; values are unchanged). Their dynamics are not
-      Lipschitz at xi = 0 (d chi_{k+1}/d chi_k ~ 1 + 2 dt |U|^alpha1 / xi when an input
-      saturates while xi ~ 0), so unclipped gradients over long horizons overflow.
     diverge_pos_error, diverge_speed, diverge_rate: a sample whose |P - P_d| (m), |V| (m/s) or
       |omega| (rad/s) exceeds these, or whose state is not finite, is flagged diverged and frozen.
     remat: wrap each logged block in ``jax.checkpoint`` (bounded memory for reverse-mode
@@ -145,10 +137,6 @@ class SimConfig:
     log_every: int = 20
     com_model: str = "literal"
     motor_clip: bool = False
-    f_chi_t_sign: int = 1
-    sign_eps: float = 0.0
-    aux_eps: float = 0.0
-    aux_grad_clip: float = 0.0
     diverge_pos_error: float = 100.0
     diverge_speed: float = 100.0
     diverge_rate: float = 500.0

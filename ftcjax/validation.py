@@ -56,14 +56,6 @@ def validate_config(cfg: SimConfig) -> SimConfig:
                          f"got {cfg.controller!r}")
     if cfg.com_model not in COM_MODELS:
         raise ValueError(f"SimConfig.com_model must be one of {COM_MODELS}, got {cfg.com_model!r}")
-    if cfg.f_chi_t_sign not in (1, -1):
-        raise ValueError(f"SimConfig.f_chi_t_sign must be +1 or -1, got {cfg.f_chi_t_sign!r}")
-    for name in ("sign_eps", "aux_eps"):
-        v = getattr(cfg, name)
-        if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
-            raise ValueError(f"SimConfig.{name} must be a finite number >= 0 (0 = exact), got {v!r}")
-    if not (isinstance(cfg.aux_grad_clip, (int, float)) and cfg.aux_grad_clip >= 0):
-        raise ValueError(f"SimConfig.aux_grad_clip must be a number >= 0 (0 = off), got {cfg.aux_grad_clip!r}")
     for name in ("diverge_pos_error", "diverge_speed", "diverge_rate"):
         if not getattr(cfg, name) > 0:
             raise ValueError(f"SimConfig.{name} must be > 0, got {getattr(cfg, name)!r}")

@@ -12,7 +12,8 @@ DT, T = 1e-3, 2.0
 def _pair(case, variant, sign_eps, duration=T):
     sc = getattr(ftcjax.Scenario, case)()
     scs = ftcjax.stack([sc, sc.replace(x0=sc.x0.replace(pos_w=jnp.asarray([0.3, -0.2, 0.1])))])
-    cfg = ftcjax.SimConfig(dt=DT, duration=duration, log_every=10, controller=variant, sign_eps=sign_eps)
+    cfg = ftcjax.SimConfig(dt=DT, duration=duration, log_every=10,
+                           controller=ftcjax.paper_controller(variant, sign_eps=sign_eps))
     lj = ftcjax.rollout_batch(cfg, ftcjax.Gains.paper(), scs)
     ln = NumpyClosedLoop.from_ftcjax(scs, ftcjax.Gains.paper(), variant, sign_eps=sign_eps).run(
         x0_from_ftcjax(scs), DT, cfg.n_steps, 10)

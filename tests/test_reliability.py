@@ -135,7 +135,8 @@ def test_initial_state_gradient_on_the_smooth_sign():
     batch = ftcjax.stack([sc])
 
     def loss(p):
-        cfg = ftcjax.SimConfig(dt=2e-3, duration=0.5, log_every=25, sign_eps=0.05, aux_eps=0.01, remat=True)
+        cfg = ftcjax.SimConfig(dt=2e-3, duration=0.5, log_every=25, remat=True,
+                               controller=ftcjax.paper_controller("proposed", sign_eps=0.05, aux_eps=0.01))
         b = batch.replace(x0=batch.x0.replace(pos_w=batch.x0.pos_w + p))
         return batch_loss(cfg, ftcjax.Gains.paper(), b)[0]
 

@@ -118,11 +118,32 @@ def test_mixed_dtypes_rejected():
     (dict(duration=1.00037), "multiple of dt"), (dict(integrator="rk45"), "integrator"),
     (dict(controller="lqr"), "controller"), (dict(log_every=0), "log_every"),
     (dict(log_every=7), "log_every"), (dict(com_model="x"), "com_model"),
-    (dict(f_chi_t_sign=0), "f_chi_t_sign"),
 ])
 def test_bad_config(kw, match):
     with pytest.raises(ValueError, match=match):
         ftcjax.rollout(CFG.replace(**kw), ftcjax.Gains.paper(), ftcjax.Scenario.case1())
+
+
+@pytest.mark.parametrize("kw,match", [(dict(f_chi_t_sign=0), "f_chi_t_sign"), (dict(sign_eps=-1.0), "sign_eps"),
+                                      (dict(aux_eps=float("nan")), "aux_eps"), (dict(nope=1), "unknown options")])
+def test_bad_paper_options(kw, match):
+    """The paper law's options live in its spec (paper_controller), checked there by name."""
+    with pytest.raises(ValueError, match=match):
+        ftcjax.paper_controller("proposed", **kw)
+
+
+def test_paper_options_are_bound_into_one_spec():
+    """The same options give the same spec object (one compiled program), no options the
+    registered one; a rollout with a spec equals the rollout with its name when the options are
+    the defaults, bitwise."""
+    a = ftcjax.paper_controller("bs", sign_eps=0.05)
+    assert a is ftcjax.paper_controller("bs", sign_eps=0.05) and a.options.sign_eps == 0.05
+    assert ftcjax.paper_controller("no_do") is ftcjax.get_controller("no_do")
+    sc = ftcjax.Scenario.case1()
+    cfg = CFG.replace(duration=0.2)
+    x = ftcjax.rollout(cfg, ftcjax.Gains.paper(), sc)
+    y = ftcjax.rollout(cfg.replace(controller=ftcjax.paper_controller("proposed")), ftcjax.Gains.paper(), sc)
+    np.testing.assert_array_equal(np.asarray(x.state.pos_w), np.asarray(y.state.pos_w))
 
 
 @pytest.mark.parametrize("change,match", [

@@ -5,7 +5,8 @@
     state = init(tuner, gains0, batch)         # restores an infeasible start, then jits
     state, info = step(state, batch)           # jitted; info is a StepInfo (NamedTuple)
 
-``Tuner`` is static (hashable): the controller, the training ``SimConfig``, the ``Objective``
+``Tuner`` is static (hashable): the controller, the training ``SimConfig`` and ``surrogate`` (the
+controller's own training options, applied through ``ControllerSpec.configure``), the ``Objective``
 (``tuning.objective``: mean or CVaR, crashes counted), the gradient ``estimator``
 (``tuning.estimators``: per-sample reverse or forward mode with the robust clip, or antithetic
 ES), any optax ``optimizer``, the stability ``Constraint`` (the controller's declared constraint
@@ -51,9 +52,13 @@ from .projection import project, projected, restore
 
 __all__ = ["Tuner", "Constraint", "Descent", "TuneState", "StepInfo", "adam", "init", "step", "gains_of",
            "parametrization", "stability_constraint", "sample_costs", "loss_fn", "state_template", "Bound",
-           "TRAIN_SIM"]
+           "TRAIN_SIM", "TRAIN_SURROGATE"]
 
-TRAIN_SIM = ftcjax.SimConfig(dt=2e-3, duration=20.0, log_every=50, sign_eps=0.05, aux_eps=0.01)
+TRAIN_SIM = ftcjax.SimConfig(dt=2e-3, duration=20.0, log_every=50)
+# The training surrogates of the paper's law (its observers' sign and its anti-windup cube root,
+# ``ftcjax.PaperVariant``), applied through a controller's ``ControllerSpec.configure``; a
+# controller without options is trained exactly.
+TRAIN_SURROGATE = (("sign_eps", 0.05), ("aux_eps", 0.01))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -104,7 +109,9 @@ def adam(lr: float = 0.08, clip: float = 1.0) -> optax.GradientTransformation:
 class Tuner:
     """Everything one tuning step depends on (static under jit; see the module docstring).
     ``sim``: the training simulation (its ``controller`` and ``remat`` fields are set from
-    ``controller`` and the estimator). ``constraint``: applied when the controller declares one
+    ``controller`` and the estimator). ``surrogate``: (name, value) pairs of the controller's own
+    options for training (the paper law's smooth sign and cube root), applied through its
+    ``ControllerSpec.configure``; ignored for a controller without options. ``constraint``: applied when the controller declares one
     (None: unconstrained); a controller without one is tuned unconstrained."""
 
     controller: Union[str, ControllerSpec] = "proposed"
@@ -114,15 +121,21 @@ class Tuner:
     optimizer: optax.GradientTransformation = dataclasses.field(default_factory=adam)
     constraint: Optional[Constraint] = Constraint()
     descent: Descent = Descent()
-    # The spec ``controller`` names, resolved at construction: part of the tuner's hash, so a
-    # name registered again with another spec gets its own compiled step.
+    surrogate: tuple = TRAIN_SURROGATE
+    # The spec ``controller`` names, with the surrogate applied, resolved at construction: part
+    # of the tuner's hash, so a name registered again with another spec gets its own step.
     resolved_spec: Optional[ControllerSpec] = dataclasses.field(default=None, repr=False)
 
     def __post_init__(self):
         if not (isinstance(self.controller, ControllerSpec) or self.controller in ftcjax.CONTROLLERS):
             raise ValueError(f"Tuner.controller must be one of {sorted(ftcjax.CONTROLLERS)} or a ControllerSpec, "
                              f"got {self.controller!r}")
-        object.__setattr__(self, "resolved_spec", ftcjax.get_controller(self.controller))
+        object.__setattr__(self, "surrogate", tuple((str(k), float(v)) for k, v in dict(self.surrogate).items()))
+        spec = ftcjax.get_controller(self.controller)
+        opts = {k: v for k, v in self.surrogate}
+        if spec.configure is not None and opts:
+            spec = spec.configure(**opts)
+        object.__setattr__(self, "resolved_spec", spec)
         for name, cls in (("sim", ftcjax.SimConfig), ("objective", Objective), ("descent", Descent)):
             if not isinstance(getattr(self, name), cls):
                 raise TypeError(f"Tuner.{name} must be a {cls.__name__}, got {type(getattr(self, name)).__name__}")
@@ -137,6 +150,7 @@ class Tuner:
 
     @property
     def spec(self):
+        """The controller as trained (with the surrogate)."""
         return self.resolved_spec
 
     @property

@@ -95,9 +95,11 @@ def main(argv=None):
 
     def cfg_for(T):
         try:
-            return validate_config(ftcjax.SimConfig(
-                dt=args.dt, duration=T, log_every=args.log_every, controller=args.controller, remat=True,
-                sign_eps=args.sign_eps, aux_eps=args.aux_eps, aux_grad_clip=args.aux_grad_clip))
+            spec = ftcjax.get_controller(args.controller)
+            if spec.configure is not None:               # the controller's own training surrogates
+                spec = spec.configure(sign_eps=args.sign_eps, aux_eps=args.aux_eps, aux_grad_clip=args.aux_grad_clip)
+            return validate_config(ftcjax.SimConfig(dt=args.dt, duration=T, log_every=args.log_every,
+                                                    controller=spec, remat=True))
         except ValueError as e:
             p.error(str(e))
 

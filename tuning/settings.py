@@ -36,7 +36,7 @@ class TuneSettings:
     duration, dt, log_every: the training simulation; val_dt: the validation step (the exact
       controller, no surrogate).
     sign_eps, aux_eps: the smooth training surrogates of the observers' sign and of the
-      anti-windup cube root (``SimConfig``); aux_grad_clip: opt-in cotangent clip (0: off).
+      anti-windup cube root (``ftcjax.PaperVariant``, the paper's law only); aux_grad_clip: opt-in cotangent clip (0: off).
     cvar: optimise CVaR at this level (e.g. 0.9) instead of the mean; w_sat, w_effort: loss weights;
       crash_weight: a crashed flight costs crash_weight x D^2 T (``tuning.objective``).
     bounds, state: bound set (``near_hover``, ``band20``, ``full_envelope``) and anti-windup state
@@ -133,11 +133,11 @@ class TuneSettings:
         from .core import Constraint, Descent, Tuner, adam
         from .estimators import Antithetic, PerSample
         from .objective import Objective
-        sim = ftcjax.SimConfig(dt=self.dt, duration=self.duration, log_every=self.log_every, sign_eps=self.sign_eps,
-                               aux_eps=self.aux_eps, aux_grad_clip=self.aux_grad_clip)
+        sim = ftcjax.SimConfig(dt=self.dt, duration=self.duration, log_every=self.log_every)
+        surrogate = (("sign_eps", self.sign_eps), ("aux_eps", self.aux_eps), ("aux_grad_clip", self.aux_grad_clip))
         est = (Antithetic(self.population, self.es_sigma) if self.method == "es"
                else PerSample(self.grad_mode, self.sample_clip))
-        return Tuner(controller=self.controller, sim=sim,
+        return Tuner(controller=self.controller, sim=sim, surrogate=surrogate,
                      objective=Objective(self.w_sat, self.w_effort, self.cvar, self.crash_weight), estimator=est,
                      optimizer=adam(self.lr, self.clip),
                      constraint=Constraint(self.bounds, self.state, self.margin_floor, self.projection_iters),

@@ -13,7 +13,7 @@ and one ``register_controller(ControllerSpec(...))`` call (README, "Adding a con
 
 from .registry import CONTROLLERS, ControllerInfo, ControllerSpec, get_controller, register_controller, unregister_controller
 from . import paper, open_loop, apm, px4, se3, cascade  # noqa: E402,F401  (registration)
-from .paper import PAPER_TUNED, PAPER_VARIANTS, PaperState, PaperVariant, exponents
+from .paper import PAPER_TUNED, PAPER_VARIANTS, PaperState, PaperVariant, exponents, paper_controller
 from .open_loop import OpenLoopGains
 from .apm import APMGains
 from .px4 import PX4Gains
@@ -23,5 +23,6 @@ BASELINES = ("apm", "px4", "se3")
 
 __all__ = ["CONTROLLERS", "ControllerInfo", "ControllerSpec", "get_controller", "register_controller",
            "unregister_controller", "PAPER_TUNED", "PAPER_VARIANTS", "PaperState", "PaperVariant", "exponents",
+           "paper_controller",
            "OpenLoopGains", "APMGains", "PX4Gains", "SE3Gains", "BASELINES", "paper", "open_loop", "apm", "px4",
            "se3", "cascade"]

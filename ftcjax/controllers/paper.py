@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 from typing import Optional
 
 import jax
@@ -41,19 +42,47 @@ __all__ = ["PaperState", "PaperVariant", "VARIANTS", "exponents", "paper_init", 
 
 @dataclasses.dataclass(frozen=True)
 class PaperVariant:
-    """Static switches of the paper's law. alpha1: a fixed exponent (1.0 for BS) or None (the
-    gains' alpha1); observers: use the disturbance observers (Eq. 21-22); anti_windup: use the
-    auxiliary systems (Eq. 30, 43)."""
+    """Static switches of the paper's law, bound into its ``ControllerSpec`` (never in
+    ``SimConfig``).
+
+    alpha1: a fixed exponent (1.0 for BS) or None (the gains' alpha1); observers: use the
+    disturbance observers (Eq. 21-22); anti_windup: use the auxiliary systems (Eq. 30, 43).
+    f_chi_t_sign: sign of the cross term of f_chi_t in Eq. (30): +1 printed (default), -1
+      proof-consistent (docs/readings.md).
+    sign_eps: smooth surrogate of the observers' sign (Eq. 21-22) for training: 0 = exact.
+    aux_eps: smooth surrogate of the anti-windup states' cube root for training (xi solves
+      xi^3 + aux_eps^2 xi = 3 chi instead of xi = cbrt(3 chi), Eq. 30/43): 0 = exact. The exact
+      root has slope 1/xi^2 at xi ~ 0, which makes long-horizon reverse-mode gradients overflow.
+    aux_grad_clip: for training, clip the reverse-mode cotangent of the auxiliary states chi_t,
+      chi_M to [-c, c] at every step (0 = off; values are unchanged). Their dynamics are not
+      Lipschitz at xi = 0, so unclipped gradients over long horizons can overflow.
+    ``paper_controller(name, **options)`` gives a variant's spec with other options."""
 
     alpha1: Optional[float] = None
     observers: bool = True
     anti_windup: bool = True
+    f_chi_t_sign: int = 1
+    sign_eps: float = 0.0
+    aux_eps: float = 0.0
+    aux_grad_clip: float = 0.0
+
+    def __post_init__(self):
+        if self.f_chi_t_sign not in (1, -1):
+            raise ValueError(f"f_chi_t_sign must be +1 or -1, got {self.f_chi_t_sign!r}")
+        for name in ("sign_eps", "aux_eps", "aux_grad_clip"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be a finite number >= 0 (0 = {'off' if name == 'aux_grad_clip' else 'exact'}), "
+                                 f"got {v!r}")
 
     @property
     def certified(self) -> bool:
         """Theorems 6 and 7 cover the law with both its observers and its anti-windup systems
         (any alpha1, BS's 1 included): only then does the law carry the stability constraint."""
         return self.observers and self.anti_windup
+
+
+OPTIONS = ("f_chi_t_sign", "sign_eps", "aux_eps", "aux_grad_clip")
 
 
 VARIANTS = {
@@ -113,21 +142,21 @@ def _safe_cbrt_jvp(primals, tangents):
     return y, jnp.where(big, dx / (3.0 * safe_y * safe_y), jnp.zeros_like(dx))
 
 
-def aux_root(cfg, chi):
+def aux_root(variant, chi):
     """xi from the cubic coordinate chi (Eq. 30, 43): ``cbrt(3 chi)`` (``safe_cbrt``), or with
-    ``cfg.aux_eps > 0`` the training surrogate: the root of xi^3 + eps^2 xi = 3 chi
+    ``variant.aux_eps > 0`` the training surrogate: the root of xi^3 + eps^2 xi = 3 chi
     (``numerics.smooth_cbrt``), whose slope d xi/d chi <= 3/eps^2 is bounded where cbrt's
     1/xi^2 is not. With the surrogate the commands' xi^(2 alpha1 - 1) (Eq. 29, 42) is smoothed
     too (``numerics.smooth_sig``): the composition chi -> sig(cbrt(3 chi), 2 alpha1 - 1) has slope
     ~|chi|^((2 alpha1 - 4)/3), the term that made long-horizon gradients overflow (docs/tuning.md)."""
-    if cfg.aux_eps > 0:
-        return smooth_cbrt(3.0 * chi, cfg.aux_eps)
+    if variant.aux_eps > 0:
+        return smooth_cbrt(3.0 * chi, variant.aux_eps)
     return safe_cbrt(3.0 * chi)
 
 
-def aux_chi(cfg, xi):
+def aux_chi(variant, xi):
     """The inverse of ``aux_root``: chi = (xi^3 + eps^2 xi)/3 (eps = 0: xi^3/3)."""
-    return (xi ** 3 + cfg.aux_eps ** 2 * xi) / 3.0
+    return (xi ** 3 + variant.aux_eps ** 2 * xi) / 3.0
 
 
 def paper_init(cfg, gains: Gains, info: ControllerInfo, x0: PlantState, ref0: RefSample, *,
@@ -137,8 +166,8 @@ def paper_init(cfg, gains: Gains, info: ControllerInfo, x0: PlantState, ref0: Re
     disturbance estimates, and xi(0) = ``gains.xi_t0``, ``gains.xi_M0`` (0 without anti-windup)."""
     dtype = x0.vel_w.dtype
     aux = variant.anti_windup
-    chi_t = aux_chi(cfg, gains.xi_t0) if aux else jnp.zeros((), dtype)
-    chi_M = aux_chi(cfg, gains.xi_M0) if aux else jnp.zeros(3, dtype)
+    chi_t = aux_chi(variant, gains.xi_t0) if aux else jnp.zeros((), dtype)
+    chi_M = aux_chi(variant, gains.xi_M0) if aux else jnp.zeros(3, dtype)
     return PaperState(obs_V=observer_init(x0.vel_w), obs_w=observer_init(x0.omega_b),
                       V_t=x0.vel_w, q_t=x0.quat, omega_tf=jnp.zeros_like(x0.omega_b),
                       chi_t=jnp.asarray(chi_t, dtype), chi_M=jnp.asarray(chi_M, dtype))
@@ -185,12 +214,13 @@ def rate_step(gains: Gains, info: ControllerInfo, cs: PaperState, x: PlantState,
     return omega_e, U_Mc / info.K_omega0                                   # Eq. (42)
 
 
-def anti_windup_update(cfg, gains: Gains, cs: PaperState, U_t1, U_M1, V_e, R3d, omega_e, xi_t, xi_M, a1):
+def anti_windup_update(cfg, variant: PaperVariant, gains: Gains, cs: PaperState, U_t1, U_M1, V_e, R3d, omega_e,
+                       xi_t, xi_M, a1):
     """The auxiliary systems in cubic coordinates (chi = xi^3 / 3), one explicit Euler step driven
     by the saturation excesses U_t1 (Eq. 30) and U_M1 (Eq. 43). Returns (chi_t, chi_M) next."""
     dt = cfg.dt
     pV = norm_pow(V_e, 2.0 / a1 - 2.0)
-    f_chit = (cfg.f_chi_t_sign * pV * dot_last(V_e, R3d) * U_t1
+    f_chit = (variant.f_chi_t_sign * pV * dot_last(V_e, R3d) * U_t1
               + sig(jnp.abs(U_t1), 1.0 + a1))                               # Eq. (30), sign: docs/readings.md
     dchi_t = (-gains.K_chit * sig(xi_t, a1 + 2.0) - gains.K_chitf * f_chit * xi_t
               + sig(U_t1, a1) * xi_t * xi_t)                               # Eq. (30)
@@ -201,16 +231,17 @@ def anti_windup_update(cfg, gains: Gains, cs: PaperState, U_t1, U_M1, V_e, R3d, 
     return cs.chi_t + dt * dchi_t, cs.chi_M + dt * dchi_M
 
 
-def observers_update(cfg, gains: Gains, info: ControllerInfo, cs: PaperState, x: PlantState, u):
+def observers_update(cfg, variant: PaperVariant, gains: Gains, info: ControllerInfo, cs: PaperState, x: PlantState,
+                     u):
     """The disturbance observers (Eq. 21, 22) driven by the saturated inputs through the nominal
     model (Eq. 14). Returns (obs_V, obs_w) next."""
     e3 = jnp.array([0.0, 0.0, 1.0], x.vel_w.dtype)
     U_V = -quat.rotate(x.quat, e3) * info.kt0 * u[0]                       # Eq. (14)
     U_M = info.K_omega0 * u[1:]                                            # Eq. (14)
     obs_V = observer_update(cs.obs_V, x.vel_w, U_V + info.g * e3, gains.K_1d, gains.K_2d, cfg.dt,
-                            cfg.sign_eps)                                  # Eq. (21)
+                            variant.sign_eps)                              # Eq. (21)
     obs_w = observer_update(cs.obs_w, x.omega_b, U_M, gains.K_3d, gains.K_4d, cfg.dt,
-                            cfg.sign_eps)                                  # Eq. (22)
+                            variant.sign_eps)                              # Eq. (22)
     return obs_V, obs_w
 
 
@@ -220,10 +251,10 @@ def paper_step(cfg, gains: Gains, info: ControllerInfo, cs: PaperState, x: Plant
     controller state.
 
     Args:
-      cfg: SimConfig (static): dt, f_chi_t_sign, sign_eps, aux_eps, aux_grad_clip.
+      cfg: SimConfig (static): dt.
       gains: Gains.  info: what the controller knows (nominal coefficients, limits, gravity).
       cs: controller state.  x: measured plant state.  ref: reference sample.  t: time (unused).
-      variant: static PaperVariant.
+      variant: static PaperVariant (the law's switches and its training options).
     Returns:
       (u_c (4,) commands before saturation, next PaperState, diagnostics dict).
     """
@@ -233,27 +264,29 @@ def paper_step(cfg, gains: Gains, info: ControllerInfo, cs: PaperState, x: Plant
     a2, ac2, a3 = exponents(a1)
     DF_hat = cs.obs_V.d_hat if variant.observers else jnp.zeros(3, dtype)
     DM_hat = cs.obs_w.d_hat if variant.observers else jnp.zeros(3, dtype)
-    if cfg.aux_grad_clip > 0:     # training only: bounded reverse-mode sensitivities (SimConfig)
-        c = jnp.asarray(cfg.aux_grad_clip, dtype)
+    if variant.aux_grad_clip > 0:     # training only: bounded reverse-mode sensitivities
+        c = jnp.asarray(variant.aux_grad_clip, dtype)
         cs = cs.replace(chi_t=clip_cotangent(cs.chi_t, c), chi_M=clip_cotangent(cs.chi_M, c))
-    xi_t = aux_root(cfg, cs.chi_t)
-    xi_M = aux_root(cfg, cs.chi_M)
+    xi_t = aux_root(variant, cs.chi_t)
+    xi_M = aux_root(variant, cs.chi_M)
 
     V_t_next, dV_t = position_step(gains, cs, x, ref, a1, a2, dt)                           # Step 1
-    V_e, u_tc, R3d = thrust_step(gains, info, cs, x, dV_t, DF_hat, xi_t, a1, a2, cfg.aux_eps)  # Step 2
+    V_e, u_tc, R3d = thrust_step(gains, info, cs, x, dV_t, DF_hat, xi_t, a1, a2, variant.aux_eps)  # Step 2
     omega_t, gamma = thrust_direction_rate(cs.q_t, R3d, gains.K_gamma, a3, ref.yaw_rate)  # (33)
     q_t_next = quat_filter_update(cs.q_t, omega_t, dt)                                      # Eq. (32)
     q_ew, omega_d, omega_tf_next, domega_tf = attitude_step(gains, cs, x, omega_t, a1, a2, dt)  # Step 3
-    omega_e, u_Mc = rate_step(gains, info, cs, x, domega_tf, DM_hat, xi_M, a1, a2, cfg.aux_eps)  # Step 4
+    omega_e, u_Mc = rate_step(gains, info, cs, x, domega_tf, DM_hat, xi_M, a1, a2, variant.aux_eps)  # Step 4
     u_c = jnp.concatenate([u_tc[None], u_Mc])
 
     # Saturation as the plant applies it (Eq. 10): the observers and the auxiliary systems see it.
     u = jnp.clip(u_c, info.u_min, info.u_max)
     U_t1 = info.kt0 * (u[0] - u_tc)                                        # Eq. (30)
     U_M1 = info.K_omega0 * (u[1:] - u_Mc)                                  # Eq. (43)
-    chi_t_next, chi_M_next = (anti_windup_update(cfg, gains, cs, U_t1, U_M1, V_e, R3d, omega_e, xi_t, xi_M, a1)
+    chi_t_next, chi_M_next = (anti_windup_update(cfg, variant, gains, cs, U_t1, U_M1, V_e, R3d, omega_e, xi_t, xi_M,
+                                                 a1)
                               if variant.anti_windup else (cs.chi_t, cs.chi_M))
-    obs_V, obs_w = observers_update(cfg, gains, info, cs, x, u) if variant.observers else (cs.obs_V, cs.obs_w)
+    obs_V, obs_w = (observers_update(cfg, variant, gains, info, cs, x, u) if variant.observers
+                    else (cs.obs_V, cs.obs_w))
 
     nxt = PaperState(obs_V=obs_V, obs_w=obs_w, V_t=V_t_next, q_t=q_t_next,
                      omega_tf=omega_tf_next, chi_t=chi_t_next, chi_M=chi_M_next)
@@ -285,9 +318,36 @@ _DESCRIPTIONS = {
 }
 _UNUSED = {"proposed": (), "bs": ("alpha1",), "no_do": ("K_1d", "K_2d", "K_3d", "K_4d"),
            "no_aux": ("K_chit", "K_chitf", "K_chiM", "K_chiMf")}
+def _spec(name: str, variant: PaperVariant) -> ControllerSpec:
+    return ControllerSpec(
+        name, functools.partial(paper_init, variant=variant), functools.partial(paper_step, variant=variant), Gains,
+        default_gains=Gains.paper, tunable=tuple(n for n in PAPER_TUNED if n not in _UNUSED[name]),
+        constraint=(functools.partial(stability_constraint, variant=variant) if variant.certified else None),
+        description=_DESCRIPTIONS[name], options=variant,
+        configure=functools.partial(paper_controller, name))
+
+
+@functools.lru_cache(maxsize=None)
+def _configured(name: str, variant: PaperVariant) -> ControllerSpec:
+    return _spec(name, variant)
+
+
+def paper_controller(name: str = "proposed", **options) -> ControllerSpec:
+    """The spec of one of the paper's variants (``VARIANTS``) with the given options
+    (``PaperVariant``'s ``f_chi_t_sign``, ``sign_eps``, ``aux_eps``, ``aux_grad_clip``), e.g.
+    ``SimConfig(controller=paper_controller("proposed", sign_eps=0.05))``. The same options give
+    the same object (one compiled program); no options give the registered spec."""
+    if name not in VARIANTS:
+        raise ValueError(f"paper_controller: name must be one of {PAPER_VARIANTS}, got {name!r}")
+    bad = sorted(set(options) - set(OPTIONS))
+    if bad:
+        raise ValueError(f"paper_controller: unknown options {bad}; valid: {list(OPTIONS)}")
+    variant = dataclasses.replace(VARIANTS[name], **options)
+    if variant == VARIANTS[name] and name in _REGISTERED:
+        return _REGISTERED[name]
+    return _configured(name, variant)
+
+
+_REGISTERED = {}
 for _name, _v in VARIANTS.items():
-    register_controller(ControllerSpec(
-        _name, functools.partial(paper_init, variant=_v), functools.partial(paper_step, variant=_v), Gains,
-        default_gains=Gains.paper, tunable=tuple(n for n in PAPER_TUNED if n not in _UNUSED[_name]),
-        constraint=(functools.partial(stability_constraint, variant=_v) if _v.certified else None),
-        description=_DESCRIPTIONS[_name]))
+    _REGISTERED[_name] = register_controller(_spec(_name, _v))

@@ -23,7 +23,7 @@ static variant), never checks of the controller's name.
 from __future__ import annotations
 
 import dataclasses
-from typing import Callable, Optional
+from typing import Any, Callable, Optional
 
 import jax
 import jax.numpy as jnp
@@ -31,7 +31,7 @@ import jax.numpy as jnp
 from ..types import pytree
 
 __all__ = ["ControllerSpec", "ControllerInfo", "CONTROLLERS", "register_controller", "unregister_controller",
-           "get_controller"]
+           "get_controller", "controller_label"]
 
 
 @pytree
@@ -68,6 +68,10 @@ class ControllerSpec:
     constraint: ``None``, or ``(gains, bounds, state) -> (k,)`` relative margins that must stay
       >= the tuner's floor (``bounds``: ``stability.StabilityBounds`` or None for the full
       envelope; ``state``: "unsaturated" or "saturating"). description: one line.
+    options: the controller's own static options bound into init/step (hashable; e.g. the paper
+      law's ``PaperVariant``), so that they live in the spec, not in ``SimConfig``.
+    configure: ``(**options) -> ControllerSpec``, the same controller with other options (the
+      tuner applies its training surrogate through it); None if it has none.
     """
 
     name: str
@@ -78,6 +82,8 @@ class ControllerSpec:
     tunable: tuple
     constraint: Optional[Callable] = None
     description: str = ""
+    options: Any = None
+    configure: Optional[Callable] = None
 
     def __post_init__(self):
         if not (isinstance(self.name, str) and self.name):
@@ -113,6 +119,14 @@ def unregister_controller(name: str) -> ControllerSpec:
     if name not in CONTROLLERS:
         raise ValueError(f"no controller named {name!r}; registered: {sorted(CONTROLLERS)}")
     return CONTROLLERS.pop(name)
+
+
+def controller_label(controller) -> str:
+    """A stable text for a ``SimConfig.controller`` (a name, or a spec: its name and options),
+    for settings files, summaries and hashes."""
+    if isinstance(controller, ControllerSpec):
+        return controller.name if controller.options is None else f"{controller.name} {controller.options!r}"
+    return str(controller)
 
 
 def get_controller(name) -> ControllerSpec:
