@@ -27,7 +27,7 @@ import subprocess
 import sys
 import time
 
-from experiments.common import micro_batch_arg
+from experiments.common import add_precision_arg, micro_batch_arg, write_json
 
 BATCHES = (1, 64, 1024, 4096, 16384)
 
@@ -241,10 +241,10 @@ def plot(res, path):
     plt.close(fig)
 
 
-def main(argv=None):
+def parse(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", default="results/bench")
-    p.add_argument("--float64", action="store_true", help="benchmark float64 instead of float32")
+    add_precision_arg(p, "float32")
     p.add_argument("--batches", default=",".join(map(str, BATCHES)))
     p.add_argument("--budget", type=int, default=4_000_000, help="sample-steps per forward timing (default 4e6)")
     p.add_argument("--repeats", type=int, default=3)
@@ -265,15 +265,11 @@ def main(argv=None):
     p.add_argument("--worker", default=None, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     args.batches = [int(b) for b in str(args.batches).split(",")]
-    if args.worker:
-        {"forward": worker_forward, "grad": worker_grad, "flops": worker_flops, "numpy": worker_numpy,
-         "census": worker_census}[args.worker](args)
-        return
-    os.makedirs(args.out, exist_ok=True)
-    t0 = time.time()
-    res = {"settings": {"dtype": "float64" if args.float64 else "float32", "dt": 1e-3, "controller": "proposed",
-                        "scenario": "case2 (wind, drag, CoM), RK4, motor lag", "micro_batch": args.micro_batch,
-                        "cores": os.cpu_count(), "budget": args.budget, "repeats": args.repeats}}
+    return args
+
+
+def measure(args, res):
+    """Every timing, each in a fresh subprocess (its own XLA device count and memory high-water)."""
     sys.stderr.write("forward throughput...\n")
     res["forward"] = {str(d): _spawn("forward", d, args) for d in sorted({1, args.devices})}
     sys.stderr.write("gradient throughput...\n")
@@ -293,6 +289,10 @@ def main(argv=None):
     res["fusion_census"] = _spawn("census", 1, args)
     sys.stderr.write("numpy reference...\n")
     res["numpy"] = _spawn("numpy", 1, args)
+
+
+def derive(args, res):
+    """Ratios and the targets' figures from the timings."""
     alld = res["forward"][str(args.devices)]
     by_b = {r["B"]: r for r in alld}
     np_by_b = {r["B"]: r for r in res["numpy"]}
@@ -318,13 +318,11 @@ def main(argv=None):
         "grad_memory_GiB <= 3.73 (4 GB)": res.get("grad_memory", {}).get("peak_rss_GiB"),
         "first_compile_s <= 15": res["derived"]["first_compile_s_B1024"],
     }
-    res["settings"]["wall_time_s"] = round(time.time() - t0, 1)
-    with open(os.path.join(args.out, "bench.json"), "w") as fh:
-        json.dump(res, fh, indent=2)
-    try:
-        plot(res, os.path.join(args.out, "throughput.png"))
-    except Exception as e:  # figures are a convenience; the JSON is the result
-        sys.stderr.write(f"figure skipped: {e}\n")
+
+
+def report(res, args):
+    """The tables on stdout."""
+    f = res["flops"]
     print(f"\n{'devices':>7} {'B':>6} {'steps':>6} {'micro':>5} {'sample-steps/s':>15} {'compile s':>9} "
           f"{'baseline micro':>14} {'sample-steps/s':>15}")
     for d, rows in res["forward"].items():
@@ -348,6 +346,30 @@ def main(argv=None):
           f"fraction reached {res['derived']['fraction_of_matmul_peak']:.3%}")
     for k, v in res["targets"].items():
         print(f"  {k}: {v}")
+
+
+
+
+def main(argv=None):
+    args = parse(argv)
+    if args.worker:
+        {"forward": worker_forward, "grad": worker_grad, "flops": worker_flops, "numpy": worker_numpy,
+         "census": worker_census}[args.worker](args)
+        return
+    os.makedirs(args.out, exist_ok=True)
+    t0 = time.time()
+    res = {"settings": {"dtype": "float64" if args.float64 else "float32", "dt": 1e-3, "controller": "proposed",
+                        "scenario": "case2 (wind, drag, CoM), RK4, motor lag", "micro_batch": args.micro_batch,
+                        "cores": os.cpu_count(), "budget": args.budget, "repeats": args.repeats}}
+    measure(args, res)
+    derive(args, res)
+    res["settings"]["wall_time_s"] = round(time.time() - t0, 1)
+    write_json(os.path.join(args.out, "bench.json"), res)
+    try:
+        plot(res, os.path.join(args.out, "throughput.png"))
+    except Exception as e:  # figures are a convenience; the JSON is the result
+        sys.stderr.write(f"figure skipped: {e}\n")
+    report(res, args)
     print(f"written {args.out}/bench.json ({res['settings']['wall_time_s']} s)")
 
 

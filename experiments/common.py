@@ -10,12 +10,35 @@ import sys
 import time
 
 
+PRECISIONS = ("float32", "float64")
+
+
+class _Precision(argparse.Action):
+    """--precision P, and its aliases --float32 / --float64: sets ``precision`` and the booleans
+    ``float32`` and ``float64`` that the commands read."""
+
+    def __call__(self, parser, namespace, value, option_string=None):
+        v = self.const if self.const is not None else value
+        namespace.precision, namespace.float32, namespace.float64 = v, v == "float32", v == "float64"
+
+
+def add_precision_arg(p: argparse.ArgumentParser, default: str = "float64"):
+    """The one precision convention of every command: ``--precision {float32,float64}``, with
+    ``--float32`` and ``--float64`` as aliases. The default is float64 wherever float32 can change
+    a conclusion (the sliding-mode observers and the stiff anti-windup states are sensitive to
+    precision, docs/readings.md); the throughput benchmarks default to float32."""
+    p.add_argument("--precision", choices=PRECISIONS, action=_Precision,
+                   help=f"floating-point precision (default {default})")
+    p.add_argument("--float32", nargs=0, action=_Precision, const="float32", help="alias of --precision float32")
+    p.add_argument("--float64", nargs=0, action=_Precision, const="float64", help="alias of --precision float64")
+    p.set_defaults(precision=default, float32=default == "float32", float64=default == "float64")
+    return p
+
+
 def add_common_args(p: argparse.ArgumentParser, default_out: str):
     add_plugin_arg(p)
     p.add_argument("--out", default=default_out, help=f"output folder (default {default_out})")
-    p.add_argument("--float32", action="store_true",
-                   help="run in float32 (default float64: the sliding-mode observers and the stiff "
-                        "anti-windup states are sensitive to precision, docs/readings.md)")
+    add_precision_arg(p, "float64")
     p.add_argument("--gains", default=None,
                    help="JSON file of gains (to_json format, e.g. tuning.tune's tuned_gains.json); "
                         "with several controllers, NAME=FILE[,NAME=FILE...]; a plain FILE applies to every "

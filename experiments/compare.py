@@ -31,10 +31,15 @@ import os
 import sys
 import time
 
-from experiments.common import (Progress, add_micro_batch_arg, add_plugin_arg, file_system_errors, prepare_out, scenario_help, setup_precision,
+from ftcjax.scenarios import DURATIONS
+from tuning.core import TRAIN_SIM
+
+from experiments.common import (Progress, add_micro_batch_arg, add_plugin_arg, add_precision_arg, file_system_errors, prepare_out, scenario_help, setup_precision,
                                 write_json)
 
-DURATION = {"case1": 20.0, "case2": 20.0, "circle": 26.0, "slalom": 20.0}
+# The scenarios' own durations (ftcjax.scenarios.DURATIONS), except Case 2, scored over the tuning
+# horizon (tuning.TRAIN_SIM, 20 s) on which the gains were tuned.
+DURATION = {**DURATIONS, "case2": TRAIN_SIM.duration}
 STATS = ("mean", "p50", "p95", "p99", "cvar95")
 
 
@@ -172,8 +177,7 @@ def figure(results, comp, path):
     plt.close(fig)
 
 
-@file_system_errors("experiments.compare")
-def main(argv=None):
+def parse(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter,
                                 epilog=__doc__.split("\n\n", 1)[1])
     add_plugin_arg(p)
@@ -194,7 +198,7 @@ def main(argv=None):
     add_micro_batch_arg(p)
     p.add_argument("--tol", type=float, default=0.5, help="success: final error below this, m (default 0.5)")
     p.add_argument("--boot", type=int, default=2000, help="bootstrap resamples (default 2000)")
-    p.add_argument("--float32", action="store_true", help="float32 (default float64)")
+    add_precision_arg(p, "float64")
     args = p.parse_args(argv)
     entries = parse_entries(p, args.entries, args.gains, args.with_defaults)
     for name in ("samples", "chunk", "log_every", "boot"):
@@ -208,16 +212,14 @@ def main(argv=None):
     if not scen:
         p.error("--scenarios: give at least one")
     prepare_out(p, args.out, files=("comparison.json", "comparison.md", "comparison.png"))
-    dtype = setup_precision(args)
-    import jax
-    import ftcjax
-    from ftcjax import sweep
-    from ftcjax.devices import device_summary
-    from ftcjax.sampling import ScenarioRanges
-    from experiments.common import scenario_from_arg
+    return p, args, entries, scen
 
+
+def load_gains(p, entries, dtype):
+    """{label: gains}: every gains file read and checked before anything is computed."""
+    import ftcjax
     gains = {}
-    for label, ctrl, path in entries:                      # every input read before computing
+    for label, ctrl, path in entries:
         if ctrl not in ftcjax.CONTROLLERS:
             p.error(f"entry {label}: unknown controller {ctrl!r}; valid: {', '.join(sorted(ftcjax.CONTROLLERS))}")
         spec = ftcjax.get_controller(ctrl)
@@ -227,17 +229,55 @@ def main(argv=None):
             p.error(f"entry {label}: {path}: no such file")
         except (OSError, ValueError, TypeError) as e:
             p.error(f"entry {label}: {e}")
-    bases = {s: scenario_from_arg(p, s, dtype) for s in scen}
-    durations = {s: args.duration or DURATION.get(s, 20.0) for s in scen}
-    cfgs = {}
+    return gains
+
+
+def configs(p, args, scen, entries, durations):
+    """{(scenario, label): SimConfig}, each checked (an error names the flag)."""
+    import ftcjax
+    out = {}
     for s in scen:
         for label, ctrl, _ in entries:
             try:
-                cfgs[s, label] = ftcjax.simulate.validate_config(ftcjax.SimConfig(
+                out[s, label] = ftcjax.simulate.validate_config(ftcjax.SimConfig(
                     dt=args.dt, duration=durations[s], log_every=args.log_every, controller=ctrl))
             except ValueError as e:
                 p.error(str(e).replace("SimConfig.", "--").replace("log_every", "log-every"))
-    ranges = ScenarioRanges.paper()
+    return out
+
+
+def score(args, s, n, entries, cfgs, gains, base, duration):
+    """One scenario: every entry's sweep on the same draws, summaries, pairs and verdicts."""
+    from ftcjax import sweep
+    from ftcjax.sampling import ScenarioRanges
+    res = {}
+    prog = Progress(n * len(entries), f"{s:>8}")
+    for label, ctrl, _ in entries:
+        done0 = prog.n
+        res[label] = sweep.run_sweep(cfgs[s, label], gains[label], n, args.seed, base, ScenarioRanges.paper(),
+                                     chunk=args.chunk, success_tol=args.tol, micro_batch=args.micro_batch,
+                                     progress=lambda d, tot, note, d0=done0: prog.update(d0 + d - prog.n, note))
+    block = dict(n=n, duration=duration, micro_batch=next(iter(res.values())).info["micro_batch"],
+                 entries={l: summarise(r) for l, r in res.items()}, pairs={}, verdicts=[])
+    for (la, ra), (lb, rb) in itertools.combinations(res.items(), 2):
+        d = paired(ra, rb, args.boot, args.seed)
+        block["pairs"][f"{la} - {lb}"] = d
+        block["verdicts"].append(verdict(d, la, lb))
+    return res, block
+
+
+@file_system_errors("experiments.compare")
+def main(argv=None):
+    p, args, entries, scen = parse(argv)
+    dtype = setup_precision(args)
+    import jax
+    from ftcjax.devices import device_summary
+    from experiments.common import scenario_from_arg
+
+    gains = load_gains(p, entries, dtype)
+    bases = {s: scenario_from_arg(p, s, dtype) for s in scen}
+    durations = {s: args.duration or DURATION.get(s, 20.0) for s in scen}
+    cfgs = configs(p, args, scen, entries, durations)
     comp = dict(settings=dict(vars(args), precision="float32" if args.float32 else "float64",
                               entries=[dict(label=l, controller=c, gains_file=f) for l, c, f in entries],
                               ranges_note="ScenarioRanges.paper() around each base scenario", **device_summary()),
@@ -246,22 +286,8 @@ def main(argv=None):
     t0 = time.time()
     for i, s in enumerate(scen):
         n = args.samples if i == 0 or args.samples_other is None else args.samples_other
-        results[s] = {}
-        prog = Progress(n * len(entries), f"{s:>8}")
-        for label, ctrl, _ in entries:
-            done0 = prog.n
-            results[s][label] = sweep.run_sweep(cfgs[s, label], gains[label], n, args.seed, bases[s], ranges,
-                                                chunk=args.chunk, success_tol=args.tol, micro_batch=args.micro_batch,
-                                                progress=lambda d, tot, note, d0=done0: prog.update(d0 + d - prog.n, note))
-        block = dict(n=n, duration=durations[s], micro_batch=next(iter(results[s].values())).info["micro_batch"],
-                     entries={l: summarise(r) for l, r in results[s].items()}, pairs={},
-                     verdicts=[])
-        for (la, ra), (lb, rb) in itertools.combinations(results[s].items(), 2):
-            d = paired(ra, rb, args.boot, args.seed)
-            block["pairs"][f"{la} - {lb}"] = d
-            block["verdicts"].append(verdict(d, la, lb))
-        comp["scenarios"][s] = block
-        for v in block["verdicts"]:
+        results[s], comp["scenarios"][s] = score(args, s, n, entries, cfgs, gains, bases[s], durations[s])
+        for v in comp["scenarios"][s]["verdicts"]:
             print(f"  {s}: {v}")
     comp["wall_s"] = time.time() - t0
     write_json(os.path.join(args.out, "comparison.json"), comp)

@@ -17,6 +17,8 @@ import argparse
 import json
 import re
 
+from experiments.common import add_precision_arg
+
 _BYTES = {"f16": 2, "bf16": 2, "f32": 4, "f64": 8, "s32": 4, "u32": 4, "s64": 8, "u64": 8, "pred": 1,
           "s8": 1, "u8": 1}
 _SKIP = {"parameter", "get-tuple-element", "tuple", "constant", "bitcast", "copy-start", "copy-done",
@@ -106,7 +108,7 @@ def forward_hlo(float64=False, micro_batch=64):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--float64", action="store_true")
+    add_precision_arg(ap, "float32")
     ap.add_argument("--micro-batch", type=int, default=64)
     ap.add_argument("--json", default=None, help="also write the counts to this file")
     a = ap.parse_args(argv)

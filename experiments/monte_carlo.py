@@ -125,24 +125,10 @@ def main(argv=None):
         restore_sigterm()
 
 
-def _run(p, args, names, writer):
-    dtype = setup_precision(args)
-    if args.coordinator:
-        from ftcjax.devices import init_multihost
-        init_multihost(args.coordinator, args.num_processes, args.process_id)
+def ranges_of(args):
+    """The ScenarioRanges the flags describe."""
     import dataclasses
-    import jax
-    import numpy as np
-    import ftcjax
-    from ftcjax import sweep
-    from ftcjax.devices import device_summary
-    from ftcjax.sampling import PARAM_NAMES, ScenarioRanges
-
-    bad = [c for c in names if c not in ftcjax.CONTROLLERS]
-    if bad:
-        p.error(f"--controllers: unknown {bad}; valid: {', '.join(sorted(ftcjax.CONTROLLERS))}")
-    gains_of = resolve_gains(p, args.gains, names, dtype)          # every input read before computing
-    base = scenario_from_arg(p, args.scenario, dtype)
+    from ftcjax.sampling import ScenarioRanges
     ranges = ScenarioRanges.sensing(args.sensor_noise, delay=(0, args.delay)) \
         if (args.sensor_noise > 0 or args.delay > 0) else ScenarioRanges.paper()
     if args.faults > 0:
@@ -151,6 +137,61 @@ def _run(p, args, names, writer):
         ranges = dataclasses.replace(ranges, n_turb=args.n_turb)
     if args.no_turbulence:
         ranges = dataclasses.replace(ranges, n_turb=0)
+    return ranges
+
+
+def sweep_one(args, name, cfg, gains, kw, writer):
+    """One controller's sweep, its statistics (printed), its worst samples' trajectories saved."""
+    from ftcjax import sweep
+    prog = Progress(args.samples, f"{name:>10}")
+    t0 = time.time()
+    res = sweep.run_sweep(cfg, gains, **kw, progress=lambda d, n, note: prog.update(d - prog.n, note),
+                          out_dir=os.path.join(args.out, "chunks", name), resume=args.resume)
+    stats = sweep.statistics(res)
+    stats.update(wall_s=time.time() - t0, samples_per_s=res.info["samples_per_s"],
+                 sample_steps_per_s=res.info["sample_steps_per_s"], complete=True,
+                 resumed_chunks=res.info["resumed_chunks"], micro_batch=res.info["micro_batch"])
+    print(_stats_line(name, stats, res.info["wall_s"], res.info["samples_per_s"]), flush=True)
+    _save_worst(args, name, res, cfg, gains, kw["base"], kw["ranges"], writer)
+    return res, stats
+
+
+def partial_stats(args, name, cfg, gains, kw):
+    """What an interrupted controller's finished chunks say (None if none finished)."""
+    from ftcjax import sweep
+    part = sweep.load_partial(os.path.join(args.out, "chunks", name), cfg, gains, **kw)
+    if part is None:
+        return None
+    return dict(sweep.statistics(part), complete=False, n_done=part.info["n_done"])
+
+
+def write_summary(args, summary, interrupted):
+    try:
+        write_json(os.path.join(args.out, "summary.json"), summary)
+    except OSError as e:               # a full disk while interrupted: say so once (the chunks are kept)
+        if not interrupted:
+            raise
+        sys.stderr.write(f"could not write {e.filename or args.out}: {e.strerror or e}\n")
+
+
+def _run(p, args, names, writer):
+    dtype = setup_precision(args)
+    if args.coordinator:
+        from ftcjax.devices import init_multihost
+        init_multihost(args.coordinator, args.num_processes, args.process_id)
+    import dataclasses
+    import numpy as np
+    import ftcjax
+    from ftcjax.devices import device_summary
+    from ftcjax.sampling import PARAM_NAMES
+
+    bad = [c for c in names if c not in ftcjax.CONTROLLERS]
+    if bad:
+        p.error(f"--controllers: unknown {bad}; valid: {', '.join(sorted(ftcjax.CONTROLLERS))}")
+    gains_of = resolve_gains(p, args.gains, names, dtype)          # every input read before computing
+    ranges = ranges_of(args)
+    kw = dict(n=args.samples, seed=args.seed, base=scenario_from_arg(p, args.scenario, dtype), ranges=ranges,
+              chunk=args.chunk, success_tol=args.tol, micro_batch=args.micro_batch)
     cfgs = {c: sim_config(p, args, controller=c) for c in names}
     settings = {k: v for k, v in vars(args).items() if k not in ("resume", "coordinator", "process_id", "overwrite")}
     if not args.resume and writer:
@@ -158,46 +199,22 @@ def _run(p, args, names, writer):
     summary = {"complete": False, "settings": dict(settings, precision="float32" if args.float32 else "float64",
                                                    ranges=dataclasses.asdict(ranges), **device_summary()),
                "controllers": {}}
-    results = {}
-    kw = dict(n=args.samples, seed=args.seed, base=base, ranges=ranges, chunk=args.chunk, success_tol=args.tol,
-              micro_batch=args.micro_batch)
-    current, terminated = None, False
+    results, current, terminated = {}, None, False
     try:
         for name in names:
             current = name
-            gains, cfg = gains_of[name], cfgs[name]
-            prog = Progress(args.samples, f"{name:>10}")
-            t0 = time.time()
-            res = sweep.run_sweep(cfg, gains, **kw, progress=lambda d, n, note: prog.update(d - prog.n, note),
-                                  out_dir=os.path.join(args.out, "chunks", name), resume=args.resume)
-            stats = sweep.statistics(res)
-            stats.update(wall_s=time.time() - t0, samples_per_s=res.info["samples_per_s"],
-                         sample_steps_per_s=res.info["sample_steps_per_s"], complete=True,
-                         resumed_chunks=res.info["resumed_chunks"], micro_batch=res.info["micro_batch"])
-            summary["controllers"][name] = stats
-            results[name] = res
-            print(_stats_line(name, stats, res.info["wall_s"], res.info["samples_per_s"]), flush=True)
-            _save_worst(args, name, res, cfg, gains, base, ranges, np, sweep, writer)
+            results[name], summary["controllers"][name] = sweep_one(args, name, cfgs[name], gains_of[name], kw, writer)
         current = None
     except KeyboardInterrupt as e:
         terminated = isinstance(e, Terminated)
         sys.stderr.write(f"\n{'terminated (SIGTERM)' if terminated else 'interrupted'}: writing the partial "
                          "summary of the finished chunks\n")
     finally:
-        if current is not None:       # interrupted in this controller: what its finished chunks say
-            part = sweep.load_partial(os.path.join(args.out, "chunks", current), cfgs[current], gains_of[current], **kw)
-            if part is not None:
-                stats = sweep.statistics(part)
-                stats.update(complete=False, n_done=part.info["n_done"])
-                summary["controllers"][current] = stats
+        if current is not None and (st := partial_stats(args, current, cfgs[current], gains_of[current], kw)):
+            summary["controllers"][current] = st
         summary["complete"] = current is None and len(results) == len(names)
         if writer:
-            try:
-                write_json(os.path.join(args.out, "summary.json"), summary)
-            except OSError as e:       # a full disk: say so once (the chunks written so far are kept)
-                if current is None:
-                    raise
-                sys.stderr.write(f"could not write {e.filename or args.out}: {e.strerror or e}\n")
+            write_summary(args, summary, current is not None)
     if not summary["complete"]:
         print(f"wrote the partial {args.out}/summary.json (complete: false); continue with "
               f"python -m experiments.monte_carlo --resume {args.out}")
@@ -213,7 +230,9 @@ def _run(p, args, names, writer):
     return 0
 
 
-def _save_worst(args, name, res, cfg, gains, base, ranges, np, sweep, writer=True):
+def _save_worst(args, name, res, cfg, gains, base, ranges, writer=True):
+    import numpy as np
+    from ftcjax import sweep
     worst, quant = list(res.worst(args.keep_worst)), res.quantile_samples()
     idx = worst + list(quant.values())
     if not idx:

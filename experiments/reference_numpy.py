@@ -28,13 +28,6 @@ def _sig(x, a):
     return np.where(ax > 0, np.sign(x) * np.where(ax > 0, ax, 1.0) ** a, 0.0)
 
 
-def _npow(x, p):
-    n = np.linalg.norm(x, axis=-1)
-    if p == 0:
-        return np.ones_like(n)
-    return np.where(n > 0, np.where(n > 0, n, 1.0) ** p, 0.0)
-
-
 def _qmul(a, b):
     w1, v1, w2, v2 = a[:, :1], a[:, 1:], b[:, :1], b[:, 1:]
     return np.concatenate([w1 * w2 - np.sum(v1 * v2, -1, keepdims=True),

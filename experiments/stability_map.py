@@ -21,9 +21,10 @@ import argparse
 import os
 import time
 
-from experiments.common import Progress, add_common_args, prepare_out, setup_precision, write_json
+from experiments.common import Progress, add_common_args, file_system_errors, prepare_out, setup_precision, write_json
 
 from ftcjax.stability.bounds import BOUND_SETS  # noqa: E402  (no jax computation at import)
+from ftcjax.stability.margins import STATES  # noqa: E402
 
 
 def matched_plant(plant, coeffs, Tr=1e-3):
@@ -235,7 +236,7 @@ def ablation(gains, bounds_name):
     return out
 
 
-def main(argv=None):
+def parse(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     add_common_args(p, "results/stability")
@@ -247,7 +248,7 @@ def main(argv=None):
     p.add_argument("--bounds", choices=BOUND_SETS, default="near_hover",
                    help="bound set for the maps and the random check (default near_hover; every set is "
                         "reported for the paper's gains)")
-    p.add_argument("--state", choices=("unsaturated", "saturating"), default="unsaturated",
+    p.add_argument("--state", choices=STATES, default="unsaturated",
                    help="anti-windup state of the maps and the random check (default unsaturated)")
     p.add_argument("--random", type=int, default=64, help="random feasible gain sets to simulate (default 64)")
     p.add_argument("--tol", type=float, default=0.01, help="convergence tolerance on |P_e| over the last second, m")
@@ -267,68 +268,86 @@ def main(argv=None):
     if not pairs or any(len(pr) != 2 or not all(n in TUNABLE for n in pr) for pr in pairs):
         p.error(f"--pairs must be x:y gain pairs, comma-separated, of {', '.join(TUNABLE)}; got {args.pairs!r}")
     prepare_out(p, args.out, files=("stability_map.json",))
-    dtype = setup_precision(args)
+    return p, args, pairs
+
+
+def map_pair(args, base, paper, xn, yn, dtype):
+    """One gain pair: the smallest margin on a log grid, the simulated convergence overlaid (a
+    figure), and the JSON record."""
     import jax.numpy as jnp
     import numpy as np
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import ftcjax
-    from ftcjax import stability as st
+    t0 = time.time()
+    xs = float(getattr(base, xn)) * np.geomspace(1 / args.span, args.span, args.n)
+    ys = float(getattr(base, yn)) * np.geomspace(1 / args.span, args.span, args.n)
+    M = grid_margins(base, xn, yn, xs, ys, args.bounds, args.state)
+    X, Y = np.meshgrid(xs, ys)
+    gb = ftcjax.stack([base.replace(**{xn: jnp.asarray(x, dtype), yn: jnp.asarray(y, dtype)})
+                       for x, y in zip(X.ravel(), Y.ravel())])
+    prog = Progress(1, f"simulating {X.size} gain sets ({xn} x {yn})")
+    conv, late, div = nominal_convergence(gb, dtype, tol=args.tol, model=args.model)
+    prog.update()
+    conv, late = conv.reshape(X.shape), late.reshape(X.shape)
+    feas = M > 0
+    disagree = int((feas & ~conv).sum())
+    print(f"{xn} x {yn}: {int(feas.sum())}/{feas.size} feasible, {int(conv.sum())} converged, "
+          f"{disagree} feasible but not converged, {time.time() - t0:.1f}s")
+    rec = dict(x=xn, y=yn, xs=xs.tolist(), ys=ys.tolist(), smallest=M.tolist(), converged=conv.tolist(),
+               late_error=np.where(np.isfinite(late), late, -1).tolist(), feasible_not_converged=disagree)
+    fig, ax = plt.subplots(figsize=(6.4, 5.2))
+    lim = max(1e-3, float(np.nanmax(np.abs(np.clip(M, -1, 1)))))
+    pc = ax.pcolormesh(X, Y, np.clip(M, -1, 1), cmap="RdBu", vmin=-lim, vmax=lim, shading="nearest")
+    fig.colorbar(pc, ax=ax, label="smallest relative margin (clipped to [-1, 1])")
+    ax.contour(X, Y, M, levels=[0.0], colors="k", linewidths=1.5)
+    ax.scatter(X[conv], Y[conv], marker="o", s=14, facecolors="none", edgecolors="k", label="converged")
+    ax.scatter(X[~conv], Y[~conv], marker="x", s=14, c="k", label="not converged")
+    ax.plot([float(getattr(paper, xn))], [float(getattr(paper, yn))], "*", ms=14, c="gold", mec="k", label="paper")
+    ax.plot([float(getattr(base, xn))], [float(getattr(base, yn))], "s", ms=8, c="lime", mec="k", label="base")
+    ax.set_xscale("log"), ax.set_yscale("log"), ax.set_xlabel(xn), ax.set_ylabel(yn)
+    ax.set_title(f"Eq. 52/62 smallest margin ({args.bounds} bounds, {args.state}) vs convergence\n"
+                 f"({args.model} plant, other gains at base; black line: margin 0)", fontsize=9)
+    ax.legend(loc="lower right", fontsize=7)
+    fig.tight_layout()
+    fig.savefig(os.path.join(args.out, f"stability_map_{xn}_{yn}.png"), dpi=130)
+    plt.close(fig)
+    return rec
 
-    from experiments.common import resolve_gains
-    base = resolve_gains(p, args.gains, ["proposed"], dtype)["proposed"] if args.gains else None   # inputs first
-    paper = ftcjax.Gains.paper(dtype)
-    from ftcjax.devices import device_summary
-    out = {"precision": "float32" if args.float32 else "float64", "dt": 5e-4, "state": args.state,
-           "constants": constants(paper), "paper": {}, **device_summary()}
-    print("constants at the paper's gains: " + ", ".join(f"{k} = {v:.6g}" for k, v in out["constants"].items()))
+
+def paper_section(paper):
+    """The paper's gains under every bound set: findings and the ablation, printed."""
+    out = {}
     for bn in BOUND_SETS:
         t0 = time.time()
         f = paper_findings(paper, bn)
         f["ablation"] = ablation(paper, bn)
-        out["paper"][bn] = f
+        out[bn] = f
         print(f"--- paper gains, {bn} bounds ({time.time() - t0:.0f} s) ---\n{f.pop('text')}")
-    print(findings_table(out["paper"]))
+    print(findings_table(out))
+    return out
+
+
+@file_system_errors("experiments.stability_map")
+def main(argv=None):
+    p, args, pairs = parse(argv)
+    dtype = setup_precision(args)
+    import ftcjax
+    from ftcjax import stability as st
+    from ftcjax.devices import device_summary
+
+    from experiments.common import resolve_gains
+    base = resolve_gains(p, args.gains, ["proposed"], dtype)["proposed"] if args.gains else None   # inputs first
+    paper = ftcjax.Gains.paper(dtype)
+    out = {"precision": "float32" if args.float32 else "float64", "dt": 5e-4, "state": args.state,
+           "constants": constants(paper), "paper": {}, **device_summary()}
+    print("constants at the paper's gains: " + ", ".join(f"{k} = {v:.6g}" for k, v in out["constants"].items()))
+    out["paper"] = paper_section(paper)
     if base is None:  # centre the maps and the random draw on a feasible point near the paper's gains
         base, _ = st.nearest_feasible(paper, bounds_for(args.bounds, paper), target=0.05, state=args.state)
     out["base_gains"] = base.to_dict()
-    out["maps"] = []
-    for xn, yn in pairs:
-        t0 = time.time()
-        xs = float(getattr(base, xn)) * np.geomspace(1 / args.span, args.span, args.n)
-        ys = float(getattr(base, yn)) * np.geomspace(1 / args.span, args.span, args.n)
-        M = grid_margins(base, xn, yn, xs, ys, args.bounds, args.state)
-        X, Y = np.meshgrid(xs, ys)
-        gb = ftcjax.stack([base.replace(**{xn: jnp.asarray(x, dtype), yn: jnp.asarray(y, dtype)})
-                           for x, y in zip(X.ravel(), Y.ravel())])
-        prog = Progress(1, f"simulating {X.size} gain sets ({xn} x {yn})")
-        conv, late, div = nominal_convergence(gb, dtype, tol=args.tol, model=args.model)
-        prog.update()
-        conv, late = conv.reshape(X.shape), late.reshape(X.shape)
-        feas = M > 0
-        disagree = int((feas & ~conv).sum())
-        print(f"{xn} x {yn}: {int(feas.sum())}/{feas.size} feasible, {int(conv.sum())} converged, "
-              f"{disagree} feasible but not converged, {time.time() - t0:.1f}s")
-        out["maps"].append(dict(x=xn, y=yn, xs=xs.tolist(), ys=ys.tolist(), smallest=M.tolist(),
-                                converged=conv.tolist(), late_error=np.where(np.isfinite(late), late, -1).tolist(),
-                                feasible_not_converged=disagree))
-        fig, ax = plt.subplots(figsize=(6.4, 5.2))
-        lim = max(1e-3, float(np.nanmax(np.abs(np.clip(M, -1, 1)))))
-        pc = ax.pcolormesh(X, Y, np.clip(M, -1, 1), cmap="RdBu", vmin=-lim, vmax=lim, shading="nearest")
-        fig.colorbar(pc, ax=ax, label="smallest relative margin (clipped to [-1, 1])")
-        ax.contour(X, Y, M, levels=[0.0], colors="k", linewidths=1.5)
-        ax.scatter(X[conv], Y[conv], marker="o", s=14, facecolors="none", edgecolors="k", label="converged")
-        ax.scatter(X[~conv], Y[~conv], marker="x", s=14, c="k", label="not converged")
-        ax.plot([float(getattr(paper, xn))], [float(getattr(paper, yn))], "*", ms=14, c="gold", mec="k", label="paper")
-        ax.plot([float(getattr(base, xn))], [float(getattr(base, yn))], "s", ms=8, c="lime", mec="k", label="base")
-        ax.set_xscale("log"), ax.set_yscale("log"), ax.set_xlabel(xn), ax.set_ylabel(yn)
-        ax.set_title(f"Eq. 52/62 smallest margin ({args.bounds} bounds, {args.state}) vs convergence\n"
-                     f"({args.model} plant, other gains at base; black line: margin 0)", fontsize=9)
-        ax.legend(loc="lower right", fontsize=7)
-        fig.tight_layout()
-        fig.savefig(os.path.join(args.out, f"stability_map_{xn}_{yn}.png"), dpi=130)
-        plt.close(fig)
+    out["maps"] = [map_pair(args, base, paper, xn, yn, dtype) for xn, yn in pairs]
     out["random"] = {}
     for model in (("matched", "paper") if args.random else ()):
         r = random_check(base, args.random, args.bounds, dtype, seed=args.seed, tol=args.tol, model=model,

@@ -49,7 +49,7 @@ def exogenous(cfg: SimConfig, sc: Scenario, k):
     """What step k needs from outside the loop: (t = k dt, the reference sample at t, the winds
     at the step's stage times). Independent of the state, so the rollout computes it one step
     ahead and carries it: XLA's CPU fusion otherwise copies each sine of the gust and the
-    reference into every fusion that reads it (measured: 65 sines per sample-step instead of 11)."""
+    reference into every fusion that reads it (docs/performance.md, "Why the engine is shaped so")."""
     dtype = sc.x0.vel_w.dtype
     t = jnp.asarray(k, dtype) * jnp.asarray(cfg.dt, dtype)
     return t, ref_eval(sc.ref, t), stage_winds(t, sc.dist, jnp.asarray(cfg.dt, dtype), cfg.integrator)
@@ -63,7 +63,7 @@ def all_finite(tree):
     """True iff every floating element of ``tree`` is finite, as one scalar test: x * 0 is 0 for
     every finite x (however large) and NaN for inf or NaN, so the sum of all of them is finite
     iff every element is. Elementwise adds over short axes fuse into the step's neighbouring
-    kernels, where one ``all(isfinite)`` reduction per leaf was a kernel each (13 per step)."""
+    kernels, where one ``all(isfinite)`` reduction per leaf was a kernel each."""
     zs = [_sum_all(l * 0) for l in jax.tree_util.tree_leaves(tree) if jnp.issubdtype(l.dtype, jnp.floating)]
     if not zs:
         return jnp.asarray(True)
@@ -165,8 +165,8 @@ def rollout_impl(cfg: SimConfig, gains, sc: Scenario) -> Log:
             carry, rec = step(carry, k0)
             return jax.lax.fori_loop(1, L, lambda i, c: step(c, k0 + i)[0], carry), rec
         # Gradients (remat): one loop over the L steps that keeps the first step's record, so the
-        # step is traced, compiled and differentiated once, not twice (gradient compile 76 s ->
-        # 50 s, the same run time; in a forward run the kept records would cost ~10-15 %).
+        # step is traced, compiled and differentiated once, not twice (docs/performance.md, "Why
+        # the engine is shaped so"; in a forward run the kept records would cost time).
         rec0 = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype),
                                       jax.eval_shape(lambda c: step(c, k0)[1], carry))
 
@@ -186,7 +186,7 @@ def rollout_impl(cfg: SimConfig, gains, sc: Scenario) -> Log:
     return r.replace(diverged=carry[0].diverged, invalid=carry[0].invalid)
 
 
-_rollout_jit = jax.jit(rollout_impl, static_argnums=0)
+rollout_jit = jax.jit(rollout_impl, static_argnums=0)   # compiled per (cfg, shapes); rollout calls it
 
 
 def rollout(cfg: SimConfig, gains, scenario: Scenario) -> Log:
@@ -203,4 +203,4 @@ def rollout(cfg: SimConfig, gains, scenario: Scenario) -> Log:
     validate_gains(cfg, gains, 0)
     scenario.validate(0)
     gains, scenario = canonical(gains, scenario)
-    return _rollout_jit(resolved(cfg), gains, scenario)
+    return rollout_jit(resolved(cfg), gains, scenario)

@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .params import _arr, check_finite_leaves
+from .params import as_float, check_finite_leaves
 from .types import is_concrete, pytree
 
 __all__ = ["FaultParams", "effective_throttles"]
@@ -31,7 +31,7 @@ class FaultParams:
             raise ValueError(f"FaultParams.motor: motor must be 0, 1, 2 or 3, got {motor!r}")
         e = np.ones(4)
         e[motor] = effectiveness
-        return cls(effectiveness=_arr(e, dtype), onset=_arr(onset, dtype)).validate()
+        return cls(effectiveness=as_float(e, dtype), onset=as_float(onset, dtype)).validate()
 
     def validate(self, nb=0):
         if tuple(np.shape(self.effectiveness))[nb:] != (4,) or tuple(np.shape(self.onset))[nb:] != ():

@@ -17,10 +17,12 @@ import numpy as np
 from .gain_transforms import Interval
 from .types import pytree, is_concrete
 
-__all__ = ["PlantParams", "NominalCoeffs", "DisturbanceParams", "Gains", "GainsJSON", "check_finite_leaves"]
+__all__ = ["PlantParams", "NominalCoeffs", "DisturbanceParams", "Gains", "GainsJSON", "check_finite_leaves", "as_float"]
 
 
-def _arr(x, dtype=None):
+def as_float(x, dtype=None):
+    """``x`` as an array of ``dtype``, by default the enabled float (float64 with x64, else
+    float32): the constructor of every default parameter and gain."""
     return jnp.asarray(x, dtype=dtype if dtype is not None else jnp.result_type(float))
 
 
@@ -74,10 +76,10 @@ class PlantParams:
     @classmethod
     def paper(cls, dtype=None):
         """The proposed true plant (docs/readings.md: Table 1 is missing), with the Section V input limits."""
-        return cls(m=_arr(0.55, dtype), g=_arr(9.81, dtype), J=_arr([1.15e-3, 1.55e-3, 2.4e-3], dtype),
-                   kf=_arr(5.0, dtype), kq=_arr(0.80, dtype), l1=_arr(0.10, dtype), l2=_arr(0.11, dtype),
-                   Tr=_arr(0.05, dtype), u_min=_arr([0.1, -1.0, -1.0, -1.0], dtype),
-                   u_max=_arr([2.0, 1.0, 1.0, 1.0], dtype))
+        return cls(m=as_float(0.55, dtype), g=as_float(9.81, dtype), J=as_float([1.15e-3, 1.55e-3, 2.4e-3], dtype),
+                   kf=as_float(5.0, dtype), kq=as_float(0.80, dtype), l1=as_float(0.10, dtype), l2=as_float(0.11, dtype),
+                   Tr=as_float(0.05, dtype), u_min=as_float([0.1, -1.0, -1.0, -1.0], dtype),
+                   u_max=as_float([2.0, 1.0, 1.0, 1.0], dtype))
 
     @classmethod
     def experiment(cls, dtype=None):
@@ -86,10 +88,10 @@ class PlantParams:
         kf/m = 42.0 (+4 %), kf l1/Jxx = 1274 (0 %), kf l2/Jyy = 979 (+11 %), kq/Jzz = 257 (-7 %).
         The input scale is 4.2x smaller than the simulation's (hover u_t = mg/kf = 0.234), so the
         limits are scaled by 1/4: u_t in [0.025, 0.5] (thrust/weight 2.1), |u_i| <= 0.25."""
-        return cls(m=_arr(0.55, dtype), g=_arr(9.81, dtype), J=_arr([1.45e-3, 2.36e-3, 3.6e-3], dtype),
-                   kf=_arr(23.1, dtype), kq=_arr(0.925, dtype), l1=_arr(0.08, dtype), l2=_arr(0.10, dtype),
-                   Tr=_arr(0.03, dtype), u_min=_arr([0.025, -0.25, -0.25, -0.25], dtype),
-                   u_max=_arr([0.5, 0.25, 0.25, 0.25], dtype))
+        return cls(m=as_float(0.55, dtype), g=as_float(9.81, dtype), J=as_float([1.45e-3, 2.36e-3, 3.6e-3], dtype),
+                   kf=as_float(23.1, dtype), kq=as_float(0.925, dtype), l1=as_float(0.08, dtype), l2=as_float(0.10, dtype),
+                   Tr=as_float(0.03, dtype), u_min=as_float([0.025, -0.25, -0.25, -0.25], dtype),
+                   u_max=as_float([0.5, 0.25, 0.25, 0.25], dtype))
 
     def validate(self, nb=0):
         """Raise ValueError for shapes or (concrete) values outside the valid ranges."""
@@ -132,15 +134,15 @@ class NominalCoeffs:
     def paper(cls, dtype=None):
         """Section V: (10, 400, 400, 300); J0 = (1.2, 1.5, 2.5) g m^2, a designer's round
         estimate of the simulated plant's (1.15, 1.55, 2.4) (the paper gives no inertia)."""
-        return cls(kt0=_arr(10.0, dtype), kphi0=_arr(400.0, dtype), ktheta0=_arr(400.0, dtype),
-                   kpsi0=_arr(300.0, dtype), J0=_arr([1.2e-3, 1.5e-3, 2.5e-3], dtype))
+        return cls(kt0=as_float(10.0, dtype), kphi0=as_float(400.0, dtype), ktheta0=as_float(400.0, dtype),
+                   kpsi0=as_float(300.0, dtype), J0=as_float([1.2e-3, 1.5e-3, 2.5e-3], dtype))
 
     @classmethod
     def experiment(cls, dtype=None):
         """Section VI least-squares identification: (40.3, 1273, 881, 276); J0 = (1.5, 2.4, 3.5)
         g m^2, a round estimate of the experiment plant's (1.45, 2.36, 3.6)."""
-        return cls(kt0=_arr(40.3, dtype), kphi0=_arr(1273.0, dtype), ktheta0=_arr(881.0, dtype),
-                   kpsi0=_arr(276.0, dtype), J0=_arr([1.5e-3, 2.4e-3, 3.5e-3], dtype))
+        return cls(kt0=as_float(40.3, dtype), kphi0=as_float(1273.0, dtype), ktheta0=as_float(881.0, dtype),
+                   kpsi0=as_float(276.0, dtype), J0=as_float([1.5e-3, 2.4e-3, 3.5e-3], dtype))
 
     @property
     def K_omega0(self):
@@ -191,23 +193,23 @@ class DisturbanceParams:
     def no_turbulence(dtype=None):
         """The turbulence fields of "no turbulence": 0 cosines per axis, identity axes (a dict to
         pass to the constructor or ``replace``)."""
-        z = jnp.zeros((0, 3), _arr(0.0, dtype).dtype)
+        z = jnp.zeros((0, 3), as_float(0.0, dtype).dtype)
         return dict(turb_amp=z, turb_freq=z, turb_phase=z, turb_dir=jnp.eye(3, dtype=z.dtype))
 
     @classmethod
     def paper(cls, dtype=None):
         """Section V: wind step (5, 5, 0) m/s at 8 s, A_b = (0.02, 0.02, 0.04) m^2,
         rho = 1.225 kg/m^3 (not given by the paper), P_C = (0.03, 0.03, 0) m; no gust."""
-        z3 = _arr([0.0, 0.0, 0.0], dtype)
-        return cls(wind_w=_arr([5.0, 5.0, 0.0], dtype), t_wind=_arr(8.0, dtype), rho=_arr(1.225, dtype),
-                   A_b=_arr([0.02, 0.02, 0.04], dtype), P_C=_arr([0.03, 0.03, 0.0], dtype),
+        z3 = as_float([0.0, 0.0, 0.0], dtype)
+        return cls(wind_w=as_float([5.0, 5.0, 0.0], dtype), t_wind=as_float(8.0, dtype), rho=as_float(1.225, dtype),
+                   A_b=as_float([0.02, 0.02, 0.04], dtype), P_C=as_float([0.03, 0.03, 0.0], dtype),
                    gust_amp=z3, gust_freq=z3, gust_phase=z3, **cls.no_turbulence(dtype))
 
     @classmethod
     def none(cls, dtype=None):
         """No wind, no drag, no CoM offset."""
-        z3 = _arr([0.0, 0.0, 0.0], dtype)
-        return cls(wind_w=z3, t_wind=_arr(0.0, dtype), rho=_arr(0.0, dtype), A_b=z3, P_C=z3,
+        z3 = as_float([0.0, 0.0, 0.0], dtype)
+        return cls(wind_w=z3, t_wind=as_float(0.0, dtype), rho=as_float(0.0, dtype), A_b=z3, P_C=z3,
                    gust_amp=z3, gust_freq=z3, gust_phase=z3, **cls.no_turbulence(dtype))
 
     def validate(self, nb=0):
@@ -256,7 +258,7 @@ class GainsJSON:
         base = cls._defaults(dtype).to_dict() if missing else {}
         base.update(d)
         try:
-            return cls(**{k: _arr(base[k], dtype) for k in names}).validate()
+            return cls(**{k: as_float(base[k], dtype) for k in names}).validate()
         except ValueError as e:
             raise ValueError(f"{where}{e}") from None
 
@@ -334,7 +336,7 @@ class Gains(GainsJSON):
     @classmethod
     def paper(cls, dtype=None):
         """The Section V gains."""
-        f = lambda v: _arr(v, dtype)  # noqa: E731
+        f = lambda v: as_float(v, dtype)  # noqa: E731
         return cls(alpha1=f(0.9), K_P=f(1.0), K_V=f(4.0), K_q=f(15.0), K_omega=f(40.0),
                    K_Vf=f(15.0), K_gamma=f(15.0), K_omegaf=f(15.0),
                    K_1d=f(10.0), K_2d=f(8.0), K_3d=f(10.0), K_4d=f(8.0),

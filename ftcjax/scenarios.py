@@ -20,9 +20,12 @@ from .types import PlantState, is_concrete, pytree
 
 QUAT_NORM_TOL = 1e-6   # |norm - 1| accepted for x0.quat (from_euler gives ~1e-16)
 
-__all__ = ["Scenario", "stack", "batch_size", "index", "SCENARIO_NAMES"]
+__all__ = ["Scenario", "stack", "batch_size", "index", "SCENARIO_NAMES", "DURATIONS"]
 
 SCENARIO_NAMES = ("case1", "case2", "circle", "slalom")
+# How long each named scenario is flown to reproduce it (s; docs/readings.md, Durations): Case 2
+# for two periods of its y oscillation after the take-off, the circle for four turns.
+DURATIONS = {"case1": 20.0, "case2": 28.0, "circle": 26.0, "slalom": 20.0}
 
 # Timed waypoints of the slalom (s; m, earth frame z down): in no figure of the paper.
 SLALOM_TIMES = (0.0, 3.0, 5.5, 8.0, 10.5, 13.0, 15.5, 18.0, 20.0)

@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import quaternion as quat
-from .params import _arr, check_finite_leaves
+from .params import as_float, check_finite_leaves
 from .types import PlantState, is_concrete, pytree, static_field
 
 __all__ = ["SensorParams", "measure", "sensor_init", "sensor_update"]
@@ -50,7 +50,7 @@ class SensorParams:
     def make(cls, pos_std=0.0, vel_std=0.0, att_std=0.0, rate_std=0.0, pos_bias=0.0, vel_bias=0.0,
              att_bias=0.0, rate_bias=0.0, delay=0, buffer=None, seed=0, dtype=None):
         """Scalars broadcast to the three axes; ``buffer`` defaults to ``delay``."""
-        v = lambda x: jnp.broadcast_to(_arr(x, dtype), (3,))  # noqa: E731
+        v = lambda x: jnp.broadcast_to(as_float(x, dtype), (3,))  # noqa: E731
         for name, x in (("delay", delay), ("buffer", buffer)):
             if x is None:
                 continue

@@ -7,12 +7,12 @@ from __future__ import annotations
 
 from .batching import (DEFAULT_MICRO_BATCH, MICRO_BATCH_SIZES, lower_rollout_batch, resolve_micro_batch,
                        rollout_batch, sample_mesh, shard_samples)
-from .closed_loop import (LoopCarry, _rollout_jit, all_finite, closed_loop_step, exogenous, rollout, rollout_impl,
-                          stage_winds)
+from .closed_loop import (LoopCarry, all_finite, closed_loop_step, exogenous, rollout, rollout_impl,
+                          rollout_jit, stage_winds)
 from .integrators import INTEGRATORS, Integrator, get_integrator, integrate
 from .validation import canonical, controller_spec, resolved, validate_config, validate_gains
 
-_all_finite = all_finite          # the names the tests have always used
+_all_finite, _rollout_jit = all_finite, rollout_jit          # the names the tests have always used
 __all__ = ["rollout", "rollout_batch", "rollout_impl", "lower_rollout_batch", "validate_config", "validate_gains",
            "canonical", "controller_spec", "resolved", "integrate", "Integrator", "get_integrator",
            "closed_loop_step", "LoopCarry", "stage_winds", "exogenous", "all_finite", "sample_mesh",

@@ -35,7 +35,7 @@ import statistics
 import sys
 import time
 
-from experiments.common import add_plugin_arg
+from experiments.common import add_plugin_arg, write_json
 
 
 def _parser():
@@ -63,15 +63,15 @@ def _parser():
     return p
 
 
-def main(argv=None):
+def parse(argv=None):
     p = _parser()
     args = p.parse_args(argv)
     try:
-        hs = [float(x) for x in args.h.split(",") if x]
-        growth = [float(x) for x in args.growth.split(",") if x]
+        args.hs = [float(x) for x in args.h.split(",") if x]
+        args.growth_list = [float(x) for x in args.growth.split(",") if x]
     except ValueError:
         p.error("--h and --growth take comma-separated numbers")
-    if not hs or any(h <= 0 for h in hs):
+    if not args.hs or any(h <= 0 for h in args.hs):
         p.error("--h must be numbers > 0")
     for name in ("horizon", "dt", "spread", "tol", "forward_tol"):
         if not getattr(args, name) > 0:
@@ -81,35 +81,29 @@ def main(argv=None):
             p.error(f"--{name.replace('_', '-')} must be >= 1")
     if args.seed < 0:
         p.error("--seed must be >= 0")
-    from ftcjax.devices import use_all_cores
-    use_all_cores()
-    import jax
-    jax.config.update("jax_enable_x64", True)
+    return p, args
+
+
+def config_for(p, args, T):
+    """The training configuration at horizon T: the controller with its own training surrogates."""
+    import ftcjax
+    from ftcjax.simulate import validate_config
+    try:
+        spec = ftcjax.get_controller(args.controller)
+        if spec.configure is not None:
+            spec = spec.configure(sign_eps=args.sign_eps, aux_eps=args.aux_eps, aux_grad_clip=args.aux_grad_clip)
+        return validate_config(ftcjax.SimConfig(dt=args.dt, duration=T, log_every=args.log_every,
+                                                controller=spec, remat=True))
+    except ValueError as e:
+        p.error(str(e))
+
+
+def start_and_directions(p, args, par, spec):
+    """theta (the --gains file's, or the defaults moved by --spread) and unit directions."""
     import jax.numpy as jnp
     import numpy as np
-    import ftcjax
-    from ftcjax.sampling import sample_scenarios
-    from tuning.objective import batch_loss
-    from ftcjax.simulate import validate_config
-    from tuning.parametrize import Parametrization
-
-    def cfg_for(T):
-        try:
-            spec = ftcjax.get_controller(args.controller)
-            if spec.configure is not None:               # the controller's own training surrogates
-                spec = spec.configure(sign_eps=args.sign_eps, aux_eps=args.aux_eps, aux_grad_clip=args.aux_grad_clip)
-            return validate_config(ftcjax.SimConfig(dt=args.dt, duration=T, log_every=args.log_every,
-                                                    controller=spec, remat=True))
-        except ValueError as e:
-            p.error(str(e))
-
-    cfg = cfg_for(args.horizon)
-    os.makedirs(args.out, exist_ok=True)
-    spec = ftcjax.get_controller(args.controller)
-    g0 = spec.default_gains()
-    par = Parametrization(g0, spec.tunable)
     rng = np.random.default_rng(args.seed)
-    theta0 = np.asarray(par.to_theta(g0))
+    theta0 = np.asarray(par.to_theta(par.base))
     if args.gains:
         try:
             theta = par.to_theta(spec.gains_cls.from_json(args.gains))
@@ -119,50 +113,74 @@ def main(argv=None):
     else:
         theta = jnp.asarray(theta0 + args.spread * rng.uniform(-1, 1, theta0.shape))
     dirs = rng.standard_normal((args.directions, theta0.size))
-    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    return theta, dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
+
+
+def main(argv=None):
+    p, args = parse(argv)
+    from ftcjax.devices import use_all_cores
+    use_all_cores()
+    import jax
+    jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+    import numpy as np
+    import ftcjax
+    from ftcjax.sampling import sample_scenarios
+    from tuning.objective import batch_loss
+    from tuning.parametrize import Parametrization
+
+    cfg = config_for(p, args, args.horizon)
+    os.makedirs(args.out, exist_ok=True)
+    spec = ftcjax.get_controller(args.controller)
+    par = Parametrization(spec.default_gains(), spec.tunable)
+    theta, dirs = start_and_directions(p, args, par, spec)
     scs, _ = sample_scenarios(args.seed, args.samples, ftcjax.Scenario.case2())
 
     def loss(th, c):
         return batch_loss(c, par.to_gains(th), scs)[0]
 
     f = jax.jit(lambda th: loss(th, cfg))
-    vg = jax.jit(jax.value_and_grad(lambda th: loss(th, cfg)))
     t0 = time.time()
-    value, grad = vg(theta)
-    grad = np.asarray(grad)
-    t_grad = time.time() - t0
+    value, grad = jax.jit(jax.value_and_grad(lambda th: loss(th, cfg)))(theta)
+    grad, t_grad = np.asarray(grad), time.time() - t0
     print(f"loss {float(value):.6g}, |grad| {np.linalg.norm(grad):.4g} ({t_grad:.0f} s, horizon {args.horizon} s, "
           f"{args.samples} samples)", flush=True)
     fwd = jax.jit(lambda th, d: jax.jvp(lambda t: loss(t, cfg), (th,), (d,))[1])
     rows = [direction_row(i, float(grad @ d), float(fwd(theta, jnp.asarray(d))),
                           {h: (float(f(theta + jnp.asarray(d * h))) - float(f(theta - jnp.asarray(d * h)))) / (2 * h)
-                           for h in hs}, args.tol, args.forward_tol) for i, d in enumerate(dirs)]
+                           for h in args.hs}, args.tol, args.forward_tol) for i, d in enumerate(dirs)]
     for r in rows:
         print(f"direction {r['direction']}: reverse {r['reverse']:+.8e} forward {r['forward']:+.8e} "
               f"(rel {r['forward_rel_error']:.1e}); " + "  ".join(f"fd(h={h}) {v:+.8e}" for h, v in r["fd"].items())
               + f" (spread {r['fd_spread']:.1e}) -> {r['verdict']}", flush=True)
     norms = []
-    for T in growth:
-        c = cfg_for(T)
+    for T in args.growth_list:
+        c = config_for(p, args, T)
         gT = np.asarray(jax.jit(jax.grad(lambda th, c=c: loss(th, c)))(theta))
         norms.append(dict(horizon=T, grad_norm=float(np.linalg.norm(gT)), finite=bool(np.all(np.isfinite(gT)))))
         print(f"horizon {T:g} s: |grad| {norms[-1]['grad_norm']:.4g}", flush=True)
-    worst = max(r["best_rel_error"] for r in rows)
-    worst_fwd = max(r["forward_rel_error"] for r in rows)
-    passed = all(r["passed"] for r in rows) and bool(np.all(np.isfinite(grad)))
-    out = dict(settings=dict(vars(args), precision="float64", devices=jax.device_count(), names=list(par.names)),
-               loss=float(value), grad_norm=float(np.linalg.norm(grad)), grad_finite=bool(np.all(np.isfinite(grad))),
-               grad_seconds=t_grad, theta=np.asarray(theta).tolist(), directions=rows, worst_best_rel_error=worst,
-               worst_forward_rel_error=worst_fwd, rough_directions=sum(r["rough"] for r in rows), passed=passed,
-               growth=norms)
-    with open(os.path.join(args.out, "gradcheck.json"), "w") as fh:
-        json.dump(out, fh, indent=1)
+    out = result(args, par, value, grad, t_grad, theta, rows, norms)
+    write_json(os.path.join(args.out, "gradcheck.json"), out)
     _figure(out, os.path.join(args.out, "gradcheck.png"))
-    print(f"reverse vs forward mode: worst relative difference {worst_fwd:.1e} (tol {args.forward_tol:g}); "
-          f"reverse vs differences: worst best-h error {worst:.1e}, {out['rough_directions']} of {len(rows)} "
-          f"directions with a rough loss (differences spread > {args.tol:g}) -> {'PASS' if passed else 'FAIL'}; "
-          f"wrote {args.out}/gradcheck.json, gradcheck.png")
+    print(f"reverse vs forward mode: worst relative difference {out['worst_forward_rel_error']:.1e} "
+          f"(tol {args.forward_tol:g}); reverse vs differences: worst best-h error {out['worst_best_rel_error']:.1e}, "
+          f"{out['rough_directions']} of {len(rows)} directions with a rough loss (differences spread > "
+          f"{args.tol:g}) -> {'PASS' if out['passed'] else 'FAIL'}; wrote {args.out}/gradcheck.json, gradcheck.png")
     return 0 if out["passed"] else 1
+
+
+def result(args, par, value, grad, t_grad, theta, rows, norms):
+    """gradcheck.json's content."""
+    import jax
+    import numpy as np
+    settings = {k: v for k, v in vars(args).items() if k not in ("hs", "growth_list")}
+    return dict(settings=dict(settings, precision="float64", devices=jax.device_count(), names=list(par.names)),
+                loss=float(value), grad_norm=float(np.linalg.norm(grad)), grad_finite=bool(np.all(np.isfinite(grad))),
+                grad_seconds=t_grad, theta=np.asarray(theta).tolist(), directions=rows,
+                worst_best_rel_error=max(r["best_rel_error"] for r in rows),
+                worst_forward_rel_error=max(r["forward_rel_error"] for r in rows),
+                rough_directions=sum(r["rough"] for r in rows),
+                passed=all(r["passed"] for r in rows) and bool(np.all(np.isfinite(grad))), growth=norms)
 
 
 def direction_row(i, rev, fwd, fds, tol, forward_tol):

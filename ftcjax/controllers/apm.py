@@ -6,7 +6,7 @@
     tilt limit (ANGLE_MAX), thrust vector, angle boost --> u_t and the attitude target
     quaternion attitude error (rotation vector) --sqrt_controller per axis--> body-rate target
     rate limits; rate PID (P, I with IMAX, D on the filtered derivative of the measured rate)
-    mixer with thrust priority (``common.thrust_priority_mix``)
+    mixer with thrust priority (``cascade.thrust_priority_mix``)
 
 Default gains are ArduCopter 4.x's defaults. The outer loops are in SI units (PSC_POSXY_P 1/s,
 PSC_VELXY_P/I/D, PSC_VELZ_P, ATC_ANG_*_P, ATC_ACCEL_*_MAX) and are used as they are. ArduPilot's
@@ -26,7 +26,7 @@ import jax.numpy as jnp
 
 from .. import quaternion as quat
 from .registry import ControllerSpec, register_controller
-from ..params import _arr
+from ..params import as_float
 from ..types import pytree
 from .cascade import (GainsIO, initial_yaw, limit_norm, lowpass, pid_integrate, rotation_vector,
                      sqrt_controller, sqrt_controller_vec, thrust_priority_mix, thrust_to_quat)
@@ -86,7 +86,7 @@ class APMGains(GainsIO):
 
     @classmethod
     def default(cls, dtype=None):
-        f = lambda v: _arr(v, dtype)  # noqa: E731
+        f = lambda v: as_float(v, dtype)  # noqa: E731
         d2r = jnp.pi / 180.0
         return cls(pos_xy_p=f(1.0), pos_z_p=f(1.0), acc_xy_max=f(2.5), acc_z_max=f(2.5),
                    vel_xy_max=f(5.0), vel_up_max=f(2.5), vel_dn_max=f(1.5),

@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..params import GainsJSON, _arr, check_finite_leaves
+from ..params import GainsJSON, as_float, check_finite_leaves
 from ..types import pytree
 from .registry import ControllerSpec, register_controller
 
@@ -26,7 +26,7 @@ class OpenLoopGains(GainsJSON):
 
     @classmethod
     def default(cls, dtype=None):
-        return cls(u=_arr([1.0, 0.0, 0.0, 0.0], dtype))
+        return cls(u=as_float([1.0, 0.0, 0.0, 0.0], dtype))
 
     @classmethod
     def _defaults(cls, dtype=None):

@@ -20,7 +20,7 @@ import jax.numpy as jnp
 from .. import quaternion as quat
 from .registry import ControllerSpec, register_controller
 from ..numerics import safe_norm, sqrt_pos
-from ..params import _arr
+from ..params import as_float
 from ..types import pytree
 from .cascade import (GainsIO, initial_yaw, limit_norm, lowpass, pid_integrate,
                      reduced_attitude_target, thrust_priority_mix, thrust_to_quat)
@@ -76,7 +76,7 @@ class PX4Gains(GainsIO):
 
     @classmethod
     def default(cls, dtype=None):
-        f = lambda v: _arr(v, dtype)  # noqa: E731
+        f = lambda v: as_float(v, dtype)  # noqa: E731
         d2r = jnp.pi / 180.0
         return cls(xy_p=f(0.95), z_p=f(1.0), vel_xy_max=f(12.0), vel_up_max=f(3.0), vel_dn_max=f(1.5),
                    vxy_p=f(1.8), vxy_i=f(0.4), vxy_d=f(0.2), vz_p=f(4.0), vz_i=f(2.0), vz_d=f(0.0),

@@ -51,7 +51,7 @@ import jax.numpy as jnp
 from .. import quaternion as quat
 from .registry import ControllerSpec, register_controller
 from ..numerics import safe_norm
-from ..params import _arr
+from ..params import as_float
 from ..types import pytree
 from .cascade import GainsIO, initial_yaw
 
@@ -77,7 +77,7 @@ class SE3Gains(GainsIO):
 
     @classmethod
     def default(cls, dtype=None):
-        f = lambda v: _arr(v, dtype)  # noqa: E731
+        f = lambda v: as_float(v, dtype)  # noqa: E731
         return cls(k_x=f(16.0), k_v=f(5.6), k_R=f(8.81 / 0.0845), k_W=f(2.54 / 0.0845),
                    k_R_yaw=f(8.81 / 0.1377), k_W_yaw=f(2.54 / 0.1377), b3_min=f(0.1))
 

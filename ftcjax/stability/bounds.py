@@ -7,7 +7,7 @@ import dataclasses
 import jax
 import numpy as np
 
-from ..params import Gains, NominalCoeffs, PlantParams, _arr, check_finite_leaves
+from ..params import Gains, NominalCoeffs, PlantParams, as_float, check_finite_leaves
 from ..types import is_concrete, pytree
 
 __all__ = ["StabilityBounds"]
@@ -44,8 +44,8 @@ class StabilityBounds:
         coeffs = NominalCoeffs.paper() if coeffs is None else coeffs
         plant = PlantParams.paper() if plant is None else plant
         T_bar = Gains.paper().T_bar if gains is None else gains.T_bar
-        return cls(F_max=_arr(coeffs.kt0 * plant.u_max[..., 0]), C_U=_arr(1.0 / T_bar),
-                   c_dF=_arr(c_dF), c_dM=_arr(c_dM))
+        return cls(F_max=as_float(coeffs.kt0 * plant.u_max[..., 0]), C_U=as_float(1.0 / T_bar),
+                   c_dF=as_float(c_dF), c_dM=as_float(c_dM))
 
     @classmethod
     def band(cls, U_lo, U_hi, c_dF=1.0, c_dM=1.0):
@@ -56,7 +56,7 @@ class StabilityBounds:
                 raise ValueError(f"StabilityBounds.band: {name} must be a finite number > 0 (m/s^2), got {v!r}")
         if is_concrete(U_lo) and is_concrete(U_hi) and not np.all(np.asarray(U_lo) <= np.asarray(U_hi)):
             raise ValueError(f"StabilityBounds.band: U_lo must be <= U_hi, got U_lo={U_lo!r}, U_hi={U_hi!r}")
-        return cls(F_max=_arr(U_hi), C_U=_arr(1.0 / _arr(U_lo)), c_dF=_arr(c_dF), c_dM=_arr(c_dM))
+        return cls(F_max=as_float(U_hi), C_U=as_float(1.0 / as_float(U_lo)), c_dF=as_float(c_dF), c_dM=as_float(c_dM))
 
     @classmethod
     def near_hover(cls, g=9.81, c_dF=1.0, c_dM=1.0):
