@@ -140,26 +140,27 @@ def ranges_of(args):
     return ranges
 
 
-def sweep_one(args, name, cfg, gains, kw, writer):
-    """One controller's sweep, its statistics (printed), its worst samples' trajectories saved."""
+def sweep_one(args, name, cfg, gains, spec, writer):
+    """One controller's sweep (``spec``: the ``SweepSpec``), its statistics (printed), its worst
+    samples' trajectories saved."""
     from ftcjax import sweep
     prog = Progress(args.samples, f"{name:>10}")
     t0 = time.time()
-    res = sweep.run_sweep(cfg, gains, **kw, progress=lambda d, n, note: prog.update(d - prog.n, note),
+    res = sweep.run_sweep(cfg, gains, spec, progress=lambda d, n, note: prog.update(d - prog.n, note),
                           out_dir=os.path.join(args.out, "chunks", name), resume=args.resume)
     stats = sweep.statistics(res)
     stats.update(wall_s=time.time() - t0, samples_per_s=res.info["samples_per_s"],
                  sample_steps_per_s=res.info["sample_steps_per_s"], complete=True,
                  resumed_chunks=res.info["resumed_chunks"], micro_batch=res.info["micro_batch"])
     print(_stats_line(name, stats, res.info["wall_s"], res.info["samples_per_s"]), flush=True)
-    _save_worst(args, name, res, cfg, gains, kw["base"], kw["ranges"], writer)
+    _save_worst(args, name, res, cfg, gains, writer)
     return res, stats
 
 
-def partial_stats(args, name, cfg, gains, kw):
+def partial_stats(args, name, cfg, gains, spec):
     """What an interrupted controller's finished chunks say (None if none finished)."""
     from ftcjax import sweep
-    part = sweep.load_partial(os.path.join(args.out, "chunks", name), cfg, gains, **kw)
+    part = sweep.load_partial(os.path.join(args.out, "chunks", name), cfg, gains, spec)
     if part is None:
         return None
     return dict(sweep.statistics(part), complete=False, n_done=part.info["n_done"])
@@ -190,8 +191,9 @@ def _run(p, args, names, writer):
         p.error(f"--controllers: unknown {bad}; valid: {', '.join(sorted(ftcjax.CONTROLLERS))}")
     gains_of = resolve_gains(p, args.gains, names, dtype)          # every input read before computing
     ranges = ranges_of(args)
-    kw = dict(n=args.samples, seed=args.seed, base=scenario_from_arg(p, args.scenario, dtype), ranges=ranges,
-              chunk=args.chunk, success_tol=args.tol, micro_batch=args.micro_batch)
+    from ftcjax.sweep import SweepSpec
+    spec = SweepSpec(n=args.samples, seed=args.seed, base=scenario_from_arg(p, args.scenario, dtype), ranges=ranges,
+                     chunk=args.chunk, success_tol=args.tol, micro_batch=args.micro_batch)
     cfgs = {c: sim_config(p, args, controller=c) for c in names}
     settings = {k: v for k, v in vars(args).items() if k not in ("resume", "coordinator", "process_id", "overwrite")}
     if not args.resume and writer:
@@ -203,14 +205,14 @@ def _run(p, args, names, writer):
     try:
         for name in names:
             current = name
-            results[name], summary["controllers"][name] = sweep_one(args, name, cfgs[name], gains_of[name], kw, writer)
+            results[name], summary["controllers"][name] = sweep_one(args, name, cfgs[name], gains_of[name], spec, writer)
         current = None
     except KeyboardInterrupt as e:
         terminated = isinstance(e, Terminated)
         sys.stderr.write(f"\n{'terminated (SIGTERM)' if terminated else 'interrupted'}: writing the partial "
                          "summary of the finished chunks\n")
     finally:
-        if current is not None and (st := partial_stats(args, current, cfgs[current], gains_of[current], kw)):
+        if current is not None and (st := partial_stats(args, current, cfgs[current], gains_of[current], spec)):
             summary["controllers"][current] = st
         summary["complete"] = current is None and len(results) == len(names)
         if writer:
@@ -230,15 +232,14 @@ def _run(p, args, names, writer):
     return 0
 
 
-def _save_worst(args, name, res, cfg, gains, base, ranges, writer=True):
+def _save_worst(args, name, res, cfg, gains, writer=True):
     import numpy as np
     from ftcjax import sweep
     worst, quant = list(res.worst(args.keep_worst)), res.quantile_samples()
     idx = worst + list(quant.values())
     if not idx:
         return
-    logs = sweep.resimulate(cfg, gains, idx, args.seed, base, ranges,     # every process (collectives)
-                            micro_batch=res.info["micro_batch"], chunk=res.info["chunk"], n=res.info["n"])
+    logs = sweep.resimulate(cfg, gains, idx, sweep=res.spec)     # every process (collectives)
     if not writer:
         return
     np.savez_compressed(os.path.join(args.out, f"worst_{name}.npz"), index=np.asarray(idx),

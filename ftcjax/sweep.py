@@ -32,6 +32,7 @@ import json
 import os
 import sys
 import time
+from typing import Any, Optional, Union
 
 import jax
 import jax.numpy as jnp
@@ -43,7 +44,7 @@ from .sampling import PARAM_NAMES, ScenarioRanges, sample_scenarios
 from .simulate import resolve_micro_batch, rollout_batch, validate_config
 from .types import SimConfig
 
-__all__ = ["METRICS", "SweepResult", "sample_metrics", "run_sweep", "statistics", "fault_statistics", "resimulate", "settings_key",
+__all__ = ["METRICS", "SweepResult", "sample_metrics", "run_sweep", "statistics", "fault_statistics", "resimulate", "SweepSpec", "settings_key",
            "load_partial"]
 
 METRICS = ("rmse", "max_error", "final_error", "settling_time", "sat_any_fraction", "effort")
@@ -83,6 +84,7 @@ class SweepResult:
     err: np.ndarray
     success: np.ndarray
     info: dict
+    spec: Any = None
 
     def worst(self, k=8, metric="rmse"):
         """Indices of the k worst samples by ``metric`` (diverged samples first)."""
@@ -142,16 +144,58 @@ def fault_statistics(res: SweepResult, eff_max: float = 0.7):
     return dict(healthy=part(~hit), faulted=part(hit), eff_max=eff_max, faulted_below=part(hit & (eff <= eff_max)))
 
 
-def _check(cfg, n, chunk, seed, success_tol):
-    validate_config(cfg)
-    if not (isinstance(n, (int, np.integer)) and n >= 1):
-        raise ValueError(f"n must be an int >= 1, got {n!r}")
-    if not (isinstance(chunk, (int, np.integer)) and chunk >= 1):
-        raise ValueError(f"chunk must be an int >= 1, got {chunk!r}")
-    if not (isinstance(seed, (int, np.integer)) and 0 <= seed < 2 ** 31):
-        raise ValueError(f"seed must be an int in [0, 2**31), got {seed!r}")
-    if not success_tol > 0:
-        raise ValueError(f"success_tol must be > 0 m, got {success_tol}")
+@dataclasses.dataclass(frozen=True, eq=False)
+class SweepSpec:
+    """One sweep: samples 0..n-1 of the (seed, base, ranges) stream, simulated in chunks of
+    ``chunk`` with groups of ``micro_batch`` (``rollout_batch``), a sample succeeding when it did
+    not diverge and its final error is below ``success_tol`` (m), settling at ``settle_tol`` (m),
+    RMSE over t >= ``t_from``. The one description ``run_sweep``, ``load_partial``,
+    ``resimulate``, the settings hash and the command line share. ``resolved()`` fills the
+    defaults (base: Case 2; ranges: ``ScenarioRanges.paper()``) and resolves "auto" once, for a
+    full chunk, so a sample's result does not depend on which chunk it falls in."""
+
+    n: int
+    seed: int = 0
+    base: Any = None
+    ranges: Any = None
+    chunk: int = 2048
+    success_tol: float = 0.5
+    settle_tol: float = 0.1
+    t_from: Optional[float] = None
+    micro_batch: Union[int, str] = "auto"
+
+    def check(self, cfg):
+        validate_config(cfg)
+        if not (isinstance(self.n, (int, np.integer)) and self.n >= 1):
+            raise ValueError(f"n must be an int >= 1, got {self.n!r}")
+        if not (isinstance(self.chunk, (int, np.integer)) and self.chunk >= 1):
+            raise ValueError(f"chunk must be an int >= 1, got {self.chunk!r}")
+        if not (isinstance(self.seed, (int, np.integer)) and 0 <= self.seed < 2 ** 31):
+            raise ValueError(f"seed must be an int in [0, 2**31), got {self.seed!r}")
+        if not self.success_tol > 0:
+            raise ValueError(f"success_tol must be > 0 m, got {self.success_tol}")
+        return self
+
+    def resolved(self) -> "SweepSpec":
+        from .scenarios import Scenario
+        return dataclasses.replace(
+            self, base=Scenario.case2() if self.base is None else self.base,
+            ranges=ScenarioRanges.paper() if self.ranges is None else self.ranges,
+            micro_batch=resolve_micro_batch(self.micro_batch, min(self.n, self.chunk), jax.device_count()))
+
+    def key(self, cfg, gains) -> str:
+        """A hash of everything that determines the per-sample results (the simulation settings,
+        the gains, the sample stream and the chunking) of a resolved spec."""
+        return settings_key(cfg, gains, self.seed, self.base, self.ranges, self.chunk, self.settle_tol, self.t_from,
+                            self.micro_batch)
+
+
+def _spec_of(n, seed, base, ranges, chunk, success_tol, settle_tol, t_from, micro_batch) -> SweepSpec:
+    """A SweepSpec from run_sweep's and load_partial's loose arguments (``n`` may be the spec)."""
+    if isinstance(n, SweepSpec):
+        return n
+    return SweepSpec(n=n, seed=seed, base=base, ranges=ranges, chunk=chunk, success_tol=success_tol,
+                     settle_tol=settle_tol, t_from=t_from, micro_batch=micro_batch)
 
 
 def _digest(h, tree):
@@ -218,33 +262,28 @@ def _load_chunk(out_dir, start, key, m=None):
     return part
 
 
-def _assemble(parts, cfg, gains, n, seed, chunk, success_tol, settle_tol, ranges, wall, resumed, complete,
-              micro_batch):
+def _assemble(parts, cfg, gains, sp: SweepSpec, wall, resumed, complete):
     metrics = {k: np.concatenate([p[k] for p in parts]) for k in METRICS + ("diverged",)}
     metrics["invalid"] = np.concatenate([p.get("invalid", np.zeros_like(p["diverged"])) for p in parts])
-    success = (~metrics["diverged"]) & (metrics["final_error"] < success_tol)
+    success = (~metrics["diverged"]) & (metrics["final_error"] < sp.success_tol)
     done = int(metrics["rmse"].size)
-    info = dict(n=n, n_done=done, complete=complete, resumed_chunks=resumed, seed=seed, chunk=chunk,
-                micro_batch=micro_batch,
+    info = dict(n=sp.n, n_done=done, complete=complete, resumed_chunks=resumed, seed=sp.seed, chunk=sp.chunk,
+                micro_batch=sp.micro_batch,
                 controller=controller_label(cfg.controller), dt=cfg.dt, duration=cfg.duration, log_every=cfg.log_every,
-                integrator=cfg.integrator, success_tol=success_tol, settle_tol=settle_tol,
+                integrator=cfg.integrator, success_tol=sp.success_tol, settle_tol=sp.settle_tol,
                 dtype=str(jnp.asarray(jax.tree_util.tree_leaves(gains)[0]).dtype), wall_s=wall,
                 samples_per_s=done / max(wall, 1e-9), sample_steps_per_s=done * cfg.n_steps / max(wall, 1e-9),
-                devices=jax.device_count(), ranges=dataclasses.asdict(ranges), param_names=list(PARAM_NAMES))
+                devices=jax.device_count(), ranges=dataclasses.asdict(sp.ranges), param_names=list(PARAM_NAMES))
     return SweepResult(metrics=metrics, params=np.concatenate([p["params"] for p in parts]), t=parts[0]["t"],
-                       err=np.concatenate([p["err"] for p in parts]), success=success, info=info)
+                       err=np.concatenate([p["err"] for p in parts]), success=success, info=info, spec=sp)
 
 
-def _resolved(micro_batch, n, chunk):
-    """The one micro-batch size of a sweep (``rollout_batch``'s rule applied to a full chunk)."""
-    return resolve_micro_batch(micro_batch, min(n, chunk), jax.device_count())
-
-
-def run_sweep(cfg: SimConfig, gains, n: int, seed: int = 0, base=None, ranges: ScenarioRanges | None = None,
+def run_sweep(cfg: SimConfig, gains, n, seed: int = 0, base=None, ranges: ScenarioRanges | None = None,
               chunk: int = 2048, success_tol: float = 0.5, settle_tol: float = 0.1, t_from=None,
               progress=None, micro_batch: int | str = "auto", out_dir: str | None = None, resume: bool = False) -> SweepResult:
     """Evaluate samples 0..n-1 of the (seed, base, ranges) stream with controller ``cfg.controller``.
 
+    n: the number of samples, or a ``SweepSpec`` (then the loose settings after it are not read).
     gains: one gain set for every sample. chunk: samples per rollout call (memory ~ chunk x
     n_log x 30 floats). success_tol: a sample succeeds when it did not diverge and its final error
     is below this (m). progress: callable(done, total, note) or None. out_dir: write each
@@ -252,13 +291,9 @@ def run_sweep(cfg: SimConfig, gains, n: int, seed: int = 0, base=None, ranges: S
     there (without it, finding any is an error: nothing is overwritten silently). micro_batch:
     as in ``rollout_batch``; ``"auto"`` is resolved once, for a full chunk, and that size is used
     for every chunk (the last, shorter one included), so a sample's result does not depend on
-    which chunk it falls in (``info["micro_batch"]``)."""
-    _check(cfg, n, chunk, seed, success_tol)
-    micro_batch = _resolved(micro_batch, n, chunk)
-    ranges = ScenarioRanges.paper() if ranges is None else ranges
-    from .scenarios import Scenario
-    base_sc = Scenario.case2() if base is None else base
-    key = settings_key(cfg, gains, seed, base_sc, ranges, chunk, settle_tol, t_from, micro_batch) if out_dir else None
+    which chunk it falls in (``info["micro_batch"]``; the resolved spec is ``result.spec``)."""
+    sp = _spec_of(n, seed, base, ranges, chunk, success_tol, settle_tol, t_from, micro_batch).check(cfg).resolved()
+    key = sp.key(cfg, gains) if out_dir else None
     if out_dir:
         os.makedirs(out_dir, exist_ok=True)
         found = sorted(f for f in os.listdir(out_dir) if f.endswith(".npz") and not f.startswith("."))
@@ -268,59 +303,60 @@ def run_sweep(cfg: SimConfig, gains, n: int, seed: int = 0, base=None, ranges: S
     parts, resumed = [], 0
     t0 = time.time()
     n_div = 0
-    for start in range(0, n, chunk):
-        m = min(chunk, n - start)
+    for start in range(0, sp.n, sp.chunk):
+        m = min(sp.chunk, sp.n - start)
         part = _load_chunk(out_dir, start, key, m) if (out_dir and resume) else None
         if part is not None:
             resumed += 1
         else:
-            scs, P = sample_scenarios(seed, m, base_sc, ranges, start=start)
-            log = rollout_batch(cfg, gains, scs, micro_batch=micro_batch)
-            # Bring the chunk to the host shard by shard before reducing it: a reduction on the
-            # sharded arrays would be a second multi-device program whose cross-device gather can
-            # stall on an oversubscribed CPU host (XLA's CPU collectives rendezvous with a timeout).
-            log = jax.device_get(log.replace(ctrl={}))
-            part = sample_metrics(log, scs, settle_tol, t_from)
-            part.update(params=np.asarray(P), err=np.asarray(M.error_norm(log)).astype(np.float32),
-                        t=np.asarray(log.t)[0])
-            del log
+            part = _run_chunk(cfg, gains, sp, start, m)
             if out_dir and jax.process_index() == 0:      # one writer; every process reads on resume
                 _save_chunk(out_dir, start, key, part)
         parts.append(part)
         n_div += int(np.sum(part["diverged"]))
         if progress is not None:
-            progress(start + m, n, f"diverged {n_div}" + (f", {resumed} chunk(s) resumed" if resumed else ""))
-    return _assemble(parts, cfg, gains, n, seed, chunk, success_tol, settle_tol, ranges, time.time() - t0,
-                     resumed, True, micro_batch)
+            progress(start + m, sp.n, f"diverged {n_div}" + (f", {resumed} chunk(s) resumed" if resumed else ""))
+    return _assemble(parts, cfg, gains, sp, time.time() - t0, resumed, True)
 
 
-def load_partial(out_dir, cfg: SimConfig, gains, n: int, seed: int = 0, base=None, ranges=None, chunk: int = 2048,
+def _run_chunk(cfg, gains, sp: SweepSpec, start, m):
+    """One chunk's per-sample results (metrics, sampled parameters, error norm on the log grid)."""
+    scs, P = sample_scenarios(sp.seed, m, sp.base, sp.ranges, start=start)
+    log = rollout_batch(cfg, gains, scs, micro_batch=sp.micro_batch)
+    # Bring the chunk to the host shard by shard before reducing it: a reduction on the sharded
+    # arrays would be a second multi-device program whose cross-device gather can stall on an
+    # oversubscribed CPU host (XLA's CPU collectives rendezvous with a timeout).
+    log = jax.device_get(log.replace(ctrl={}))
+    part = sample_metrics(log, scs, sp.settle_tol, sp.t_from)
+    part.update(params=np.asarray(P), err=np.asarray(M.error_norm(log)).astype(np.float32), t=np.asarray(log.t)[0])
+    return part
+
+
+def load_partial(out_dir, cfg: SimConfig, gains, n, seed: int = 0, base=None, ranges=None, chunk: int = 2048,
                  success_tol: float = 0.5, settle_tol: float = 0.1, t_from=None, micro_batch: int | str = "auto"):
-    """The ``SweepResult`` of the chunks of this sweep that finished in ``out_dir`` (leading
-    chunks, in order), ``info["complete"]`` False if some are missing; None if none finished."""
-    micro_batch = _resolved(micro_batch, n, chunk)
-    ranges = ScenarioRanges.paper() if ranges is None else ranges
-    from .scenarios import Scenario
-    base_sc = Scenario.case2() if base is None else base
-    key = settings_key(cfg, gains, seed, base_sc, ranges, chunk, settle_tol, t_from, micro_batch)
+    """The ``SweepResult`` of the chunks of this sweep (``n``: a count or a ``SweepSpec``) that
+    finished in ``out_dir`` (leading chunks, in order), ``info["complete"]`` False if some are
+    missing; None if none finished."""
+    sp = _spec_of(n, seed, base, ranges, chunk, success_tol, settle_tol, t_from, micro_batch).resolved()
+    key = sp.key(cfg, gains)
     parts = []
-    for start in range(0, n, chunk):
+    for start in range(0, sp.n, sp.chunk):
         part = _load_chunk(out_dir, start, key) if os.path.isdir(out_dir) else None
         if part is None:
             break
         parts.append(part)
     if not parts:
         return None
-    complete = sum(p["rmse"].size for p in parts) == n
-    return _assemble(parts, cfg, gains, n, seed, chunk, success_tol, settle_tol, ranges, 0.0, len(parts), complete, micro_batch)
+    complete = sum(p["rmse"].size for p in parts) == sp.n
+    return _assemble(parts, cfg, gains, sp, 0.0, len(parts), complete)
 
 
 def resimulate(cfg: SimConfig, gains, indices, seed: int = 0, base=None, ranges=None, *, micro_batch=0,
-               chunk: int | None = None, n: int | None = None):
+               chunk: int | None = None, n: int | None = None, sweep: SweepSpec | None = None):
     """Full Logs (batched, in the order of ``indices``) of the given samples of a sweep's stream.
 
-    micro_batch, chunk, n: the sweep's (``SweepResult.info["micro_batch"]``, ``["chunk"]``,
-    ``["n"]``). With them, each sample is drawn within its own chunk (the sampler's vectorised
+    sweep: the sweep's ``SweepSpec`` (``SweepResult.spec``); or micro_batch, chunk, n: its
+    (``SweepResult.info["micro_batch"]``, ``["chunk"]``, ``["n"]``). With them, each sample is drawn within its own chunk (the sampler's vectorised
     arithmetic rounds by batch layout) and simulated at its sweep position modulo the
     micro-batch (``rollout_batch``'s reproducibility rule), so its trajectory is bitwise the one
     the sweep scored on the same devices; samples whose positions collide go into further groups,
@@ -328,6 +364,9 @@ def resimulate(cfg: SimConfig, gains, indices, seed: int = 0, base=None, ranges=
     are drawn one by one and run as one batch, and agree with the scored run only to round-off
     (~1e-4 m on the paper's law, whose observers amplify it)."""
     from .scenarios import stack, index
+    if sweep is not None:                         # a sweep's (resolved) spec: its stream and layout
+        sp = sweep.resolved() if isinstance(sweep.micro_batch, str) else sweep
+        seed, base, ranges, micro_batch, chunk, n = sp.seed, sp.base, sp.ranges, sp.micro_batch, sp.chunk, sp.n
     indices = [int(i) for i in indices]
     if chunk:
         starts = sorted({i - i % chunk for i in indices})

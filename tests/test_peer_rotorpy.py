@@ -29,7 +29,7 @@ import ftcjax  # noqa: E402
 from ftcjax.controllers.registry import ControllerSpec, register_controller, unregister_controller  # noqa: E402
 
 T = np.diag([1.0, -1.0, -1.0])
-DT, DURATION = 1e-3, 3.0
+DT, DURATION = 2e-3, 3.0
 K_ETA = 1e-5                               # RotorPy's thrust per (rad/s)^2: any value, it cancels
 
 
@@ -60,7 +60,7 @@ def ftcjax_flight(amp):
                                          x0=ftcjax.hover_state(plant, pos_w=jnp.asarray([0.0, 0.0, -1.0])))
     spec = register_controller(_schedule_spec(float(plant.hover_throttle), amp))
     try:
-        cfg = ftcjax.SimConfig(dt=DT, duration=DURATION, controller=spec.name, log_every=100, com_model="none")
+        cfg = ftcjax.SimConfig(dt=DT, duration=DURATION, controller=spec.name, log_every=50, com_model="none")
         log = ftcjax.rollout(cfg, ftcjax.OpenLoopGains.default(), sc)
     finally:
         unregister_controller(spec.name)
@@ -100,7 +100,7 @@ def rotorpy_flight(sc, amp, motor_law="thrust"):
     for k in range(n):
         u_m = np.asarray(ftcjax.model.channels_to_motors(jnp.asarray(commands(k * DT, hover, amp))))
         state = vehicle.step(state, {"cmd_motor_speeds": np.sqrt(kf * u_m / K_ETA)}, DT)
-        if (k + 1) % 100 == 0:
+        if (k + 1) % 50 == 0:
             rows.append(state)
     R = np.stack([T @ Rotation.from_quat(r["q"]).as_matrix() @ T for r in rows])
     return dict(pos=np.stack([T @ r["x"] for r in rows]), vel=np.stack([T @ r["v"] for r in rows]), R=R,
@@ -124,8 +124,9 @@ def test_plant_equals_rotorpy_with_the_thrust_lag(flights):
     """3 s open loop (collective +-5 %, +-2 % differential thrust on every axis), from hover at
     1 m (the vehicle tumbles, rates up to 7.6 rad/s, and travels 36 m: every term of the rigid
     body is exercised): position, velocity, attitude and body rate agree to 1e-8 relative to each
-    signal's scale (at least 1); measured 5e-12 to 4e-11. RotorPy integrates each step with DOP853 at 1e-12 tolerances; ftcjax's RK4 at
-    dt 1 ms is accurate to ~1e-10 here, so 1e-8 leaves room and still catches any modelling
+    signal's scale (at least 1); measured 8e-11 to 6e-10 at dt 2 ms. RotorPy integrates each step
+    with DOP853 at 1e-12 tolerances; ftcjax's RK4 at dt 2 ms is accurate to ~1e-9 here, so 1e-8
+    leaves room and still catches any modelling
     difference (a sign, an arm length or an inertia swap moves these signals by 1e-2 or more)."""
     sc, log, peer = flights
     err = _compare(log, peer)
@@ -136,7 +137,7 @@ def test_plant_equals_rotorpy_with_the_thrust_lag(flights):
 @pytest.mark.xdist_group("rotorpy")
 def test_rotorpy_native_motor_law_differs_as_documented(flights):
     """RotorPy's own rotor-speed lag (thrust ~ speed^2 lagged through speed) against Eq. 68's
-    thrust lag: the same flight differs by 1.1 cm in position within 3 s (4.6 mm at +-1 %, 6.4 cm
+    thrust lag: the same flight differs by 1.1 cm in position within 3 s (4.6 mm at +-1 %, 7.3 cm
     at +-4 %; docs/readings.md), nine orders above the thrust-lag agreement: the test above is
     the one that isolates the rigid body."""
     sc, log, _ = flights

@@ -189,10 +189,12 @@ def test_a_nan_reference_flags_the_sample_everywhere():
     assert bool(log.diverged) and bool(log.invalid)
     assert np.isfinite(float(ftcjax.metrics.rmse_norm(log)))
     assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree_util.tree_leaves(log.replace(ctrl={})))
-    logs = ftcjax.rollout_batch(cfg, ftcjax.Gains.paper(), ftcjax.stack([bad, good]))
+    # rollout_batch, the sweep and the tuner's loss below all run the same compiled batch program
+    # (2 samples, one vmap, sharded): one compilation for the three.
+    logs = ftcjax.rollout_batch(cfg, ftcjax.Gains.paper(), ftcjax.stack([bad, good]), micro_batch=0)
     assert np.asarray(logs.diverged).tolist() == [True, False] and np.asarray(logs.invalid).tolist() == [True, False]
     # a sweep whose base scenario has this reference: every sample flagged, counted by reason
-    res = sweep.run_sweep(cfg, ftcjax.Gains.paper(), 2, seed=0, base=bad, chunk=2, micro_batch=2)
+    res = sweep.run_sweep(cfg, ftcjax.Gains.paper(), 2, seed=0, base=bad, chunk=2, micro_batch=0)
     st = sweep.statistics(res)
     assert st["n_diverged"] == 2 and st["n_invalid_input"] == 2 and st["rmse"] is None
     # the tuner's loss: a crash (finite penalty), not NaN
@@ -210,7 +212,7 @@ def test_log_memory_estimate_is_exact_and_a_log_too_large_is_refused(monkeypatch
     import ftcjax.sweep as sweep
     scs = ftcjax.stack([ftcjax.Scenario.case2()] * 3)
     cfg = ftcjax.SimConfig(dt=2e-3, duration=0.2, log_every=5)
-    log = ftcjax.rollout_batch(cfg, ftcjax.Gains.paper(), scs)
+    log = ftcjax.rollout_batch(cfg, ftcjax.Gains.paper(), scs, micro_batch=0, shard=False)
     actual = sum(x.nbytes for x in jax.tree_util.tree_leaves(log))
     assert memory.log_bytes_per_sample(cfg, ftcjax.Gains.paper(), scs) * 3 == actual
     monkeypatch.setattr(memory, "available_bytes", lambda device=None: 10 * actual)

@@ -430,3 +430,21 @@ def test_a_full_disk_is_one_line_and_leaves_no_temporary(tmp_path, monkeypatch, 
     assert ".tmp.npz" in msg and "\n" not in msg
     left = [os.path.join(d, f) for d, _, fs in os.walk(out) for f in fs if "tmp" in f]
     assert not left, left
+
+
+def test_a_sweep_spec_is_the_loose_arguments():
+    """SweepSpec is the one description: run_sweep given a spec equals run_sweep given the same
+    settings as arguments, bitwise; the result carries the resolved spec, and resimulate with it
+    reproduces the scored RMSE exactly."""
+    g = ftcjax.Gains.paper()
+    cfg = dataclasses.replace(CFG, duration=0.2)
+    spec = sweep.SweepSpec(n=5, seed=6, chunk=3, micro_batch=2)
+    a = sweep.run_sweep(cfg, g, spec)
+    b = sweep.run_sweep(cfg, g, 5, seed=6, chunk=3, micro_batch=2)
+    for k in sweep.METRICS + ("diverged",):
+        np.testing.assert_array_equal(a.metrics[k], b.metrics[k])
+    assert a.spec.micro_batch == 2 and a.spec.base is not None and a.spec.ranges is not None
+    logs = sweep.resimulate(cfg, g, [4, 0], sweep=a.spec)
+    np.testing.assert_array_equal(np.asarray(ftcjax.metrics.rmse_norm(logs)), a.metrics["rmse"][[4, 0]])
+    with pytest.raises(ValueError, match="chunk must be an int >= 1"):
+        sweep.run_sweep(cfg, g, sweep.SweepSpec(n=2, chunk=0))
