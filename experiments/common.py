@@ -1,5 +1,11 @@
-"""Shared command-line plumbing for the experiment scripts: precision and devices, output folders,
-gains files, simulation settings and scenario names, progress."""
+"""Shared command-line plumbing for the experiment scripts: precision and devices, output folders
+(probes, one-writer locks, refusing another run's folder), gains files, simulation settings and
+scenario names, plugins, signals, one-line file-system errors, progress.
+
+Imports inside functions: a command must choose its XLA host device count
+(``devices.use_all_cores``, through ``setup_precision``) and its precision before jax starts a
+backend or makes an array, so the commands import jax-using modules after parsing their flags.
+Importing ``ftcjax`` itself starts nothing; the delayed imports are for that order only."""
 
 from __future__ import annotations
 
