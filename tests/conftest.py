@@ -5,6 +5,13 @@ Rank promotion is strict so that a silent broadcast between mismatched shapes fa
 import os
 
 os.environ.setdefault("JAX_ENABLE_X64", "1")
+# Compiled programs are kept on disk for the run, the subprocesses the tests start included (they
+# inherit the variable): a program that one xdist worker or subprocess compiled is loaded, not
+# compiled again, by the others. The cache key is the program itself, so a changed program is
+# compiled anew; results are those of the same compiled code.
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
+                      os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), ".pytest_cache",
+                                   "jax_compilation_cache"))
 
 import jax  # noqa: E402
 
