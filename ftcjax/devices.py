@@ -17,10 +17,13 @@ CPU_COLLECTIVE_FLAGS = ("--xla_cpu_collective_timeout_seconds=86400",
 
 
 def _backend_started():
+    """Whether JAX has started a backend (then the device count can no longer change): every
+    start goes through the public ``jax.extend.backend.get_backend``, whose results are cached;
+    an empty cache means none has started. Without that cache (another JAX), assume not."""
     try:
-        from jax._src import xla_bridge
-        return bool(xla_bridge._backends)
-    except Exception:  # pragma: no cover - private API moved: assume not started
+        from jax.extend import backend
+        return backend.get_backend.cache_info().currsize > 0
+    except Exception:  # noqa: BLE001  (no such API in this JAX: assume not started)
         return False
 
 
