@@ -365,7 +365,7 @@ def resimulate(cfg: SimConfig, gains, indices, seed: int = 0, base=None, ranges=
     (~1e-4 m on the paper's law, whose observers amplify it)."""
     from .scenarios import stack, index
     if sweep is not None:                         # a sweep's (resolved) spec: its stream and layout
-        sp = sweep.resolved() if isinstance(sweep.micro_batch, str) else sweep
+        sp = sweep.resolved()                     # idempotent: a resolved spec is returned as it is
         seed, base, ranges, micro_batch, chunk, n = sp.seed, sp.base, sp.ranges, sp.micro_batch, sp.chunk, sp.n
     indices = [int(i) for i in indices]
     if chunk:
@@ -378,19 +378,14 @@ def resimulate(cfg: SimConfig, gains, indices, seed: int = 0, base=None, ranges=
     mb = resolve_micro_batch(micro_batch, len(indices), jax.device_count())
     if not mb or not scs:
         return rollout_batch(cfg, gains, stack(scs), micro_batch=mb)
-    slots = []                                                # per group: {position: k}
+    slots, pick = [], []                                      # per group: {position: k}; sample k's row
     for k, i in enumerate(indices):
         p = (i % chunk if chunk else i) % mb
-        group = next((g for g in slots if p not in g), None)
-        if group is None:
-            group = {}
-            slots.append(group)
-        group[p] = k
-    order = [g.get(p, next(iter(g.values()))) for g in slots for p in range(mb)]
-    rows = {}
-    for pos, (g, p) in enumerate((gi, p) for gi, g in enumerate(slots) for p in range(mb)):
-        if p in slots[g]:
-            rows[slots[g][p]] = pos
+        g = next((j for j, grp in enumerate(slots) if p not in grp), len(slots))
+        if g == len(slots):
+            slots.append({})
+        slots[g][p] = k
+        pick.append(g * mb + p)
+    order = [grp.get(p, next(iter(grp.values()))) for grp in slots for p in range(mb)]   # gaps: copies
     log = rollout_batch(cfg, gains, stack([scs[k] for k in order]), micro_batch=mb)
-    pick = np.asarray([rows[k] for k in range(len(indices))])
-    return jax.tree_util.tree_map(lambda x: x[pick], log)
+    return jax.tree_util.tree_map(lambda x: x[np.asarray(pick)], log)
