@@ -55,7 +55,7 @@ from ..params import as_float
 from ..types import pytree
 from .cascade import GainsIO, initial_yaw
 
-__all__ = ["SE3Gains", "SE3State", "se3_init", "se3_step", "desired_rotation", "desired_attitude",
+__all__ = ["SE3Gains", "SE3State", "se3_init", "se3_step", "desired_rotation", "desired_attitude", "upward",
            "force_derivatives", "gyroscopic", "vee"]
 
 
@@ -94,10 +94,15 @@ def vee(S):
     return jnp.stack([S[2, 1], S[0, 2], S[1, 0]])
 
 
+def upward(A, b3_min, g):
+    """A with its vertical component capped at -b3_min g: -A, the thrust, never points down."""
+    return A.at[2].set(jnp.minimum(A[2], -b3_min * g))
+
+
 def desired_rotation(A, psi, b3_min, g):
     """R_d of Lee et al. from the force direction -A and the heading psi."""
     dtype = A.dtype
-    A = A.at[2].set(jnp.minimum(A[2], -b3_min * g))            # keep -A pointing up
+    A = upward(A, b3_min, g)
     b3 = -A / safe_norm(A)
     b1c = jnp.stack([jnp.cos(psi), jnp.sin(psi), jnp.zeros((), dtype)])
     c = jnp.cross(b3, b1c)
@@ -154,7 +159,7 @@ def se3_step(cfg, g: SE3Gains, info, s: SE3State, x, ref, t):
     A_raw = _force(g, info, x, ref)
     dA, d2A = force_derivatives(g, x, ref)
     R_d, W_d, dW_d = desired_attitude(A_raw, dA, d2A, s.psi_d, ref.yaw_rate, g.b3_min, info.g)
-    A = A_raw.at[2].set(jnp.minimum(A_raw[2], -g.b3_min * info.g))
+    A = upward(A_raw, g.b3_min, info.g)
     u_t = -jnp.dot(A, R[:, 2]) / info.kt0
 
     RtRd = R.T @ R_d
