@@ -155,15 +155,23 @@ def rollout_impl(cfg: SimConfig, gains, sc: Scenario) -> Log:
         carry, rec = closed_loop_step(cfg, gains, sc, carry, k, exo)
         return (carry, exogenous(cfg, sc, k + 1)), rec
 
+    if not cfg.remat and L > 1:
+        # Forward runs: n_blocks + 1 blocks, each the recorded first step peeled off a loop over
+        # the block's other steps (XLA then removes their records with everything only those need,
+        # the diagnostics). The last block is the final row at t = duration: its step is recorded
+        # and its carry discarded, so the step is traced twice, not three times (compile time).
+        def block(carry, kb):
+            new, rec = step(carry, kb * L)
+            rest = lambda c: jax.lax.fori_loop(1, L, lambda i, cc: step(cc, kb * L + i)[0], c)  # noqa: E731
+            return jax.lax.cond(kb == n_blocks, lambda c, n: c, lambda c, n: rest(n), carry, new), rec
+
+        carry, r = jax.lax.scan(block, carry0, jnp.arange(n_blocks + 1, dtype=jnp.int32))
+        return r.replace(diverged=carry[0].diverged, invalid=carry[0].invalid)
+
     def block(carry, kb):
         k0 = kb * L
         if L == 1:
             return step(carry, k0)
-        if not cfg.remat:
-            # Forward runs: the first step (recorded) peeled off the loop over the others, whose
-            # records XLA then removes with everything only they need (diagnostics).
-            carry, rec = step(carry, k0)
-            return jax.lax.fori_loop(1, L, lambda i, c: step(c, k0 + i)[0], carry), rec
         # Gradients (remat): one loop over the L steps that keeps the first step's record, so the
         # step is traced, compiled and differentiated once, not twice (docs/performance.md, "Why
         # the engine is shaped so"; in a forward run the kept records would cost time).
@@ -177,9 +185,8 @@ def rollout_impl(cfg: SimConfig, gains, sc: Scenario) -> Log:
 
         return jax.lax.fori_loop(0, L, body, (carry, rec0))
 
-    if cfg.remat:
-        block = jax.checkpoint(block)
-    carry, recs = jax.lax.scan(block, carry0, jnp.arange(n_blocks, dtype=jnp.int32))
+    carry, recs = jax.lax.scan(jax.checkpoint(block) if cfg.remat else block, carry0,
+                               jnp.arange(n_blocks, dtype=jnp.int32))
     # The final row, at t = duration: the controller's output there, no further step.
     _, last = closed_loop_step(cfg, gains, sc, carry[0], jnp.asarray(cfg.n_steps, jnp.int32), carry[1])
     r = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b[None]], 0), recs, last)

@@ -132,8 +132,8 @@ def smooth_vsig(x, a, eps: float):
     (a static choice; for gradient-based tuning only, reported results use eps = 0)."""
     if eps == 0.0:
         return vsig(x, a)
-    n2 = sum_last(x * x, keepdims=True) + eps * eps
-    return n2 ** ((a - 1.0) / 2.0) * x
+    n2 = sum_last(x * x, keepdims=True) + eps * eps          # > 0: pos_pow needs no guard
+    return pos_pow(n2, (a - 1.0) / 2.0) * x
 
 
 def smooth_sig(x, a, eps: float):
@@ -143,7 +143,7 @@ def smooth_sig(x, a, eps: float):
     if eps == 0.0:
         return sig(x, a)
     x = jnp.asarray(x)
-    return x * (x * x + eps * eps) ** ((a - 1.0) / 2.0)
+    return x * pos_pow(x * x + eps * eps, (a - 1.0) / 2.0)
 
 
 def _scaled_polar(x):

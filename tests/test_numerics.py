@@ -165,3 +165,23 @@ def test_sqrt_pos_value_and_gradient():
     np.testing.assert_array_equal(np.asarray(sqrt_pos(x)), [0.0, 0.0, 0.5, 2.0])
     g = jax.vmap(jax.grad(sqrt_pos))(x)
     np.testing.assert_allclose(np.asarray(g), [0.0, 0.0, 1.0, 0.25], rtol=1e-15)
+
+
+@pytest.mark.parametrize("a", [0.5, 8.0 / 9.0, 1.0, 1.5])
+def test_smooth_surrogates_match_formula_and_are_smooth_at_zero(a):
+    """The tuner's surrogates (x^2 + eps^2)^((a-1)/2) x and its vector form, computed as
+    exp(p log(.)) (vectorised on CPU) against NumPy's power in float64: rtol 1e-13 covers the
+    few ulps that exp(p log y) differs from y**p by (|p log y| <= 10 here). At exactly 0 the value
+    is 0 and the slope is eps^(a-1), the analytic derivative, for a static and a traced exponent."""
+    from ftcjax.numerics import smooth_sig, smooth_vsig
+    eps = 0.05
+    x = np.random.default_rng(3).normal(size=(40, 3)) * np.array([1e-3, 1.0, 30.0])
+    np.testing.assert_allclose(smooth_sig(jnp.asarray(x), a, eps), x * (x * x + eps ** 2) ** ((a - 1) / 2),
+                               rtol=1e-13)
+    n2 = np.sum(x * x, -1, keepdims=True) + eps ** 2
+    np.testing.assert_allclose(smooth_vsig(jnp.asarray(x), a, eps), n2 ** ((a - 1) / 2) * x, rtol=1e-13)
+    for exponent in (a, jnp.asarray(a)):
+        d = jax.grad(lambda z: smooth_sig(z, exponent, eps))(jnp.asarray(0.0))
+        np.testing.assert_allclose(d, eps ** (a - 1), rtol=1e-13)
+    J = jax.jacobian(lambda z: smooth_vsig(z, a, eps))(jnp.zeros(3))
+    np.testing.assert_allclose(J, eps ** (a - 1) * np.eye(3), rtol=1e-13)
