@@ -13,7 +13,11 @@ Measures (float32 unless --float64; proposed controller, RK4, motor lag, wind + 
 * the first compile time (B = 1024);
 * the peak resident memory of a gradient over 1,024 samples x 20 s at dt = 1 ms (``--memory-steps``);
 * XLA's flop count per sample-step against a measured float32 matmul rate;
-* the NumPy reference (``experiments/reference_numpy.py``) at B = 64 and 4096, in the same run.
+* the NumPy reference (``experiments/reference_numpy.py``) at B = 64 and 4096, in the same run;
+* with ``--peer crazyflow``: Crazyflow's closest closed loop (``experiments/peer_crazyflow.py``:
+  Mellinger state control + RK4 rigid body, same B, dt, dtype and devices), interleaved round by
+  round with ftcjax's forward pass; its interpreter is ``--peer-python`` (Crazyflow pins its own
+  JAX, so it lives in its own environment), and the ratio goes into bench.json.
 Writes DIR/bench.json and DIR/throughput.png, and prints a table.
 """
 
@@ -27,6 +31,8 @@ import subprocess
 import sys
 import time
 
+from experiments import peer_crazyflow
+from experiments.bench_report import plot, report, table  # noqa: F401  (table: the README's, re-exported)
 from experiments.common import add_precision_arg, micro_batch_arg, write_json
 
 BATCHES = (1, 64, 1024, 4096, 16384)
@@ -214,33 +220,6 @@ def _spawn(kind, devices, args, extra=()):
     return json.loads(res.stdout.strip().splitlines()[-1])
 
 
-def plot(res, path):
-    """Forward throughput against B from a ``bench.json`` dict: each device count with the default
-    micro-batch (solid) and the fixed baseline micro-batch (dashed), and the NumPy reference."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    fig, ax = plt.subplots(figsize=(6, 4))
-    for d, rows in res["forward"].items():
-        line, = ax.loglog([r["B"] for r in rows], [r["sample_steps_per_s"] for r in rows], "o-",
-                          label=f"JAX, {d} device(s), micro_batch {res['settings']['micro_batch']}")
-        base = [r for r in rows if "baseline" in r]
-        if base:
-            ax.loglog([r["B"] for r in base], [r["baseline"]["sample_steps_per_s"] for r in base], "x--",
-                      color=line.get_color(), label=f"JAX, {d} device(s), micro_batch {base[0]['baseline']['micro_batch']}")
-    ax.loglog([r["B"] for r in res["numpy"]], [r["sample_steps_per_s"] for r in res["numpy"]], "s:", color="k",
-              label="NumPy reference")
-    ax.axhline(5e6, color="r", lw=0.8, label="target 5e6")
-    ax.set_xlabel("batch size B")
-    ax.set_ylabel("sample-steps / s")
-    ax.set_title(f"closed-loop throughput ({res['settings']['dtype']}, {res['settings']['cores']} cores)")
-    ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
 def parse(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", default="results/bench")
@@ -262,9 +241,21 @@ def parse(argv=None):
                    help="also time the tuner's whole step (tuning.core.step) at --tune-batch x --tune-steps, float64")
     p.add_argument("--tune-batch", type=int, default=64)
     p.add_argument("--tune-steps", type=int, default=20000)
+    p.add_argument("--peer", choices=["crazyflow"], default=None,
+                   help="also time a peer simulator's closest closed loop, interleaved with ftcjax's forward pass")
+    p.add_argument("--peer-python", default=sys.executable,
+                   help="the interpreter that has the peer installed (default: this one)")
+    p.add_argument("--peer-batches", default="1024,4096")
+    p.add_argument("--peer-rounds", type=int, default=3)
+    p.add_argument("--peer-only", action="store_true", help="only the peer comparison (with --peer)")
     p.add_argument("--worker", default=None, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     args.batches = [int(b) for b in str(args.batches).split(",")]
+    args.peer_batches = [int(b) for b in str(args.peer_batches).split(",")]
+    if args.peer_only and not args.peer:
+        p.error("--peer-only needs --peer")
+    if args.peer_rounds < 1:
+        p.error(f"--peer-rounds must be >= 1, got {args.peer_rounds}")
     return args
 
 
@@ -308,46 +299,13 @@ def derive(args, res):
         "fraction_of_matmul_peak": best * f["flops_per_sample_step"] / (f["matmul_flops_per_s"] * args.devices),
     }
     res["targets"] = {
-        "forward_B4096_all_devices >= 5e6": by_b.get(4096, {}).get("sample_steps_per_s"),
-        "forward_B4096_all_devices, fixed micro_batch (baseline)": by_b.get(4096, {}).get("baseline", {}).get(
-            "sample_steps_per_s"),
+        "forward_B4096_all_devices >= 6.5e6": by_b.get(4096, {}).get("sample_steps_per_s"),
         "numpy_speedup_B4096 >= 10": res["derived"]["speedup_vs_numpy_B4096"],
         "numpy_speedup_B64 >= 50": res["derived"]["speedup_vs_numpy_B64"],
-        "grad_B1024 >= 1.25e6": res["grad"][str(args.devices)]["sample_steps_per_s"],
         "grad / forward at B1024 >= 0.25": res["derived"]["grad_over_forward_B1024_all_devices"],
         "grad_memory_GiB <= 3.73 (4 GB)": res.get("grad_memory", {}).get("peak_rss_GiB"),
-        "first_compile_s <= 15": res["derived"]["first_compile_s_B1024"],
+        "first_compile_s <= 10": res["derived"]["first_compile_s_B1024"],
     }
-
-
-def report(res, args):
-    """The tables on stdout."""
-    f = res["flops"]
-    print(f"\n{'devices':>7} {'B':>6} {'steps':>6} {'micro':>5} {'sample-steps/s':>15} {'compile s':>9} "
-          f"{'baseline micro':>14} {'sample-steps/s':>15}")
-    for d, rows in res["forward"].items():
-        for r in rows:
-            b = r.get("baseline")
-            tail = f" {b['micro_batch']:>14} {b['sample_steps_per_s']:>15.3g}" if b else ""
-            print(f"{d:>7} {r['B']:>6} {r['steps']:>6} {r['micro_batch']:>5} {r['sample_steps_per_s']:>15.3g} "
-                  f"{r['compile_s']:>9.1f}{tail}")
-    for mb, c in res["fusion_census"].items():
-        print(f"step loop, micro_batch {mb}: {c['kernels_per_step']} kernels per step ({c['fusions_per_step']} fusions, "
-              f"{c['small_kernels_le3_ops']} of <= 3 ops), {c['bytes_materialised_per_sample_step']:.0f} B "
-              "materialised per sample-step")
-    for r in res["numpy"]:
-        print(f"{'numpy':>7} {r['B']:>6} {r['steps']:>6} {r['sample_steps_per_s']:>15.3g}")
-    for d, r in res["grad"].items():
-        print(f"grad, {d} device(s), B={r['B']}: {r['sample_steps_per_s']:.3g} sample-steps/s")
-    if "grad_memory" in res:
-        print(f"grad peak RSS, 1024 x {res['grad_memory']['steps']} steps: {res['grad_memory']['peak_rss_GiB']:.2f} GiB "
-              f"({res['grad_memory']['seconds']:.0f} s)")
-    print(f"flops/sample-step {f['flops_per_sample_step']:.0f}; matmul peak {f['matmul_flops_per_s']:.3g} flop/s per device; "
-          f"fraction reached {res['derived']['fraction_of_matmul_peak']:.3%}")
-    for k, v in res["targets"].items():
-        print(f"  {k}: {v}")
-
-
 
 
 def main(argv=None):
@@ -361,15 +319,26 @@ def main(argv=None):
     res = {"settings": {"dtype": "float64" if args.float64 else "float32", "dt": 1e-3, "controller": "proposed",
                         "scenario": "case2 (wind, drag, CoM), RK4, motor lag", "micro_batch": args.micro_batch,
                         "cores": os.cpu_count(), "budget": args.budget, "repeats": args.repeats}}
-    measure(args, res)
-    derive(args, res)
+    if not args.peer_only:
+        measure(args, res)
+        derive(args, res)
+    if args.peer:
+        sys.stderr.write(f"peer {args.peer}, interleaved with ftcjax's forward pass...\n")
+        peer_crazyflow.measure(args, res, lambda B: _spawn("forward", args.devices, args, [
+            "--batches", str(B), "--baseline-micro-batch", "0"])[0], _steps_for)
     res["settings"]["wall_time_s"] = round(time.time() - t0, 1)
     write_json(os.path.join(args.out, "bench.json"), res)
     try:
-        plot(res, os.path.join(args.out, "throughput.png"))
+        if not args.peer_only:
+            plot(res, os.path.join(args.out, "throughput.png"))
     except Exception as e:  # figures are a convenience; the JSON is the result
         sys.stderr.write(f"figure skipped: {e}\n")
-    report(res, args)
+    if not args.peer_only:
+        report(res, args)
+        print("\n" + table(res))
+    if args.peer:
+        for B, r in res["peer"]["ratio_median"].items():
+            print(f"ftcjax / {args.peer} at B = {B}, {args.devices} device(s): {r:.2f}x (median of {args.peer_rounds} rounds)")
     print(f"written {args.out}/bench.json ({res['settings']['wall_time_s']} s)")
 
 

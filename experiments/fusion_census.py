@@ -61,8 +61,26 @@ def census(txt: str, per_step_samples: int) -> dict:
     if not bodies:
         raise ValueError("no while loop in the compiled program")
 
-    def nested(name):
-        return any(re.search(r"body=%?" + re.escape(b) + r"\b", "\n".join(comps.get(name, []))) for b in bodies)
+    def callees(name):
+        text = "\n".join(comps.get(name, []))
+        refs = re.findall(r"(?:calls|body|condition|to_apply)=%?([\w.\-]+)", text)
+        for group in re.findall(r"branch_computations=\{([^}]*)\}", text):
+            refs += [r.strip().lstrip("%") for r in group.split(",")]
+        return refs
+
+    def nested(name, seen=None):
+        """Whether a while loop runs inside ``name`` (directly, or in a fusion, a branch of a
+        conditional or any other computation it calls)."""
+        seen = set() if seen is None else seen
+        for c in callees(name):
+            if c in seen:
+                continue
+            seen.add(c)
+            if c in body_set or nested(c, seen):
+                return True
+        return False
+
+    body_set = set(bodies)
 
     inner = [b for b in bodies if not nested(b)]
     body = max(inner, key=lambda b: len(comps[b]))
