@@ -38,7 +38,24 @@ def add_precision_arg(p: argparse.ArgumentParser, default: str = "float64"):
     p.add_argument("--float32", nargs=0, action=_Precision, const="float32", help="alias of --precision float32")
     p.add_argument("--float64", nargs=0, action=_Precision, const="float64", help="alias of --precision float64")
     p.set_defaults(precision=default, float32=default == "float32", float64=default == "float64")
+    add_cache_arg(p)
     return p
+
+
+def add_cache_arg(p: argparse.ArgumentParser):
+    """--no-compile-cache: compile everything anew and keep nothing (``ftcjax.compile_cache``;
+    the same as FTCJAX_NO_CACHE=1)."""
+    p.add_argument("--no-compile-cache", action="store_true", default=False,
+                   help="do not keep or load compiled programs (default: kept in $FTCJAX_CACHE_DIR, else "
+                        "~/.cache/ftcjax/jax; clear with python -m ftcjax.compile_cache --clear)")
+    return p
+
+
+def apply_cache_arg(args):
+    """Honour --no-compile-cache before ``use_all_cores`` opens the cache."""
+    if getattr(args, "no_compile_cache", False):
+        from ftcjax.compile_cache import ENV_OFF
+        os.environ[ENV_OFF] = "1"
 
 
 def add_common_args(p: argparse.ArgumentParser, default_out: str):
@@ -165,9 +182,11 @@ def scenario_from_arg(p: argparse.ArgumentParser, name: str, dtype):
 
 def setup_precision(args):
     """Use one XLA device per CPU core (unless XLA_FLAGS sets a count or an accelerator is
-    chosen; ``ftcjax.devices.use_all_cores``), lift the CPU collective timeouts, and enable
+    chosen; ``ftcjax.devices.use_all_cores``), lift the CPU collective timeouts, keep compiled
+    programs between runs unless --no-compile-cache (``ftcjax.compile_cache``), and enable
     float64 unless --float32; must run before jax computes anything."""
     from ftcjax.devices import use_all_cores
+    apply_cache_arg(args)
     use_all_cores()
     import jax
     jax.config.update("jax_enable_x64", not args.float32)

@@ -3,7 +3,8 @@
 On a CPU, XLA runs a closed-loop program on one core per device, so the sample axis is split
 over several host devices to use every core (``XLA_FLAGS=--xla_force_host_platform_device_count``).
 ``use_all_cores()`` sets that up before JAX starts, unless the user already chose (the flag is
-set, or ``JAX_PLATFORMS`` names an accelerator). The command-line tools call it first.
+set, or ``JAX_PLATFORMS`` names an accelerator), and turns on the persistent compilation cache
+(``ftcjax.compile_cache``). The command-line tools call it first.
 """
 
 from __future__ import annotations
@@ -62,13 +63,18 @@ def patient_cpu_collectives():
     os.environ["XLA_FLAGS"] = flags
 
 
-def use_all_cores(n: int | None = None) -> int | None:
-    """Split the host CPU into ``n`` XLA devices (default: one per core) before JAX starts, and
-    lift the CPU collective timeouts. Does nothing if the user already set
+def use_all_cores(n: int | None = None, compile_cache: bool = True) -> int | None:
+    """Split the host CPU into ``n`` XLA devices (default: one per core) before JAX starts, lift
+    the CPU collective timeouts and, with ``compile_cache``, keep compiled programs between runs
+    (``ftcjax.compile_cache.enable``: off by ``FTCJAX_NO_CACHE=1``, moved by ``FTCJAX_CACHE_DIR``).
+    The device count is left alone if the user already set
     ``--xla_force_host_platform_device_count``, if ``JAX_PLATFORMS`` names something other than
     the CPU, or if JAX's backend has already started (then the device count can no longer
     change). Returns the count it set, or None."""
     patient_cpu_collectives()
+    if compile_cache:
+        from .compile_cache import enable
+        enable()
     flags = os.environ.get("XLA_FLAGS", "")
     platforms = os.environ.get("JAX_PLATFORMS", "")
     if "xla_force_host_platform_device_count" in flags or _backend_started():

@@ -35,7 +35,7 @@ import statistics
 import sys
 import time
 
-from experiments.common import add_plugin_arg, write_json
+from experiments.common import add_cache_arg, add_plugin_arg, apply_cache_arg, write_json
 
 
 def _parser():
@@ -60,6 +60,7 @@ def _parser():
     a("--forward-tol", type=float, default=1e-6, help="relative reverse-forward agreement to pass (default 1e-6)")
     a("--growth", default="", help="also the gradient norm at these horizons, e.g. 2,5,10,20")
     a("--controller", default="proposed")
+    add_cache_arg(p)
     return p
 
 
@@ -119,6 +120,7 @@ def start_and_directions(p, args, par, spec):
 def main(argv=None):
     p, args = parse(argv)
     from ftcjax.devices import use_all_cores
+    apply_cache_arg(args)
     use_all_cores()
     import jax
     jax.config.update("jax_enable_x64", True)

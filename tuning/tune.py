@@ -42,7 +42,7 @@ import os
 import sys
 import time
 
-from experiments.common import add_plugin_arg, file_system_errors, write_json
+from experiments.common import add_plugin_arg, apply_cache_arg, file_system_errors, write_json
 from tuning.report import figures, fmt, summary_line
 from tuning.settings import RESUMABLE, SCENARIOS, TuneSettings
 
@@ -85,6 +85,9 @@ def _parser():
     p.add_argument("--resume", help="continue the run saved in this folder (its settings are reused; "
                                     f"only {', '.join('--' + r.replace('_', '-') for r in RESUMABLE)} may change)")
     p.add_argument("--no-progress", action="store_true", help="no progress line on stderr")
+    p.add_argument("--no-compile-cache", action="store_true",
+                   help="do not keep or load compiled programs (default: kept in $FTCJAX_CACHE_DIR, else "
+                        "~/.cache/ftcjax/jax; clear with python -m ftcjax.compile_cache --clear)")
     for f in dataclasses.fields(TuneSettings):
         flag = "--" + f.name.replace("_", "-")
         if f.type in (bool, "bool"):
@@ -293,7 +296,8 @@ class Run:
 
 def settings_from_args(p, args):
     """TuneSettings from parsed arguments (fresh run) or from DIR/settings.json (``--resume``)."""
-    given = {k: v for k, v in vars(args).items() if k not in ("out", "resume", "no_progress", "plugin")}
+    given = {k: v for k, v in vars(args).items() if k not in ("out", "resume", "no_progress", "plugin",
+                                                              "no_compile_cache")}
     if getattr(args, "resume", None):
         path = os.path.join(args.resume, "settings.json")
         if not os.path.isfile(path) or not os.path.isfile(os.path.join(args.resume, "checkpoint.npz")):
@@ -334,6 +338,7 @@ def main(argv=None):
     except OSError as e:
         p.error(f"--out {out}: not writable ({e.strerror})")
     from ftcjax.devices import device_summary, use_all_cores
+    apply_cache_arg(args)
     use_all_cores()
     import jax
     jax.config.update("jax_enable_x64", not s.float32)
