@@ -8,8 +8,10 @@ Measures (float32 unless --float64; proposed controller, RK4, motor lag, wind + 
   (``--xla_force_host_platform_device_count``, one worker process each);
 * the reverse-mode gradient of the tuning loss at B = 1024 on the tuner's own path
   (``tuning.core.sample_costs``), and its ratio to the forward pass in the same run;
-* with ``--tuning``: the tuner's whole step (``tuning.core.step``: gradient, Adam, projection,
-  descent check) at ``--tune-batch`` x ``--tune-steps`` (float64, the tuner's precision);
+* with ``--tuning``: the tuner's step accounted for (``experiments/bench_tuning.py``: init, the first
+  step, then each piece of a step: the gradient, the projection, the descent check's rollouts,
+  the bookkeeping, a validation's share and the host work) at ``--tune-batches`` x
+  ``--tune-steps`` in float64 and float32, from a cold and from a warm compilation cache;
 * the first compile time (B = 1024);
 * the peak resident memory of a gradient over 1,024 samples x 20 s at dt = 1 ms (``--memory-steps``);
 * XLA's flop count per sample-step against a measured float32 matmul rate;
@@ -31,7 +33,7 @@ import subprocess
 import sys
 import time
 
-from experiments import peer_crazyflow
+from experiments import bench_tuning, peer_crazyflow
 from experiments.bench_report import plot, report, table  # noqa: F401  (table: the README's, re-exported)
 from experiments.common import add_precision_arg, micro_batch_arg, write_json
 
@@ -110,9 +112,7 @@ def worker_census(args):
 
 def worker_grad(args):
     """Reverse-mode gradient throughput of the tuning loss, on the tuner's own path
-    (``tuning.core.sample_costs``: per-sample gradients, vmapped and split over the devices), and,
-    with --tuning, the tuner's whole ``tuning.core.step`` (gradient, Adam, projection onto the
-    stability constraint, the descent check's forward pass)."""
+    (``tuning.core.sample_costs``: per-sample gradients, vmapped and split over the devices)."""
     jax, jnp, ftcjax, dtype = _setup(args.float64)
     import numpy as np
     import resource
@@ -126,12 +126,8 @@ def worker_grad(args):
         scs = ftcjax.shard_samples(scs)
     g = ftcjax.Gains.paper(dtype)
     theta = core.parametrization(s, g).to_theta(g)
-    if args.tuning:
-        state = core.init(s, g, scs)
-        f = lambda: core.step(state, scs)[0].theta  # noqa: E731
-    else:
-        f = jax.jit(lambda th: core.sample_costs(s, g, th, scs, "reverse")[1])
-        f = functools.partial(f, theta)
+    f = jax.jit(lambda th: core.sample_costs(s, g, th, scs, "reverse")[1])
+    f = functools.partial(f, theta)
     t0 = time.perf_counter()
     jax.block_until_ready(f())
     first = time.perf_counter() - t0
@@ -145,8 +141,8 @@ def worker_grad(args):
     finite = bool(np.all(np.isfinite(np.asarray(gr))))
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 ** 2  # KiB -> GiB
     print(json.dumps({"B": B, "steps": steps, "devices": jax.device_count(), "seconds": t,
-                      "sample_steps_per_s": B * steps / t, "first_call_s": first, "what": "tuning step"
-                      if args.tuning else "gradient (tuning.core.sample_costs)", "peak_rss_GiB": rss, "finite": finite}))
+                      "sample_steps_per_s": B * steps / t, "first_call_s": first,
+                      "what": "gradient (tuning.core.sample_costs)", "peak_rss_GiB": rss, "finite": finite}))
 
 
 def worker_flops(args):
@@ -202,15 +198,22 @@ def worker_numpy(args):
     print(json.dumps(out))
 
 
-def _spawn(kind, devices, args, extra=()):
-    env = dict(os.environ)
+def _spawn(kind, devices, args, extra=(), cache_dir=None):
+    """Run a worker in a fresh process with ``devices`` host devices. Compile times are measured
+    cold: no persistent compilation cache unless ``cache_dir`` names one (the tuning profile's)."""
+    env = {k: v for k, v in os.environ.items() if k not in ("JAX_COMPILATION_CACHE_DIR", "FTCJAX_CACHE_DIR")}
     env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={devices}").strip()
+    if cache_dir is None:
+        env["FTCJAX_NO_CACHE"] = "1"
+    else:
+        env.pop("FTCJAX_NO_CACHE", None)
+        env["FTCJAX_CACHE_DIR"] = cache_dir
     cmd = [sys.executable, "-m", "experiments.benchmark", "--worker", kind, "--budget", str(args.budget),
            "--repeats", str(args.repeats), "--grad-batch", str(args.grad_batch),
            "--grad-steps", str(args.grad_steps), "--micro-batch", str(args.micro_batch),
            "--baseline-micro-batch", str(args.baseline_micro_batch),
            "--batches", ",".join(map(str, args.batches))] + list(extra)
-    if args.float64:
+    if args.float64 and "--precision" not in extra:
         cmd.append("--float64")
     t0 = time.time()
     res = subprocess.run(cmd, env=env, capture_output=True, text=True)
@@ -238,9 +241,14 @@ def parse(argv=None):
                    help="also time each forward B (>= this x devices) with this fixed micro_batch (0: skip)")
     p.add_argument("--devices", type=int, default=os.cpu_count() or 1, help="'all devices' count (default: cores)")
     p.add_argument("--tuning", action="store_true",
-                   help="also time the tuner's whole step (tuning.core.step) at --tune-batch x --tune-steps, float64")
-    p.add_argument("--tune-batch", type=int, default=64)
+                   help="also profile the tuner's step (experiments/bench_tuning.py) at --tune-batches x --tune-steps")
+    p.add_argument("--tune-batches", default=",".join(map(str, bench_tuning.TUNE_BATCHES)),
+                   help="training flights of the tuner profiles (default 64,1024)")
     p.add_argument("--tune-steps", type=int, default=20000)
+    p.add_argument("--tune-repeats", type=int, default=3, help="timed steps after the first (default 3)")
+    p.add_argument("--tune-val-samples", type=int, default=256,
+                   help="held-out flights of the profiled validation (default 256)")
+    p.add_argument("--tuning-only", action="store_true", help="only the tuner profiles (with --tuning)")
     p.add_argument("--peer", choices=["crazyflow"], default=None,
                    help="also time a peer simulator's closest closed loop, interleaved with ftcjax's forward pass")
     p.add_argument("--peer-python", default=sys.executable,
@@ -254,6 +262,8 @@ def parse(argv=None):
     args.peer_batches = [int(b) for b in str(args.peer_batches).split(",")]
     if args.peer_only and not args.peer:
         p.error("--peer-only needs --peer")
+    if args.tuning_only and not args.tuning:
+        p.error("--tuning-only needs --tuning")
     if args.peer_rounds < 1:
         p.error(f"--peer-rounds must be >= 1, got {args.peer_rounds}")
     return args
@@ -269,17 +279,23 @@ def measure(args, res):
         sys.stderr.write(f"gradient peak memory (1024 x {args.memory_steps} steps)...\n")
         res["grad_memory"] = _spawn("grad", 1, args, ["--grad-steps", str(args.memory_steps), "--grad-batch", "1024",
                                                       "--repeats-grad", "1"])
-    if args.tuning:
-        sys.stderr.write(f"tuning step ({args.tune_batch} x {args.tune_steps} steps, float64)...\n")
-        res["tuning_step"] = _spawn("grad", args.devices, args, ["--grad-steps", str(args.tune_steps), "--grad-batch",
-                                                                 str(args.tune_batch), "--repeats-grad", "2",
-                                                                 "--tuning", "--float64"])
     sys.stderr.write("flops and machine peak...\n")
     res["flops"] = _spawn("flops", 1, args)
     sys.stderr.write("fusion census...\n")
     res["fusion_census"] = _spawn("census", 1, args)
     sys.stderr.write("numpy reference...\n")
     res["numpy"] = _spawn("numpy", 1, args)
+
+
+def measure_tuning(args, res):
+    """The tuner's profiles (``experiments.bench_tuning``), their targets, and the README's one-line
+    figure (``tuning_step``: the first batch in float64 from a cold cache)."""
+    res["tuning_profile"] = bench_tuning.measure(args, _spawn)
+    res["tuning_targets"] = bench_tuning.targets(res["tuning_profile"])
+    p = res["tuning_profile"][0]
+    res["tuning_step"] = {"B": p["B"], "steps": p["steps"], "devices": p["devices"], "seconds": p["step_s"],
+                          "first_call_s": p["first_step_s"], "peak_rss_GiB": p["peak_rss_GiB"],
+                          "what": "tuning.step (experiments.bench_tuning, float64, cold cache)"}
 
 
 def derive(args, res):
@@ -312,30 +328,35 @@ def main(argv=None):
     args = parse(argv)
     if args.worker:
         {"forward": worker_forward, "grad": worker_grad, "flops": worker_flops, "numpy": worker_numpy,
-         "census": worker_census}[args.worker](args)
+         "census": worker_census, "tuning": bench_tuning.worker_tuning}[args.worker](args)
         return
     os.makedirs(args.out, exist_ok=True)
     t0 = time.time()
     res = {"settings": {"dtype": "float64" if args.float64 else "float32", "dt": 1e-3, "controller": "proposed",
                         "scenario": "case2 (wind, drag, CoM), RK4, motor lag", "micro_batch": args.micro_batch,
                         "cores": os.cpu_count(), "budget": args.budget, "repeats": args.repeats}}
-    if not args.peer_only:
+    if not args.peer_only and not args.tuning_only:
         measure(args, res)
         derive(args, res)
+    if args.tuning:
+        measure_tuning(args, res)
     if args.peer:
         sys.stderr.write(f"peer {args.peer}, interleaved with ftcjax's forward pass...\n")
         peer_crazyflow.measure(args, res, lambda B: _spawn("forward", args.devices, args, [
             "--batches", str(B), "--baseline-micro-batch", "0"])[0], _steps_for)
     res["settings"]["wall_time_s"] = round(time.time() - t0, 1)
     write_json(os.path.join(args.out, "bench.json"), res)
+    full = not (args.peer_only or args.tuning_only)
     try:
-        if not args.peer_only:
+        if full:
             plot(res, os.path.join(args.out, "throughput.png"))
     except Exception as e:  # figures are a convenience; the JSON is the result
         sys.stderr.write(f"figure skipped: {e}\n")
-    if not args.peer_only:
+    if full:
         report(res, args)
         print("\n" + table(res))
+    if args.tuning:
+        print("\n" + bench_tuning.profile_table(res["tuning_profile"]))
     if args.peer:
         for B, r in res["peer"]["ratio_median"].items():
             print(f"ftcjax / {args.peer} at B = {B}, {args.devices} device(s): {r:.2f}x (median of {args.peer_rounds} rounds)")

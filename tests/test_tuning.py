@@ -182,6 +182,12 @@ def test_nonfinite_gradients_are_skipped_counted_and_stop_the_run(tmp_path):
         for i, (nm, leaf) in enumerate(zip(names, leaves)):
             if "steps" in nm or "nonfinite" in nm or "key" in nm or "evals" in nm:
                 continue
+            if nm == str((jax.tree_util.GetAttrKey("loss"),)):
+                # The loss at the unchanged theta, recomputed by the gradient's program (init's comes
+                # from the forward program, train_loss): the same sum over the same flights, added in
+                # another order across the two devices, so equal to a few ulps, not bitwise.
+                np.testing.assert_allclose(end[f"leaf_{i}"], np.asarray(leaf), rtol=1e-13)
+                continue
             assert np.array_equal(end[f"leaf_{i}"], np.asarray(leaf)), nm
     finally:
         ftcjax.unregister_controller(name)

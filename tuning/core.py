@@ -3,7 +3,7 @@
     tuner = Tuner(controller="proposed", objective=Objective(cvar=0.9),
                   optimizer=optax.lion(3e-3), constraint=Constraint(bounds="full_envelope"))
     state = init(tuner, gains0, batch)         # restores an infeasible start, then jits
-    state, info = step(state, batch)           # jitted; info is a StepInfo (NamedTuple)
+    state, info = step(state, batch)           # compiled pieces; info is a StepInfo (NamedTuple)
 
 ``Tuner`` is static (hashable): the controller, the training ``SimConfig`` and ``surrogate`` (the
 controller's own training options, applied through ``ControllerSpec.configure``), the ``Objective``
@@ -13,7 +13,12 @@ ES), any optax ``optimizer``, the stability ``Constraint`` (the controller's dec
 at a bound set, kept >= floor by ``tuning.projection.projected`` around the optimizer) and the
 monotone-descent check. ``TuneState`` is a pytree whose static part is the ``Tuner``.
 
-One step, the same for every estimator:
+One step, the same for every estimator, run as a host loop over compiled programs (``step``): the
+estimate, the projected proposal, the descent check's trials and the bookkeeping. The descent
+check's rollout is ``train_loss``, the very program ``init`` compiles for the starting loss, so
+the forward program is compiled once per run, and a step whose estimate was unusable or whose
+candidate was refused spends no rollout on checking an unchanged theta. Pass ``profile={}`` to
+``step`` to have the seconds of each piece.
 
 1. the estimate (loss at theta on the batch, gradient); a non-finite estimate leaves theta and
    the optimizer's state unchanged (counted, ``state.nonfinite``);
@@ -31,6 +36,7 @@ One step, the same for every estimator:
 from __future__ import annotations
 
 import functools
+import time
 from typing import Any, NamedTuple, Optional
 
 import jax
@@ -40,16 +46,16 @@ import ftcjax
 from ftcjax.stability import StabilityBounds
 from ftcjax.types import pytree, static_field
 
-from jax.sharding import PartitionSpec
+from jax.sharding import NamedSharding, PartitionSpec
 
 from .estimators import Estimate
 from .objective import batch_loss, sample_cost
 from .parametrize import Parametrization
-from .projection import project, projected, restore
+from .projection import ProjectedState, accept, project, projected, restore, unprojected
 from .tuner import TRAIN_SIM, TRAIN_SURROGATE, Constraint, Descent, Tuner, adam  # noqa: F401  (the static description)
 
 __all__ = ["Tuner", "Constraint", "Descent", "TuneState", "StepInfo", "adam", "init", "step", "gains_of",
-           "parametrization", "stability_constraint", "sample_costs", "loss_fn", "state_template", "Bound",
+           "parametrization", "stability_constraint", "sample_costs", "loss_fn", "train_loss", "state_template", "Bound",
            "TRAIN_SIM", "TRAIN_SURROGATE"]
 
 class Bound(NamedTuple):
@@ -187,11 +193,20 @@ def _optimizer(tuner, bound):
 
 
 @functools.partial(jax.jit, static_argnums=0)
-def _init(tuner: Tuner, gains0, theta, batch, seed):
-    bound = _bound(tuner, gains0)
-    costs = sample_costs(tuner, gains0, theta, batch)
-    loss = tuner.objective.aggregate(costs.J)
-    opt = _optimizer(tuner, bound).init(theta)
+def train_loss(tuner: Tuner, base, theta, batch):
+    """The training loss at theta on ``batch``: one forward batch rollout of the training
+    controller (its per-sample costs aggregated by the objective). One compiled program serves
+    ``init`` and every trial of the descent check."""
+    return tuner.objective.aggregate(sample_costs(tuner, base, theta, batch).J)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _init_state(tuner: Tuner, gains0, theta, loss, seed, smallest):
+    """The starting state; ``smallest`` is theta's least constraint (from ``restore``; +inf without
+    a constraint), so the constraint is not compiled again here."""
+    z = jnp.zeros((), theta.dtype)
+    opt = ProjectedState(inner=tuner.optimizer.init(theta), smallest=smallest, projected=jnp.asarray(False),
+                         distance=z, iters=jnp.asarray(0, jnp.int32), refused=jnp.asarray(0, jnp.int32))
     i0 = jnp.asarray(0, jnp.int32)
     return TuneState(theta=theta, base=gains0, opt=opt, key=jax.random.PRNGKey(seed + 7), evals=i0, steps=i0,
                      rejected=i0, nonfinite=i0, loss=loss, smallest=opt.smallest, scale=jnp.ones((), theta.dtype),
@@ -207,12 +222,22 @@ def _check_gains(tuner, gains0):
     return parametrization(tuner, gains0)           # the checks of the tuned values, eagerly
 
 
+def _placed_like(x, batch):
+    """x (a pytree) replicated over the mesh the batch is sharded on (as every later theta is, being an output
+    of programs that read the state), so that ``train_loss`` compiles once, not once for the
+    single-device theta of ``init`` and again for the steps'."""
+    sh = getattr(jax.tree_util.tree_leaves(batch)[0], "sharding", None)
+    if isinstance(sh, NamedSharding):
+        return jax.device_put(x, NamedSharding(sh.mesh, PartitionSpec()))
+    return x
+
+
 def init(tuner: Tuner, gains0, batch, seed: int = 0) -> TuneState:
     """The starting state at ``gains0``, restored onto the feasible set when it violates the
     constraint (``tuning.projection.restore``: the projection, else the ascent of
     ``ftcjax.stability.nearest_feasible``; ``RestoreError`` names what to change if neither
     reaches it), the optimizer's state, the PRNG key (seed + 7), and the training loss there on
-    ``batch``."""
+    ``batch`` (``train_loss``, the program the descent check reuses)."""
     if not isinstance(tuner, Tuner):
         raise TypeError(f"tuner must be a Tuner, got {type(tuner).__name__}")
     if not (isinstance(seed, int) and 0 <= seed < 2 ** 31 - 8):
@@ -220,81 +245,134 @@ def init(tuner: Tuner, gains0, batch, seed: int = 0) -> TuneState:
     par = _check_gains(tuner, gains0)
     theta = par.to_theta(gains0)
     bound = _bound(tuner, gains0)
+    smallest = float("inf")
     if bound is not None:
-        theta, _, _ = restore(bound.values, theta, bound.floor)
-    return _init(tuner, gains0, theta, batch, jnp.asarray(seed, jnp.uint32))
+        theta, smallest, _ = restore(bound.values, theta, bound.floor)
+    theta, gains0 = _placed_like((jnp.asarray(theta), gains0), batch)
+    loss = train_loss(tuner, gains0, theta, batch)
+    return _init_state(tuner, gains0, theta, loss, jnp.asarray(seed, jnp.uint32), jnp.asarray(smallest, theta.dtype))
 
 
 def state_template(tuner: Tuner, gains0, batch):
     """The TuneState's shapes and dtypes (for loading a checkpoint), without running anything."""
     par = _check_gains(tuner, gains0)
-    theta = jax.ShapeDtypeStruct((len(par.names),), jnp.asarray(par.to_theta(gains0)).dtype)
-    return jax.eval_shape(lambda th, b: _init(tuner, gains0, th, b, jnp.asarray(0, jnp.uint32)), theta, batch)
+    dtype = jnp.asarray(par.to_theta(gains0)).dtype
+    theta = jax.ShapeDtypeStruct((len(par.names),), dtype)
+    scalar = jax.ShapeDtypeStruct((), dtype)
+    return jax.eval_shape(lambda th, l, sm: _init_state(tuner, gains0, th, l, jnp.asarray(0, jnp.uint32), sm),
+                          theta, scalar, scalar)
 
 
-def _descend(tuner, bound, f, theta_old, theta, loss_old, smallest, scale):
-    """The first alpha in scale (1, 1/2, ...) whose point theta_old + alpha (theta - theta_old),
-    projected again, has a finite training loss at most loss_old (1 + tol). Returns (x, loss there,
-    found, halvings, smallest constraint there)."""
-    d = tuner.descent
-    bound_loss = loss_old + d.tol * jnp.abs(loss_old)
+# -- one step, as a host loop over four compiled programs (module docstring)
 
-    def trial(alpha):
-        x = theta_old + alpha * (theta - theta_old)
-        if bound is not None:
-            x, c, _ = project(bound.values, x, bound.floor, bound.iters)
-            ok, sm = jnp.min(c) >= bound.floor, jnp.min(c)
-        else:
-            ok, sm = jnp.asarray(True), smallest
-        lx = f(x)
-        return x, lx, ok & jnp.isfinite(lx) & (lx <= bound_loss), sm
-
-    def body(c):
-        k = c[0]
-        x, lx, ok, sm = trial(scale * jnp.asarray(0.5, theta.dtype) ** k)
-        return k + 1, x, lx, ok, sm
-
-    zero = jnp.zeros((), theta.dtype)
-    k, x, lx, ok, sm = jax.lax.while_loop(lambda c: (~c[3]) & (c[0] < d.steps), body,
-                                          (jnp.asarray(0, jnp.int32), theta_old, zero, jnp.asarray(False), smallest))
-    return x, lx, ok, jnp.maximum(k - 1, 0), sm
+@functools.partial(jax.jit, static_argnums=0)
+def _estimate(tuner: Tuner, base, theta, key, batch):
+    """The estimator's (loss, gradient) at theta, and the next PRNG key."""
+    key, sub = jax.random.split(key)
+    costs = functools.partial(sample_costs, tuner, base)
+    return key, tuner.estimator(costs, theta, batch, sub, tuner.objective, _bound(tuner, base))
 
 
-@jax.jit
-def step(state: TuneState, batch):
-    """One step of the state's tuner on ``batch`` (module docstring); returns (state, StepInfo)."""
-    t = state.tuner
-    bound = _bound(t, state.base)
-    opt = _optimizer(t, bound)
-    key, sub = jax.random.split(state.key)
-    costs = functools.partial(sample_costs, t, state.base)
-    est: Estimate = t.estimator(costs, state.theta, batch, sub, t.objective, bound)
-    keep = lambda new, old, c: jax.tree_util.tree_map(lambda a, b: jnp.where(c, a, b), new, old)  # noqa: E731
+def _keep(new, old, c):
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(c, a, b), new, old)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _inner_update(tuner: Tuner, state: TuneState, est: Estimate):
+    """The wrapped optimizer's update from the usable gradient (zero for an unusable estimate)."""
     grad = jnp.where(est.finite, est.grad, jnp.zeros_like(est.grad))
-    updates, opt_new = opt.update(grad, state.opt, state.theta)
-    opt_new = keep(opt_new, state.opt, est.finite)          # a non-finite estimate: both states unchanged
+    u, inner_new = tuner.optimizer.update(grad, state.opt.inner, state.theta)
+    return grad, u, inner_new, state.theta + u
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _project_point(tuner: Tuner, base, x):
+    """``projection.project`` of x onto {constraint >= floor}: one compiled program for the
+    proposal and every descent trial. (point, constraint values there, updates used)."""
+    bound = _bound(tuner, base)
+    return project(bound.values, x, bound.floor, bound.iters)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _accept(tuner: Tuner, state: TuneState, est: Estimate, inner, projection):
+    """The projected optimizer's new state (``projection.accept``; a non-finite estimate leaves
+    both states unchanged) and the proposal: (grad used, optimizer state, refused, moved,
+    candidate, least constraint there)."""
+    grad, u, inner_new, cand = inner
+    bound = _bound(tuner, state.base)
+    if bound is None:
+        updates, opt_new = unprojected(u, inner_new, state.opt)
+    else:
+        updates, opt_new = accept(state.opt, inner_new, state.theta, cand, projection, bound.floor)
+    opt_new = _keep(opt_new, state.opt, est.finite)
     refused = est.finite & (opt_new.refused > state.opt.refused)
     moved = est.finite & ~refused
     cand = jnp.where(moved, state.theta + updates, state.theta)
     smallest = jnp.where(moved, opt_new.smallest, state.smallest)
-    new_loss, backtracks, rejected, evals = est.loss, jnp.asarray(0, jnp.int32), jnp.asarray(False), est.evals
-    scale = state.scale
-    theta = cand
-    if t.descent.steps > 0:
-        f = lambda th: t.objective.aggregate(costs(th, batch).J)  # noqa: E731
-        x, lx, found, backtracks, sm = _descend(t, bound, f, state.theta, cand, est.loss, smallest, state.scale)
+    return grad, opt_new, refused, moved, cand, smallest
+
+
+def _propose(state: TuneState, est: Estimate, timer):
+    t = state.tuner
+    inner = timer("propose", _inner_update, t, state, est)
+    projection = None
+    if t.active_constraint is not None:
+        projection = timer("projection", _project_point, t, state.base, inner[3])
+    return timer("propose", _accept, t, state, est, inner, projection)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _trial_point(tuner: Tuner, theta_old, cand, scale, k):
+    """The descent check's k-th trial point theta_old + scale 2^-k (cand - theta_old)."""
+    return theta_old + scale * jnp.asarray(0.5, theta_old.dtype) ** k * (cand - theta_old)
+
+
+def _trial(state, cand, k, smallest, timer):
+    """The k-th trial point, projected again: (point, constraint met, least constraint there)."""
+    t = state.tuner
+    x = timer("descent_point", _trial_point, t, state.theta, cand, state.scale, jnp.asarray(k, jnp.int32))
+    if t.active_constraint is None:
+        return x, jnp.asarray(True), smallest
+    x, c, _ = timer("descent_projection", _project_point, t, state.base, x)
+    return x, jnp.min(c) >= t.active_constraint.floor, jnp.min(c)
+
+
+def _descend(state, batch, cand, est_loss, smallest, timer):
+    """The first alpha in scale (1, 1/2, ...) whose point, projected again, has a finite training
+    loss at most loss (1 + tol). Returns (x, loss there, found, halvings, smallest there)."""
+    t = state.tuner
+    bound_loss = est_loss + t.descent.tol * jnp.abs(est_loss)
+    for k in range(t.descent.steps):
+        x, ok, sm = _trial(state, cand, k, smallest, timer)
+        lx = timer("descent_rollout", train_loss, t, state.base, x, batch)
+        if bool(ok & jnp.isfinite(lx) & (lx <= bound_loss)):
+            return x, lx, jnp.asarray(True), jnp.asarray(k, jnp.int32), sm
+    return x, lx, jnp.asarray(False), jnp.asarray(t.descent.steps - 1, jnp.int32), sm
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _finish(tuner: Tuner, state: TuneState, est: Estimate, key, proposal, descent):
+    grad, opt_new, refused, moved, cand, smallest = proposal
+    new_loss, backtracks, rejected, scale, theta = est.loss, jnp.asarray(0, jnp.int32), jnp.asarray(False), \
+        state.scale, cand
+    if descent is not None:
+        x, lx, found, backtracks, sm = descent
         half = jnp.asarray(0.5, cand.dtype)
         scale = jnp.where(found, jnp.minimum(1.0, 2 * state.scale * half ** backtracks),
-                          jnp.maximum(state.scale * half ** t.descent.steps, 2.0 ** -30))
+                          jnp.maximum(state.scale * half ** tuner.descent.steps, 2.0 ** -30))
         scale = jnp.where(moved, scale, state.scale)
         accepted = moved & found
         rejected = moved & ~found
         theta = jnp.where(accepted, x, state.theta)
         smallest = jnp.where(accepted, sm, state.smallest)
         new_loss = jnp.where(accepted, lx, est.loss)
-        fresh = opt.init(state.theta)._replace(refused=opt_new.refused)
-        opt_new = keep(fresh, opt_new, rejected)             # rejected: the optimizer restarts
-    new = state.replace(theta=theta, opt=opt_new, key=key, evals=state.evals + evals, steps=state.steps + 1,
+        # the optimizer's initial state at theta; theta's least constraint is already known
+        fresh = opt_new._replace(inner=tuner.optimizer.init(state.theta), smallest=state.opt.smallest,
+                                 projected=jnp.asarray(False), distance=jnp.zeros_like(state.opt.distance),
+                                 iters=jnp.asarray(0, jnp.int32))
+        opt_new = _keep(fresh, opt_new, rejected)             # rejected: the optimizer restarts
+        backtracks = jnp.where(moved, backtracks, 0)
+    new = state.replace(theta=theta, opt=opt_new, key=key, evals=state.evals + est.evals, steps=state.steps + 1,
                         rejected=state.rejected + rejected.astype(jnp.int32),
                         nonfinite=state.nonfinite + (~est.finite).astype(jnp.int32),
                         loss=jnp.where(moved, new_loss, est.loss), smallest=smallest, scale=scale)
@@ -304,6 +382,45 @@ def step(state: TuneState, batch):
                     proj_dist=jnp.where(moved, opt_new.distance, 0.0), proj_iters=jnp.where(moved, opt_new.iters, 0),
                     refused=refused, rejected=rejected, backtracks=backtracks, scale=scale)
     return new, info
+
+
+def _timer(profile):
+    """Runs a compiled piece; with a ``profile`` dict, waits for it and adds its seconds there."""
+    if profile is None:
+        return lambda name, f, *a: f(*a)
+
+    def run(name, f, *a):
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(f(*a))
+        profile.setdefault(name, []).append(time.perf_counter() - t0)
+        return out
+    return run
+
+
+def step(state: TuneState, batch, profile: Optional[dict] = None):
+    """One step of the state's tuner on ``batch`` (module docstring); returns (state, StepInfo).
+
+    A host loop over compiled pieces: the estimate (``_estimate``: the gradient), the projected
+    proposal, the descent check's trials (each a projection and one ``train_loss`` rollout, run
+    only when the optimizer moved: an unchanged theta needs no check), and the bookkeeping.
+    ``profile``: a dict that receives the seconds of each piece (lists under "estimate",
+    "propose", "descent_projection", "descent_rollout", "finish"); timing waits for each piece,
+    so leave it None when not profiling."""
+    if not isinstance(state, TuneState):
+        raise TypeError(f"state must be a TuneState (tuning.init), got {type(state).__name__}")
+    t = state.tuner
+    state = _placed_like(state, batch)          # a loaded checkpoint's arrays: placed as the steps' are
+    timer = _timer(profile)
+    key, est = timer("estimate", _estimate, t, state.base, state.theta, state.key, batch)
+    proposal = _propose(state, est, timer)
+    descent = None
+    if t.descent.steps > 0:
+        moved, cand, smallest = proposal[3], proposal[4], proposal[5]
+        if bool(moved):
+            descent = _descend(state, batch, cand, est.loss, smallest, timer)
+        else:                       # nothing to check: the step keeps theta (``_finish`` reads moved)
+            descent = (state.theta, est.loss, jnp.asarray(False), jnp.asarray(0, jnp.int32), state.smallest)
+    return timer("finish", _finish, t, state, est, key, proposal, descent)
 
 
 def gains_of(state: TuneState):

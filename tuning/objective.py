@@ -39,6 +39,8 @@ import jax
 import jax.numpy as jnp
 
 import ftcjax
+from ftcjax.closed_loop import rollout_impl
+from ftcjax.validation import resolved
 
 __all__ = ["Objective", "SampleCosts", "crash_cost", "per_sample_cost", "sample_cost", "batch_loss"]
 
@@ -113,10 +115,12 @@ def per_sample_cost(log, scenarios, cfg, objective: Objective = Objective()):
 
 
 def sample_cost(cfg, gains, scenario, objective: Objective = Objective()):
-    """One sample's SampleCosts (scalars): a single rollout (``ftcjax.rollout``), so that it can
-    be vmapped together with its gradient (per-sample gradients at the cost of one batch reverse
-    pass)."""
-    log = ftcjax.rollout(cfg, gains, scenario)
+    """One sample's SampleCosts (scalars): a single rollout, so that it can be vmapped together
+    with its gradient (per-sample gradients at the cost of one batch reverse pass). It runs inside
+    the tuner's traced programs, so it takes the engine's unchecked per-sample entry
+    (``ftcjax.closed_loop.rollout_impl``, the config resolved once here): the inputs were checked
+    where they entered (``ftcjax.rollout`` is the checked, jitted entry for one sample)."""
+    log = rollout_impl(resolved(cfg), gains, scenario)
     add = lambda tree: jax.tree_util.tree_map(lambda x: x[None], tree)  # noqa: E731
     sc, _ = per_sample_cost(add(log), add(scenario), cfg, objective)
     return jax.tree_util.tree_map(lambda x: x[0], sc)

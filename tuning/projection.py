@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-__all__ = ["BUFFER", "project", "projected", "ProjectedState", "restore", "RestoreError"]
+__all__ = ["BUFFER", "project", "projected", "accept", "unprojected", "ProjectedState", "restore", "RestoreError"]
 
 BUFFER = 1e-3           # the projection aims at floor + BUFFER (relative margin), so that it lands inside
 _DUAL_SWEEPS = 100
@@ -134,20 +134,34 @@ def projected(inner: optax.GradientTransformation, constraint: Optional[Callable
         if params is None:
             raise ValueError("projected(...).update needs params (the current theta)")
         u, inner_new = inner.update(updates, state.inner, params)
-        cand = params + u
         if constraint is None:
-            return u, state._replace(inner=inner_new, projected=jnp.asarray(False), distance=0.0 * state.distance,
-                                     iters=jnp.asarray(0, jnp.int32))
-        x, c, k = project(constraint, cand, floor, iters)
-        ok = jnp.all(jnp.isfinite(x)) & (jnp.min(c) >= floor)
-        out = jnp.where(ok, x - params, jnp.zeros_like(params))
-        keep = lambda a, b: jnp.where(ok, a, b)  # noqa: E731
-        return out, ProjectedState(inner=jax.tree_util.tree_map(keep, inner_new, state.inner),
-                                   smallest=jnp.where(ok, jnp.min(c), state.smallest), projected=k > 0,
-                                   distance=jnp.linalg.norm(x - cand), iters=k,
-                                   refused=state.refused + (~ok).astype(jnp.int32))
+            return unprojected(u, inner_new, state)
+        cand = params + u
+        return accept(state, inner_new, params, cand, project(constraint, cand, floor, iters), floor)
 
     return optax.GradientTransformation(init_fn, update_fn)
+
+
+def unprojected(u, inner_new, state: ProjectedState):
+    """``projected``'s update without a constraint: the inner update and the bookkeeping."""
+    return u, state._replace(inner=inner_new, projected=jnp.asarray(False), distance=0.0 * state.distance,
+                             iters=jnp.asarray(0, jnp.int32))
+
+
+def accept(state: ProjectedState, inner_new, params, cand, projection, floor):
+    """``projected``'s update once the candidate ``cand`` = params + inner update has been projected
+    (``projection`` = ``project(constraint, cand, floor, iters)``): the update to the projected
+    point and the new state, or, if the projection did not reach the set, a zero update with the
+    inner state kept (refused, counted). ``tuning.core`` runs ``project`` as its own compiled
+    program, shared with the descent check, and calls this for the rest."""
+    x, c, k = projection
+    ok = jnp.all(jnp.isfinite(x)) & (jnp.min(c) >= floor)
+    out = jnp.where(ok, x - params, jnp.zeros_like(params))
+    keep = lambda a, b: jnp.where(ok, a, b)  # noqa: E731
+    return out, ProjectedState(inner=jax.tree_util.tree_map(keep, inner_new, state.inner),
+                               smallest=jnp.where(ok, jnp.min(c), state.smallest), projected=k > 0,
+                               distance=jnp.linalg.norm(x - cand), iters=k,
+                               refused=state.refused + (~ok).astype(jnp.int32))
 
 
 class RestoreError(ValueError):
