@@ -40,6 +40,8 @@ def worker_tuning(args):
     precision; prints one JSON line."""
     t_start = time.perf_counter()
     from experiments.benchmark import _scenarios, _setup
+    from ftcjax.compile_cache import enable
+    cache = enable()          # FTCJAX_CACHE_DIR (the profile's own folder), or off by FTCJAX_NO_CACHE
     jax, jnp, ftcjax, dtype = _setup(args.float64)
     import numpy as np
     import resource
@@ -98,7 +100,7 @@ def worker_tuning(args):
         "validation_per_step_s": val_s[1] / VAL_EVERY, "host_per_step_s": _median(host),
         "step_with_validation_and_host_s": step_s + val_s[1] / VAL_EVERY + _median(host),
         "sample_steps_per_s": B * steps / step_s, "peak_rss_GiB": rss,
-        "finite": bool(np.isfinite(np.asarray(state.theta)).all())}))
+        "finite": bool(np.isfinite(np.asarray(state.theta)).all()), "compilation_cache_dir": cache}))
 
 
 def measure(args, spawn):
@@ -156,3 +158,13 @@ def profile_table(profiles) -> str:
                     f"({m.get('descent_trials', 0):g} trial) | {m.get('finish', 0.0):.3f} | "
                     f"{p['validation_per_step_s']:.2f} | {p['host_per_step_s']:.3f} |")
     return "\n".join([head] + rows)
+
+
+def targets_table(profiles) -> str:
+    """Markdown: each target of the tuner's step, its figure from ``profiles`` and met / missed."""
+    rows = ["| target | measured | verdict |", "|---|---|---|"]
+    for name, v in targets(profiles).items():
+        limit = float(name.rsplit("<=", 1)[1])
+        verdict = "not measured" if v is None else ("met" if v <= limit else "missed")
+        rows.append(f"| {name} | {'-' if v is None else f'{v:.1f} s'} | {verdict} |")
+    return "\n".join(rows)

@@ -7,10 +7,11 @@ import os
 import subprocess
 import sys
 
-from experiments import benchmark
+from experiments import bench_tuning, benchmark
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 BENCH = os.path.join(ROOT, "docs", "bench_2core_float32.json")
+TUNING = os.path.join(ROOT, "docs", "bench_tuning.json")
 
 
 def test_readme_benchmark_table_is_the_committed_run():
@@ -25,8 +26,35 @@ def test_readme_benchmark_table_is_the_committed_run():
     assert f"{res['derived']['first_compile_s_B1024']:.1f} s" in t
 
 
+def test_readme_tuner_profile_is_the_committed_run():
+    with open(TUNING) as f:
+        res = json.load(f)
+    with open(os.path.join(ROOT, "README.md")) as f:
+        readme = f.read()
+    prof = res["tuning_profile"]
+    assert bench_tuning.profile_table(prof) in readme
+    assert bench_tuning.targets_table(prof) in readme
+    for p in prof:            # every piece a step was split into adds up to (nearly) its wall time
+        pieces = sum(v for k, v in p["step_pieces_s"].items() if k != "descent_trials")
+        assert 0 <= p["step_s"] - pieces <= 0.05 * p["step_s"] + 0.05, p
+
+
+def test_tuner_targets_read_the_right_profiles():
+    """Verdicts from a made-up set of profiles: each target reads its own batch, precision and cache."""
+    def prof(B, precision, cache, step, first):
+        return dict(B=B, steps=20000, precision=precision, compilation_cache=cache, step_s=step, first_step_s=first)
+    ps = [prof(64, "float64", "cold", 2.0, 40.0), prof(64, "float64", "warm", 2.0, 4.0),
+          prof(64, "float32", "cold", 1.0, 1.0), prof(1024, "float64", "cold", 31.0, 90.0)]
+    t = bench_tuning.targets(ps)
+    assert list(t.values()) == [2.0, 31.0, 40.0, 4.0]
+    table = bench_tuning.targets_table(ps)
+    assert "| tuner step 64 x 20000, float64 (s) <= 3 | 2.0 s | met |" in table
+    assert "| tuner step 1024 x 20 s, float64 (s) <= 30 | 31.0 s | missed |" in table
+    assert "not measured" in bench_tuning.targets_table(ps[:1])
+
+
 def test_peer_flags_are_checked_before_anything_runs():
-    for argv, msg in ((["--peer-only"], "--peer-only needs --peer"),
+    for argv, msg in ((["--tuning-only"], "--tuning-only needs --tuning"), (["--peer-only"], "--peer-only needs --peer"),
                       (["--peer", "crazyflow", "--peer-rounds", "0"], "--peer-rounds must be >= 1")):
         r = subprocess.run([sys.executable, "-m", "experiments.benchmark", *argv], cwd=ROOT, capture_output=True,
                            text=True)
