@@ -20,6 +20,7 @@ def main(argv=None):
     p.add_argument("--duration", type=float, default=20.0, help="flight time, s (default 20)")
     p.add_argument("--dt", type=float, default=2e-3, help="training step, s (default 2e-3)")
     args = p.parse_args(argv)
+    ftcjax.compile_cache.enable()          # compiled programs kept for the next run (FTCJAX_NO_CACHE=1: off)
     train, _ = sample_scenarios(0, args.samples, ftcjax.Scenario.case2())
     sim = tuning.TRAIN_SIM.replace(dt=args.dt, duration=args.duration)   # smooth training surrogates
     tuner = tuning.Tuner(controller="proposed", sim=sim, objective=tuning.Objective(cvar=0.9),

@@ -27,6 +27,7 @@ def main(argv=None):
     p.add_argument("--duration", type=float, default=12.0, help="flight time, s (default 12)")
     p.add_argument("--dt", type=float, default=2e-3, help="training step, s (default 2e-3)")
     args = p.parse_args(argv)
+    ftcjax.compile_cache.enable()          # compiled programs kept for the next run (FTCJAX_NO_CACHE=1: off)
     T = args.duration
     ref = ftcjax.Reference.waypoints([0.0, T / 3, 2 * T / 3, T], [[0, 0, 0], [3, 2, -2], [5, -1, -3], [2, 0, -1]])
     base = ftcjax.Scenario.case2().replace(ref=ref)

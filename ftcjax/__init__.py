@@ -8,7 +8,7 @@ Quick use::
     log = ftcjax.rollout(cfg, ftcjax.Gains.paper(), ftcjax.Scenario.case1())
 """
 
-from . import controllers, devices, faults, metrics, numerics, quaternion, sampling, sensors, stability, sweep, turbulence
+from . import compile_cache, controllers, devices, faults, metrics, numerics, quaternion, sampling, sensors, stability, sweep, turbulence
 from .controllers import (BASELINES, CONTROLLERS, APMGains, ControllerInfo, ControllerSpec, OpenLoopGains,
                           PaperState, PaperVariant, PX4Gains, SE3Gains, exponents, get_controller,
                           paper_controller, register_controller, unregister_controller)
@@ -27,7 +27,7 @@ from .types import Log, PlantState, SimConfig, pytree, static_field, tree_cast
 __version__ = "0.1.0"
 
 __all__ = [
-    "APMGains", "BASELINES", "CONTROLLERS", "ControllerInfo", "ControllerSpec", "PX4Gains", "SE3Gains", "controllers",
+    "compile_cache", "APMGains", "BASELINES", "CONTROLLERS", "ControllerInfo", "ControllerSpec", "PX4Gains", "SE3Gains", "controllers",
     "unregister_controller", "DisturbanceParams", "Gains", "Log", "NominalCoeffs", "devices", "faults", "sensors",
     "FaultParams", "SensorParams", "GainsJSON", "RefSample", "LoopCarry", "pytree", "static_field",
     "OpenLoopGains", "PaperState", "PlantParams", "PlantState", "Reference", "Scenario", "SimConfig",

@@ -42,7 +42,7 @@ import os
 import sys
 import time
 
-from experiments.common import add_plugin_arg, apply_cache_arg, file_system_errors, write_json
+from experiments.common import add_cache_arg, add_plugin_arg, apply_cache_arg, file_system_errors, write_json
 from tuning.report import figures, fmt, summary_line
 from tuning.settings import RESUMABLE, SCENARIOS, TuneSettings
 
@@ -85,9 +85,7 @@ def _parser():
     p.add_argument("--resume", help="continue the run saved in this folder (its settings are reused; "
                                     f"only {', '.join('--' + r.replace('_', '-') for r in RESUMABLE)} may change)")
     p.add_argument("--no-progress", action="store_true", help="no progress line on stderr")
-    p.add_argument("--no-compile-cache", action="store_true",
-                   help="do not keep or load compiled programs (default: kept in $FTCJAX_CACHE_DIR, else "
-                        "~/.cache/ftcjax/jax; clear with python -m ftcjax.compile_cache --clear)")
+    add_cache_arg(p)
     for f in dataclasses.fields(TuneSettings):
         flag = "--" + f.name.replace("_", "-")
         if f.type in (bool, "bool"):
