@@ -34,9 +34,12 @@ def test_readme_tuner_profile_is_the_committed_run():
     prof = res["tuning_profile"]
     assert bench_tuning.profile_table(prof) in readme
     assert bench_tuning.targets_table(prof) in readme
-    for p in prof:            # every piece a step was split into adds up to (nearly) its wall time
+    for p in prof:
+        # the pieces a step was split into add up to its wall time: within 5 %, since each figure is
+        # a median over the timed steps on its own (the medians of parts need not sum to the
+        # median of the whole), plus 50 ms of host dispatch between pieces
         pieces = sum(v for k, v in p["step_pieces_s"].items() if k != "descent_trials")
-        assert 0 <= p["step_s"] - pieces <= 0.05 * p["step_s"] + 0.05, p
+        assert abs(p["step_s"] - pieces) <= 0.05 * p["step_s"] + 0.05, p
 
 
 def test_tuner_targets_read_the_right_profiles():
