@@ -109,11 +109,13 @@ def measure(args, spawn):
     import sys
     out = []
     batches = [int(b) for b in str(args.tune_batches).split(",") if b]
-    for precision in ("float64", "float32"):
+    precisions = [q for q in str(args.tune_precisions).split(",") if q]
+    for precision in precisions:
         for B in batches:
             cache = tempfile.mkdtemp(prefix="ftcjax_bench_cache_")
             try:
-                runs = ["cold", "warm"] if (precision == "float64" and B == batches[0]) else ["cold"]
+                first = precision == precisions[0] and B == batches[0]
+                runs = ["cold", "warm"] if (first and args.tune_warm) else ["cold"]
                 for cache_state in runs:
                     sys.stderr.write(f"tuner step profile: {B} x {args.tune_steps} steps, {precision}, "
                                      f"{cache_state} compilation cache...\n")

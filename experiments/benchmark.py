@@ -248,6 +248,9 @@ def parse(argv=None):
     p.add_argument("--tune-repeats", type=int, default=3, help="timed steps after the first (default 3)")
     p.add_argument("--tune-val-samples", type=int, default=256,
                    help="held-out flights of the profiled validation (default 256)")
+    p.add_argument("--tune-precisions", default="float64,float32", help="precisions of the tuner profiles")
+    p.add_argument("--no-tune-warm", dest="tune_warm", action="store_false",
+                   help="skip the warm-cache rerun of the first tuner profile")
     p.add_argument("--tuning-only", action="store_true", help="only the tuner profiles (with --tuning)")
     p.add_argument("--peer", choices=["crazyflow"], default=None,
                    help="also time a peer simulator's closest closed loop, interleaved with ftcjax's forward pass")
@@ -264,6 +267,9 @@ def parse(argv=None):
         p.error("--peer-only needs --peer")
     if args.tuning_only and not args.tuning:
         p.error("--tuning-only needs --tuning")
+    bad = [q for q in str(args.tune_precisions).split(",") if q not in ("float32", "float64")]
+    if bad or not str(args.tune_precisions).strip(","):
+        p.error(f"--tune-precisions must list float32 and/or float64, got {args.tune_precisions!r}")
     if args.peer_rounds < 1:
         p.error(f"--peer-rounds must be >= 1, got {args.peer_rounds}")
     return args
