@@ -51,7 +51,7 @@ from jax.sharding import NamedSharding, PartitionSpec
 from .estimators import Estimate
 from .objective import batch_loss, sample_cost
 from .parametrize import Parametrization
-from .projection import ProjectedState, accept, project, projected, restore, unprojected
+from .projection import accept, initial_state, project, restore, unprojected
 from .tuner import TRAIN_SIM, TRAIN_SURROGATE, Constraint, Descent, Tuner, adam  # noqa: F401  (the static description)
 
 __all__ = ["Tuner", "Constraint", "Descent", "TuneState", "StepInfo", "adam", "init", "step", "gains_of",
@@ -187,11 +187,6 @@ class StepInfo(NamedTuple):
     scale: jax.Array
 
 
-def _optimizer(tuner, bound):
-    return projected(tuner.optimizer, None if bound is None else bound.values,
-                     0.0 if bound is None else bound.floor, 1 if bound is None else bound.iters)
-
-
 @functools.partial(jax.jit, static_argnums=0)
 def train_loss(tuner: Tuner, base, theta, batch):
     """The training loss at theta on ``batch``: one forward batch rollout of the training
@@ -204,9 +199,7 @@ def train_loss(tuner: Tuner, base, theta, batch):
 def _init_state(tuner: Tuner, gains0, theta, loss, seed, smallest):
     """The starting state; ``smallest`` is theta's least constraint (from ``restore``; +inf without
     a constraint), so the constraint is not compiled again here."""
-    z = jnp.zeros((), theta.dtype)
-    opt = ProjectedState(inner=tuner.optimizer.init(theta), smallest=smallest, projected=jnp.asarray(False),
-                         distance=z, iters=jnp.asarray(0, jnp.int32), refused=jnp.asarray(0, jnp.int32))
+    opt = initial_state(tuner.optimizer.init(theta), smallest, theta.dtype)
     i0 = jnp.asarray(0, jnp.int32)
     return TuneState(theta=theta, base=gains0, opt=opt, key=jax.random.PRNGKey(seed + 7), evals=i0, steps=i0,
                      rejected=i0, nonfinite=i0, loss=loss, smallest=opt.smallest, scale=jnp.ones((), theta.dtype),
@@ -263,7 +256,7 @@ def state_template(tuner: Tuner, gains0, batch):
                           theta, scalar, scalar)
 
 
-# -- one step, as a host loop over four compiled programs (module docstring)
+# -- one step, as a host loop over compiled pieces (module docstring)
 
 @functools.partial(jax.jit, static_argnums=0)
 def _estimate(tuner: Tuner, base, theta, key, batch):
@@ -367,9 +360,7 @@ def _finish(tuner: Tuner, state: TuneState, est: Estimate, key, proposal, descen
         smallest = jnp.where(accepted, sm, state.smallest)
         new_loss = jnp.where(accepted, lx, est.loss)
         # the optimizer's initial state at theta; theta's least constraint is already known
-        fresh = opt_new._replace(inner=tuner.optimizer.init(state.theta), smallest=state.opt.smallest,
-                                 projected=jnp.asarray(False), distance=jnp.zeros_like(state.opt.distance),
-                                 iters=jnp.asarray(0, jnp.int32))
+        fresh = initial_state(tuner.optimizer.init(state.theta), state.opt.smallest, cand.dtype, opt_new.refused)
         opt_new = _keep(fresh, opt_new, rejected)             # rejected: the optimizer restarts
         backtracks = jnp.where(moved, backtracks, 0)
     new = state.replace(theta=theta, opt=opt_new, key=key, evals=state.evals + est.evals, steps=state.steps + 1,
@@ -404,8 +395,8 @@ def step(state: TuneState, batch, profile: Optional[dict] = None):
     proposal, the descent check's trials (each a projection and one ``train_loss`` rollout, run
     only when the optimizer moved: an unchanged theta needs no check), and the bookkeeping.
     ``profile``: a dict that receives the seconds of each piece (lists under "estimate",
-    "propose", "descent_projection", "descent_rollout", "finish"); timing waits for each piece,
-    so leave it None when not profiling."""
+    "propose", "projection", "descent_point", "descent_projection", "descent_rollout", "finish");
+    timing waits for each piece, so leave it None when not profiling."""
     if not isinstance(state, TuneState):
         raise TypeError(f"state must be a TuneState (tuning.init), got {type(state).__name__}")
     t = state.tuner

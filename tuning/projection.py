@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-__all__ = ["BUFFER", "project", "projected", "accept", "unprojected", "ProjectedState", "restore", "RestoreError"]
+__all__ = ["BUFFER", "project", "projected", "accept", "initial_state", "unprojected", "ProjectedState", "restore", "RestoreError"]
 
 BUFFER = 1e-3           # the projection aims at floor + BUFFER (relative margin), so that it lands inside
 _DUAL_SWEEPS = 100
@@ -126,9 +126,7 @@ def projected(inner: optax.GradientTransformation, constraint: Optional[Callable
         return jnp.min(constraint(params))
 
     def init_fn(params):
-        z = jnp.zeros((), params.dtype)
-        return ProjectedState(inner=inner.init(params), smallest=smallest_at(params), projected=jnp.asarray(False),
-                              distance=z, iters=jnp.asarray(0, jnp.int32), refused=jnp.asarray(0, jnp.int32))
+        return initial_state(inner.init(params), smallest_at(params), params.dtype)
 
     def update_fn(updates, state, params=None):
         if params is None:
@@ -140,6 +138,15 @@ def projected(inner: optax.GradientTransformation, constraint: Optional[Callable
         return accept(state, inner_new, params, cand, project(constraint, cand, floor, iters), floor)
 
     return optax.GradientTransformation(init_fn, update_fn)
+
+
+def initial_state(inner_state, smallest, dtype, refused=None) -> ProjectedState:
+    """``projected``'s state before any update: the inner optimizer's initial state, the least
+    constraint value at the parameters (given: ``tuning.core`` knows it from ``restore`` or from
+    the last accepted step), nothing projected, ``refused`` steps so far (default 0)."""
+    return ProjectedState(inner=inner_state, smallest=smallest, projected=jnp.asarray(False),
+                          distance=jnp.zeros((), dtype), iters=jnp.asarray(0, jnp.int32),
+                          refused=jnp.asarray(0, jnp.int32) if refused is None else refused)
 
 
 def unprojected(u, inner_new, state: ProjectedState):
