@@ -1,5 +1,6 @@
 """A new controller in ftcjax: an init/step pair, a gains pytree and one register_controller call."""
 import jax.numpy as jnp
+
 import ftcjax
 from ftcjax.params import GainsJSON
 from ftcjax.types import pytree

@@ -16,8 +16,13 @@ def plot(res, path):
                           label=f"JAX, {d} device(s), micro_batch {res['settings']['micro_batch']}")
         base = [r for r in rows if "baseline" in r]
         if base:
-            ax.loglog([r["B"] for r in base], [r["baseline"]["sample_steps_per_s"] for r in base], "x--",
-                      color=line.get_color(), label=f"JAX, {d} device(s), micro_batch {base[0]['baseline']['micro_batch']}")
+            ax.loglog(
+                [r["B"] for r in base],
+                [r["baseline"]["sample_steps_per_s"] for r in base],
+                "x--",
+                color=line.get_color(),
+                label=f"JAX, {d} device(s), micro_batch {base[0]['baseline']['micro_batch']}",
+            )
     ax.loglog([r["B"] for r in res["numpy"]], [r["sample_steps_per_s"] for r in res["numpy"]], "s:", color="k",
               label="NumPy reference")
     ax.axhline(6.5e6, color="r", lw=0.8, label="target 6.5e6 (B = 4096)")
@@ -41,28 +46,55 @@ def table(res) -> str:
     alld = {r["B"]: r for r in f[max(f, key=int)]}
     grad = res["grad"][max(res["grad"], key=int)]
     census = res["fusion_census"].get("512") or next(iter(res["fusion_census"].values()))
-    rows = [("forward, B = 4096, all devices", f"{alld[4096]['sample_steps_per_s']:.3g} sample-steps/s", ">= 6.5e6"),
-            ("forward, B = 16384, all devices", f"{alld[16384]['sample_steps_per_s']:.3g} sample-steps/s", "")
-            if 16384 in alld else None,
-            (f"reverse-mode gradient of the tuning loss, B = {grad['B']}", f"{grad['sample_steps_per_s']:.3g} sample-steps/s", ""),
-            ("gradient / forward, B = 1024", _fmt(d["grad_over_forward_B1024_all_devices"], ".3f"), ">= 0.25"),
-            ("first compile, B = 1024, 1 device", _fmt(d["first_compile_s_B1024"], ".1f") + " s", "<= 10 s"),
-            ("NumPy reference ratio, B = 64 / 4096", f"{d['speedup_vs_numpy_B64']:.0f}x / {d['speedup_vs_numpy_B4096']:.1f}x",
-             ">= 50x / >= 10x"),
-            ("gradient peak RSS, 1,024 x 20 s", f"{res['grad_memory']['peak_rss_GiB']:.2f} GiB", "<= 4 GB")
-            if "grad_memory" in res else None,
-            (f"the tuner's whole step (tuning.core.step), {res['tuning_step']['B']} x "
-             f"{res['tuning_step']['steps'] * s['dt']:g} s, float64", f"{res['tuning_step']['seconds']:.1f} s per step "
-             f"(first call {res['tuning_step']['first_call_s']:.0f} s)", "") if "tuning_step" in res else None,
-            ("kernels per step / bytes materialised per sample-step (forward loop)",
-             f"{census['kernels_per_step']} / {census['bytes_materialised_per_sample_step']:.0f} B", ""),
-            ("float32 2048^2 matmul rate per device (the machine's hour)",
-             f"{res['flops']['matmul_flops_per_s']:.3g} flop/s", "")]
+    rows = [
+        ("forward, B = 4096, all devices", f"{alld[4096]['sample_steps_per_s']:.3g} sample-steps/s", ">= 6.5e6"),
+        ("forward, B = 16384, all devices", f"{alld[16384]['sample_steps_per_s']:.3g} sample-steps/s", "")
+        if 16384 in alld
+        else None,
+        (
+            f"reverse-mode gradient of the tuning loss, B = {grad['B']}",
+            f"{grad['sample_steps_per_s']:.3g} sample-steps/s",
+            "",
+        ),
+        ("gradient / forward, B = 1024", _fmt(d["grad_over_forward_B1024_all_devices"], ".3f"), ">= 0.25"),
+        ("first compile, B = 1024, 1 device", _fmt(d["first_compile_s_B1024"], ".1f") + " s", "<= 10 s"),
+        (
+            "NumPy reference ratio, B = 64 / 4096",
+            f"{d['speedup_vs_numpy_B64']:.0f}x / {d['speedup_vs_numpy_B4096']:.1f}x",
+            ">= 50x / >= 10x",
+        ),
+        ("gradient peak RSS, 1,024 x 20 s", f"{res['grad_memory']['peak_rss_GiB']:.2f} GiB", "<= 4 GB")
+        if "grad_memory" in res
+        else None,
+        (
+            f"the tuner's whole step (tuning.core.step), {res['tuning_step']['B']} x "
+            f"{res['tuning_step']['steps'] * s['dt']:g} s, float64",
+            f"{res['tuning_step']['seconds']:.1f} s per step (first call {res['tuning_step']['first_call_s']:.0f} s)",
+            "",
+        )
+        if "tuning_step" in res
+        else None,
+        (
+            "kernels per step / bytes materialised per sample-step (forward loop)",
+            f"{census['kernels_per_step']} / {census['bytes_materialised_per_sample_step']:.0f} B",
+            "",
+        ),
+        (
+            "float32 2048^2 matmul rate per device (the machine's hour)",
+            f"{res['flops']['matmul_flops_per_s']:.3g} flop/s",
+            "",
+        ),
+    ]
     if "peer" in res:
         for B, r in res["peer"]["ratio_median"].items():
-            rows.append((f"ftcjax / {res['peer']['name']} forward, B = {B}, {res['peer']['devices']} devices "
-                         f"(median of {len(res['peer']['rounds']) // len(res['peer']['ratio_median'])} interleaved rounds)",
-                         f"{r:.2f}x", ""))
+            rows.append(
+                (
+                    f"ftcjax / {res['peer']['name']} forward, B = {B}, {res['peer']['devices']} devices "
+                    f"(median of {len(res['peer']['rounds']) // len(res['peer']['ratio_median'])} interleaved rounds)",
+                    f"{r:.2f}x",
+                    "",
+                )
+            )
     head = (f"{s['dtype']}, dt = {s['dt'] * 1e3:g} ms, {s['cores']} cores\n\n"
             "| quantity | measured | target |\n|---|---|---|\n")
     return head + "\n".join(f"| {a} | {b} | {c} |" for a, b, c in filter(None, rows)) + "\n"
@@ -80,17 +112,24 @@ def report(res, args):
             print(f"{d:>7} {r['B']:>6} {r['steps']:>6} {r['micro_batch']:>5} {r['sample_steps_per_s']:>15.3g} "
                   f"{r['compile_s']:>9.1f}{tail}")
     for mb, c in res["fusion_census"].items():
-        print(f"step loop, micro_batch {mb}: {c['kernels_per_step']} kernels per step ({c['fusions_per_step']} fusions, "
-              f"{c['small_kernels_le3_ops']} of <= 3 ops), {c['bytes_materialised_per_sample_step']:.0f} B "
-              "materialised per sample-step")
+        print(
+            f"step loop, micro_batch {mb}: {c['kernels_per_step']} kernels per step ({c['fusions_per_step']} fusions, "
+            f"{c['small_kernels_le3_ops']} of <= 3 ops), {c['bytes_materialised_per_sample_step']:.0f} B "
+            "materialised per sample-step"
+        )
     for r in res["numpy"]:
         print(f"{'numpy':>7} {r['B']:>6} {r['steps']:>6} {r['sample_steps_per_s']:>15.3g}")
     for d, r in res["grad"].items():
         print(f"grad, {d} device(s), B={r['B']}: {r['sample_steps_per_s']:.3g} sample-steps/s")
     if "grad_memory" in res:
-        print(f"grad peak RSS, 1024 x {res['grad_memory']['steps']} steps: {res['grad_memory']['peak_rss_GiB']:.2f} GiB "
-              f"({res['grad_memory']['seconds']:.0f} s)")
-    print(f"flops/sample-step {f['flops_per_sample_step']:.0f}; matmul peak {f['matmul_flops_per_s']:.3g} flop/s per device; "
-          f"fraction reached {res['derived']['fraction_of_matmul_peak']:.3%}")
+        print(
+            f"grad peak RSS, 1024 x {res['grad_memory']['steps']} steps: {res['grad_memory']['peak_rss_GiB']:.2f} GiB "
+            f"({res['grad_memory']['seconds']:.0f} s)"
+        )
+    print(
+        f"flops/sample-step {f['flops_per_sample_step']:.0f}; "
+        f"matmul peak {f['matmul_flops_per_s']:.3g} flop/s per device; "
+        f"fraction reached {res['derived']['fraction_of_matmul_peak']:.3%}"
+    )
     for k, v in res["targets"].items():
         print(f"  {k}: {v}")

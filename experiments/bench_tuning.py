@@ -43,8 +43,10 @@ def worker_tuning(args):
     from ftcjax.compile_cache import enable
     cache = enable()          # FTCJAX_CACHE_DIR (the profile's own folder), or off by FTCJAX_NO_CACHE
     jax, jnp, ftcjax, dtype = _setup(args.float64)
-    import numpy as np
     import resource
+
+    import numpy as np
+
     from tuning import core
     from tuning.objective import per_sample_cost
     from tuning.settings import TuneSettings
@@ -70,7 +72,9 @@ def worker_tuning(args):
             t0 = time.perf_counter()
             state, info = core.step(state, scs, profile=prof)
             walls.append(time.perf_counter() - t0)
-            pieces.append({k: sum(v) for k, v in prof.items()} | {"descent_trials": len(prof.get("descent_rollout", []))})
+            pieces.append(
+                {k: sum(v) for k, v in prof.items()} | {"descent_trials": len(prof.get("descent_rollout", []))}
+            )
             t0 = time.perf_counter()                           # tuning.tune's host work of one step
             leaves = [np.asarray(x) for x in jax.tree_util.tree_leaves(state)]
             rec = {k: np.asarray(v).tolist() for k, v in info._asdict().items()}

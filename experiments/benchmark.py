@@ -48,6 +48,7 @@ def _setup(float64):
     import jax
     jax.config.update("jax_enable_x64", bool(float64))
     import jax.numpy as jnp
+
     import ftcjax
     dtype = jnp.float64 if float64 else jnp.float32
     return jax, jnp, ftcjax, dtype
@@ -114,8 +115,10 @@ def worker_grad(args):
     """Reverse-mode gradient throughput of the tuning loss, on the tuner's own path
     (``tuning.core.sample_costs``: per-sample gradients, vmapped and split over the devices)."""
     jax, jnp, ftcjax, dtype = _setup(args.float64)
-    import numpy as np
     import resource
+
+    import numpy as np
+
     from tuning import core
     from tuning.settings import TuneSettings
     B, steps = args.grad_batch, args.grad_steps
@@ -148,6 +151,7 @@ def worker_grad(args):
 def worker_flops(args):
     jax, jnp, ftcjax, dtype = _setup(args.float64)
     import numpy as np
+
     from ftcjax.simulate import LoopCarry, closed_loop_step
     B = 1024
     scs = _scenarios(ftcjax, jnp, jax, dtype, B)
@@ -181,7 +185,6 @@ def worker_flops(args):
 
 
 def worker_numpy(args):
-    import numpy as np
     jax, jnp, ftcjax, dtype = _setup(True)
     from experiments.reference_numpy import NumpyClosedLoop, x0_from_ftcjax
     out = []
@@ -312,8 +315,10 @@ def derive(args, res):
     f = res["flops"]
     best = max(r["sample_steps_per_s"] for r in alld)
     res["derived"] = {
-        "speedup_vs_numpy_B64": by_b.get(64, {}).get("sample_steps_per_s", float("nan")) / np_by_b[64]["sample_steps_per_s"],
-        "speedup_vs_numpy_B4096": by_b.get(4096, {}).get("sample_steps_per_s", float("nan")) / np_by_b[4096]["sample_steps_per_s"],
+        "speedup_vs_numpy_B64": by_b.get(64, {}).get("sample_steps_per_s", float("nan"))
+        / np_by_b[64]["sample_steps_per_s"],
+        "speedup_vs_numpy_B4096": by_b.get(4096, {}).get("sample_steps_per_s", float("nan"))
+        / np_by_b[4096]["sample_steps_per_s"],
         "first_compile_s_B1024": next((r["compile_s"] for r in res["forward"]["1"] if r["B"] == 1024), None),
         "grad_over_forward_B1024_all_devices": res["grad"][str(args.devices)]["sample_steps_per_s"]
         / by_b.get(1024, {}).get("sample_steps_per_s", float("nan")),
@@ -365,7 +370,10 @@ def main(argv=None):
         print("\n" + bench_tuning.profile_table(res["tuning_profile"]))
     if args.peer:
         for B, r in res["peer"]["ratio_median"].items():
-            print(f"ftcjax / {args.peer} at B = {B}, {args.devices} device(s): {r:.2f}x (median of {args.peer_rounds} rounds)")
+            print(
+                f"ftcjax / {args.peer} at B = {B}, {args.devices} device(s): {r:.2f}x "
+                f"(median of {args.peer_rounds} rounds)"
+            )
     print(f"written {args.out}/bench.json ({res['settings']['wall_time_s']} s)")
 
 

@@ -15,7 +15,6 @@ import os
 import sys
 import time
 
-
 PRECISIONS = ("float32", "float64")
 
 
@@ -165,13 +164,22 @@ def scenario_from_arg(p: argparse.ArgumentParser, name: str, dtype):
         missing = [k for k in ("times", "points") if k not in d]
         unknown = sorted(set(d) - {"times", "points"})
         if missing or unknown:
-            p.error(f"--scenario {name}: must hold {form}; " + "; ".join(
-                ([f"missing {', '.join(missing)}"] if missing else []) + ([f"unknown {', '.join(unknown)}"] if unknown else [])))
+            p.error(
+                f"--scenario {name}: must hold {form}; "
+                + "; ".join(
+                    ([f"missing {', '.join(missing)}"] if missing else [])
+                    + ([f"unknown {', '.join(unknown)}"] if unknown else [])
+                )
+            )
         for k in ("times", "points"):
             flat = d[k] if k == "times" else [c for row in (d[k] if isinstance(d[k], list) else [None]) for c in
                                                 (row if isinstance(row, list) else [row])]
-            if not isinstance(d[k], list) or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in flat):
-                p.error(f"--scenario {name}: {k} must be a list of numbers" + (" (rows [x, y, z])" if k == "points" else ""))
+            if not isinstance(d[k], list) or not all(
+                isinstance(x, (int, float)) and not isinstance(x, bool) for x in flat
+            ):
+                p.error(
+                    f"--scenario {name}: {k} must be a list of numbers" + (" (rows [x, y, z])" if k == "points" else "")
+                )
         try:
             ref = ftcjax.Reference.waypoints(d["times"], d["points"], dtype=dtype)
         except (ValueError, TypeError) as e:

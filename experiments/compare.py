@@ -31,11 +31,19 @@ import os
 import sys
 import time
 
+from experiments.common import (
+    Progress,
+    add_micro_batch_arg,
+    add_plugin_arg,
+    add_precision_arg,
+    file_system_errors,
+    prepare_out,
+    scenario_help,
+    setup_precision,
+    write_json,
+)
 from ftcjax.scenarios import DURATIONS
 from tuning.core import TRAIN_SIM
-
-from experiments.common import (Progress, add_micro_batch_arg, add_plugin_arg, add_precision_arg, file_system_errors, prepare_out, scenario_help, setup_precision,
-                                write_json)
 
 # The scenarios' own durations (ftcjax.scenarios.DURATIONS), except Case 2, scored over the tuning
 # horizon (tuning.TRAIN_SIM, 20 s) on which the gains were tuned.
@@ -84,6 +92,7 @@ def bootstrap_paired(a, b, stat, n_boot=2000, seed=0, level=0.95):
 
 def _stat_fns():
     import numpy as np
+
     from ftcjax import metrics as M
     return {"mean": np.mean, "p50": lambda v: np.percentile(v, 50), "p95": lambda v: np.percentile(v, 95),
             "p99": lambda v: np.percentile(v, 99), "cvar95": lambda v: float(M.cvar(np.asarray(v), 0.95))}
@@ -132,19 +141,26 @@ def verdict(d, la, lb):
 def tables(comp):
     lines = []
     for sc, block in comp["scenarios"].items():
-        lines += [f"### {sc} ({block['n']} samples, {block['duration']:g} s, dt {comp['settings']['dt']:g} s)", "",
-                  "| entry | RMSE mean (m) | p50 | p95 | p99 | CVaR95 | success | diverged | any input saturated | effort |",
-                  "|---|---|---|---|---|---|---|---|---|---|"]
+        lines += [
+            f"### {sc} ({block['n']} samples, {block['duration']:g} s, dt {comp['settings']['dt']:g} s)",
+            "",
+            "| entry | RMSE mean (m) | p50 | p95 | p99 | CVaR95 | success | diverged | any input saturated | effort |",
+            "|---|---|---|---|---|---|---|---|---|---|",
+        ]
         for label, s in block["entries"].items():
-            g = lambda k: "-" if s[k] is None else f"{s[k]:.4f}"  # noqa: E731
+            g = lambda k, s=s: "-" if s[k] is None else f"{s[k]:.4f}"  # noqa: E731
             sat = "-" if s["sat_any_fraction"] is None else f"{100 * s['sat_any_fraction']:.1f} %"
             lines.append(f"| {label} | {g('rmse_mean')} | {g('rmse_p50')} | {g('rmse_p95')} | {g('rmse_p99')} | "
                          f"{g('rmse_cvar95')} | {100 * s['success_rate']:.1f} % | {s['n_diverged']} | {sat} | "
                          f"{g('effort')} |")
-        lines += ["", "| pair (a - b) | mean RMSE diff (95 % CI) | p95 diff (95 % CI) | CVaR95 diff (95 % CI) | success diff (95 % CI) |",
-                  "|---|---|---|---|---|"]
+        lines += [
+            "",
+            "| pair (a - b) | mean RMSE diff (95 % CI) | p95 diff (95 % CI) |"
+            " CVaR95 diff (95 % CI) | success diff (95 % CI) |",
+            "|---|---|---|---|---|",
+        ]
         for key, d in block["pairs"].items():
-            def c(k):
+            def c(k, d=d):
                 if k not in d:
                     return "-"
                 x = d[k]
@@ -156,13 +172,13 @@ def tables(comp):
 
 
 def figure(results, comp, path):
-    import numpy as np
     import matplotlib
+    import numpy as np
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     scs = list(results)
     fig, axs = plt.subplots(1, len(scs), figsize=(4.8 * len(scs), 4.4), squeeze=False)
-    for ax, sc in zip(axs[0], scs):
+    for ax, sc in zip(axs[0], scs, strict=True):
         labels = list(results[sc])
         data = [results[sc][l].metrics["rmse"][~results[sc][l].metrics["diverged"]] for l in labels]
         ax.boxplot([d if d.size else np.zeros(1) for d in data], whis=(5, 95), showfliers=False)
@@ -178,8 +194,11 @@ def figure(results, comp, path):
 
 
 def parse(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter,
-                                epilog=__doc__.split("\n\n", 1)[1])
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=__doc__.split("\n\n", 1)[1],
+    )
     add_plugin_arg(p)
     p.add_argument("--out", default="results/compare", help="output folder (default results/compare)")
     p.add_argument("--entries", default=None, help="LABEL=CONTROLLER[:GAINS.json],...")
@@ -252,7 +271,7 @@ def score(args, s, n, entries, cfgs, gains, base, duration):
     from ftcjax.sampling import ScenarioRanges
     res = {}
     prog = Progress(n * len(entries), f"{s:>8}")
-    for label, ctrl, _ in entries:
+    for label, _ctrl, _ in entries:
         done0 = prog.n
         res[label] = sweep.run_sweep(cfgs[s, label], gains[label], n, args.seed, base, ScenarioRanges.paper(),
                                      chunk=args.chunk, success_tol=args.tol, micro_batch=args.micro_batch,
@@ -271,8 +290,9 @@ def main(argv=None):
     p, args, entries, scen = parse(argv)
     dtype = setup_precision(args)
     import jax
-    from ftcjax.devices import device_summary
+
     from experiments.common import scenario_from_arg
+    from ftcjax.devices import device_summary
 
     gains = load_gains(p, entries, dtype)
     bases = {s: scenario_from_arg(p, s, dtype) for s in scen}

@@ -113,6 +113,7 @@ def forward_hlo(float64=False, micro_batch=64):
     import jax
     jax.config.update("jax_enable_x64", bool(float64))
     import jax.numpy as jnp
+
     import ftcjax
     from ftcjax import batching
     dtype = jnp.float64 if float64 else jnp.float32

@@ -20,7 +20,6 @@ import sys
 import time
 
 from experiments.common import prepare_out, setup_precision, write_json
-
 from ftcjax.integrators import INTEGRATORS
 from ftcjax.scenarios import DURATIONS
 
@@ -29,7 +28,9 @@ DURATION = {k: DURATIONS[k] for k in ("case1", "case2")}
 
 
 def parse(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--out", default="results/integrators")
     p.add_argument("--dts", default="5e-4,1e-3,2e-3", help="steps, s (default 5e-4,1e-3,2e-3)")
     p.add_argument("--bench-batch", type=int, default=1024)
@@ -55,6 +56,7 @@ def scheme_row(scheme, dt, refs, same, bench_batch):
     """One scheme at one dt: differences against RK4 at dt/4 and at the same dt (``same``, filled
     by the RK4 row), the claims, the forward throughput."""
     import numpy as np
+
     import ftcjax
     M = ftcjax.metrics
     row, rmse = dict(scheme=scheme, dt=dt), {}
@@ -109,9 +111,12 @@ def main(argv=None):
         for scheme in SCHEMES:                   # (rk4 first), so the difference is the scheme's own
             row = scheme_row(scheme, dt, refs, same, args.bench_batch)
             rows.append(row)
-            print(f"dt {dt:g} {scheme:5s}: max |dP| case2 proposed {row['case2_proposed_max_diff_m']:.2e} m, case1 "
-                  f"{row['case1_proposed_max_diff_m']:.2e} m; claims {row['claim_case2_proposed_below_bs']}, "
-                  f"{row['claim_case1_z_below_1cm']}; {row['forward_sample_steps_per_s']:.3g} sample-steps/s", flush=True)
+            print(
+                f"dt {dt:g} {scheme:5s}: max |dP| case2 proposed {row['case2_proposed_max_diff_m']:.2e} m, case1 "
+                f"{row['case1_proposed_max_diff_m']:.2e} m; claims {row['claim_case2_proposed_below_bs']}, "
+                f"{row['claim_case1_z_below_1cm']}; {row['forward_sample_steps_per_s']:.3g} sample-steps/s",
+                flush=True,
+            )
     table = table_of(rows, args.bench_batch)
     print(table)
     write_json(os.path.join(args.out, "integrators.json"), dict(rows=rows, table=table, precision="float64",

@@ -22,10 +22,25 @@ import os
 import sys
 import time
 
-from experiments.common import (Progress, Terminated, add_common_args, add_micro_batch_arg, add_sim_args,
-                                file_system_errors, handle_sigterm, hold_folder, import_plugins, prepare_out, refuse_other_run,
-                                resolve_gains, scenario_from_arg,
-                                scenario_help, setup_precision, sim_config, write_json)
+from experiments.common import (
+    Progress,
+    Terminated,
+    add_common_args,
+    add_micro_batch_arg,
+    add_sim_args,
+    file_system_errors,
+    handle_sigterm,
+    hold_folder,
+    import_plugins,
+    prepare_out,
+    refuse_other_run,
+    resolve_gains,
+    scenario_from_arg,
+    scenario_help,
+    setup_precision,
+    sim_config,
+    write_json,
+)
 
 
 def parse(argv=None):
@@ -47,7 +62,9 @@ def parse(argv=None):
     add_micro_batch_arg(p)
     p.add_argument("--seed", type=int, default=0, help="sample stream seed, >= 0 (default 0)")
     p.add_argument("--tol", type=float, default=0.5, help="success: final position error below this, m (default 0.5)")
-    p.add_argument("--keep-worst", type=int, default=8, help="full trajectories kept for the k worst samples (default 8)")
+    p.add_argument(
+        "--keep-worst", type=int, default=8, help="full trajectories kept for the k worst samples (default 8)"
+    )
     p.add_argument("--no-turbulence", action="store_true", help="sample without Dryden turbulence")
     p.add_argument("--n-turb", type=int, default=None,
                    help="cosines per axis of the Dryden synthesis, 0..512 (default: ScenarioRanges.paper(), 16)")
@@ -128,6 +145,7 @@ def main(argv=None):
 def ranges_of(args):
     """The ScenarioRanges the flags describe."""
     import dataclasses
+
     from ftcjax.sampling import ScenarioRanges
     ranges = ScenarioRanges.sensing(args.sensor_noise, delay=(0, args.delay)) \
         if (args.sensor_noise > 0 or args.delay > 0) else ScenarioRanges.paper()
@@ -181,7 +199,9 @@ def _run(p, args, names, writer):
         from ftcjax.devices import init_multihost
         init_multihost(args.coordinator, args.num_processes, args.process_id)
     import dataclasses
+
     import numpy as np
+
     import ftcjax
     from ftcjax.devices import device_summary
     from ftcjax.sampling import PARAM_NAMES
@@ -205,7 +225,9 @@ def _run(p, args, names, writer):
     try:
         for name in names:
             current = name
-            results[name], summary["controllers"][name] = sweep_one(args, name, cfgs[name], gains_of[name], spec, writer)
+            results[name], summary["controllers"][name] = sweep_one(
+                args, name, cfgs[name], gains_of[name], spec, writer
+            )
         current = None
     except KeyboardInterrupt as e:
         terminated = isinstance(e, Terminated)
@@ -234,6 +256,7 @@ def _run(p, args, names, writer):
 
 def _save_worst(args, name, res, cfg, gains, writer=True):
     import numpy as np
+
     from ftcjax import sweep
     worst, quant = list(res.worst(args.keep_worst)), res.quantile_samples()
     idx = worst + list(quant.values())
@@ -250,10 +273,11 @@ def _save_worst(args, name, res, cfg, gains, writer=True):
 
 
 def figures(results, args):
-    import numpy as np
     import matplotlib
+    import numpy as np
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     from ftcjax.sampling import PARAM_NAMES
 
     # error envelope
@@ -272,7 +296,7 @@ def figures(results, args):
     plt.close(fig)
     # histograms
     fig, axs = plt.subplots(1, 4, figsize=(14, 3.4))
-    for ax, metric in zip(axs, ("rmse", "max_error", "final_error", "sat_any_fraction")):
+    for ax, metric in zip(axs, ("rmse", "max_error", "final_error", "sat_any_fraction"), strict=True):
         for i, (name, r) in enumerate(results.items()):
             v = r.metrics[metric][~r.metrics["diverged"]]
             if v.size:

@@ -25,17 +25,27 @@ from experiments.common import prepare_out, setup_precision, write_json
 GROUPS = {
     "none (exact)": [],
     "commands: xi^(2 alpha1 - 1) in u_t,c and U_M,c (Eq. 29, 42)": [
-        ("smooth_sig(xi_t, 2.0 * a1 - 1.0, aux_eps)", "smooth_sig(jax.lax.stop_gradient(xi_t), 2.0 * a1 - 1.0, aux_eps)"),
-        ("smooth_sig(xi_M, 2.0 * a1 - 1.0, aux_eps)", "smooth_sig(jax.lax.stop_gradient(xi_M), 2.0 * a1 - 1.0, aux_eps)")],
+        (
+            "smooth_sig(xi_t, 2.0 * a1 - 1.0, aux_eps)",
+            "smooth_sig(jax.lax.stop_gradient(xi_t), 2.0 * a1 - 1.0, aux_eps)",
+        ),
+        (
+            "smooth_sig(xi_M, 2.0 * a1 - 1.0, aux_eps)",
+            "smooth_sig(jax.lax.stop_gradient(xi_M), 2.0 * a1 - 1.0, aux_eps)",
+        ),
+    ],
     "decay: K_chi |xi|^(alpha1 + 2) (Eq. 30, 43)": [
         ("-gains.K_chit * sig(xi_t, a1 + 2.0)", "-gains.K_chit * sig(jax.lax.stop_gradient(xi_t), a1 + 2.0)"),
-        ("-gains.K_chiM * sig(xi_M, a1 + 2.0)", "-gains.K_chiM * sig(jax.lax.stop_gradient(xi_M), a1 + 2.0)")],
+        ("-gains.K_chiM * sig(xi_M, a1 + 2.0)", "-gains.K_chiM * sig(jax.lax.stop_gradient(xi_M), a1 + 2.0)"),
+    ],
     "f_chi xi (Eq. 30, 43)": [
         ("gains.K_chitf * f_chit * xi_t", "gains.K_chitf * f_chit * jax.lax.stop_gradient(xi_t)"),
-        ("gains.K_chiMf * f_chiM * xi_M", "gains.K_chiMf * f_chiM * jax.lax.stop_gradient(xi_M)")],
+        ("gains.K_chiMf * f_chiM * xi_M", "gains.K_chiMf * f_chiM * jax.lax.stop_gradient(xi_M)"),
+    ],
     "U_1^alpha1 xi^2 (Eq. 30, 43)": [
         ("+ sig(U_t1, a1) * xi_t * xi_t)", "+ sig(U_t1, a1) * jax.lax.stop_gradient(xi_t * xi_t))"),
-        ("+ sig(U_M1, a1) * xi_M * xi_M)", "+ sig(U_M1, a1) * jax.lax.stop_gradient(xi_M * xi_M))")],
+        ("+ sig(U_M1, a1) * xi_M * xi_M)", "+ sig(U_M1, a1) * jax.lax.stop_gradient(xi_M * xi_M))"),
+    ],
 }
 GROUPS["all three terms of the chi dynamics"] = sum((GROUPS[k] for k in list(GROUPS)[2:5]), [])
 
@@ -61,7 +71,9 @@ def variant_step(paper, edits):
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--out", default="results/overflow")
     p.add_argument("--horizon", type=float, default=8.0, help="seconds (default 8: beyond the ~7 s where it overflows)")
     p.add_argument("--samples", type=int, default=8, help="training scenarios (default 8)")
@@ -76,6 +88,7 @@ def main(argv=None):
     import jax
     import jax.numpy as jnp
     import numpy as np
+
     import ftcjax
     from ftcjax.controllers import paper
     from ftcjax.sampling import sample_scenarios
@@ -97,7 +110,9 @@ def main(argv=None):
         try:
             cfg = ftcjax.SimConfig(dt=args.dt, duration=args.horizon, log_every=50, remat=True, controller=name)
             t0 = time.time()
-            v, gr = jax.jit(jax.value_and_grad(lambda th: batch_loss(cfg, par.to_gains(th), scs)[0]))(par.to_theta(g0))
+            v, gr = jax.jit(jax.value_and_grad(lambda th, cfg=cfg: batch_loss(cfg, par.to_gains(th), scs)[0]))(
+                par.to_theta(g0)
+            )
             rows.append(dict(cut=label, loss=float(v), grad_norm=float(jnp.linalg.norm(gr)),
                              finite=bool(np.all(np.isfinite(np.asarray(gr)))), seconds=time.time() - t0))
         finally:

@@ -22,12 +22,18 @@ import time
 
 import numpy as np
 
-from ftcjax.scenarios import DURATIONS
-
 from experiments.claims import PAPER, claims
+from experiments.common import (
+    Progress,
+    add_common_args,
+    file_system_errors,
+    prepare_out,
+    resolve_gains,
+    setup_precision,
+    write_json,
+)
 from experiments.paper_figures import figures
-from experiments.common import (Progress, add_common_args, file_system_errors, prepare_out, resolve_gains, setup_precision,
-                                write_json)
+from ftcjax.scenarios import DURATIONS
 
 CASES = {
     "case1": dict(duration=DURATIONS["case1"], controllers=("proposed", "no_do", "bs", "no_aux", "apm", "px4", "se3")),
@@ -91,8 +97,13 @@ def judge(results, half, t_log, dt_half):
     half = dict(half, circle=results["circle"])
     ch = claims(half, other=runs, t_log=t_log)
     at_dt = claims(runs, other=half, t_log=t_log)
-    return at_dt, {"dt": dt_half, "claims": ch, "same_conclusions": all(ch[k]["verdict"] == at_dt[k]["verdict"] for k in ch),
-                   "case1": half["case1"], "case2": half["case2"]}
+    return at_dt, {
+        "dt": dt_half,
+        "claims": ch,
+        "same_conclusions": all(ch[k]["verdict"] == at_dt[k]["verdict"] for k in ch),
+        "case1": half["case1"],
+        "case2": half["case2"],
+    }
 
 
 def settings_of(args, gains):
@@ -138,9 +149,13 @@ def main(argv=None):
     logs = {case: run_case(case, spec["controllers"], args.dt, dtype, gains, args.log_every, prog)
             for case, spec in CASES.items()}
     results = {case: summarise(L) for case, L in logs.items()}
-    results["baselines"] = {case: {"ranking_by_rmse_norm": sorted(results[case], key=lambda c: results[case][c]["rmse_norm"]),
-                                   "rmse_norm_m": {c: results[case][c]["rmse_norm"] for c in results[case]}}
-                            for case in CASES}
+    results["baselines"] = {
+        case: {
+            "ranking_by_rmse_norm": sorted(results[case], key=lambda c: results[case][c]["rmse_norm"]),
+            "rmse_norm_m": {c: results[case][c]["rmse_norm"] for c in results[case]},
+        }
+        for case in CASES
+    }
     half = None if args.no_dt_check else {
         case: summarise(run_case(case, [c for c in CASES[case]["controllers"] if c in PAPER], args.dt / 2, dtype,
                                  gains, 2 * args.log_every, prog)) for case in ("case1", "case2")}

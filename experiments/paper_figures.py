@@ -54,8 +54,14 @@ class Figures:
         for i in range(4):
             for v in ("proposed", "no_aux"):
                 ax[i].plot(np.asarray(L[v].t), np.asarray(L[v].u_sat[:, i]), STYLES[v], label=NAMES[v] + " (applied)")
-            ax[i].plot(np.asarray(L["proposed"].t), np.asarray(L["proposed"].u_cmd[:, i]), color="C2", lw=0.6, alpha=0.6,
-                       label="Proposed (command)")
+            ax[i].plot(
+                np.asarray(L["proposed"].t),
+                np.asarray(L["proposed"].u_cmd[:, i]),
+                color="C2",
+                lw=0.6,
+                alpha=0.6,
+                label="Proposed (command)",
+            )
             ax[i].axhline(lo[i], color="r", lw=0.8)
             ax[i].axhline(hi[i], color="r", lw=0.8)
             ax[i].set_ylabel(labels[i])
@@ -124,7 +130,12 @@ class Figures:
         L = self.logs["case2"]
         fig, ax = plt.subplots(1, 1, figsize=(8, 3.2))
         ax.plot(np.asarray(L["proposed"].t), np.asarray(L["proposed"].state.omega_b[:, 2]), label=r"$\omega_z$")
-        ax.plot(np.asarray(L["proposed"].t), np.asarray(L["proposed"].ctrl["omega_tf"][:, 2]), "--", label=r"$\omega_{tf,z}$ (command)")
+        ax.plot(
+            np.asarray(L["proposed"].t),
+            np.asarray(L["proposed"].ctrl["omega_tf"][:, 2]),
+            "--",
+            label=r"$\omega_{tf,z}$ (command)",
+        )
         ax.set_xlabel("t (s)")
         ax.set_ylabel("rad/s")
         ax.legend()
@@ -182,7 +193,9 @@ def figures(logs, out_dir, plant_limits, cases):
     f.positions("case2", ["proposed", "bs", "no_do"], "fig4b_case2_positions.png", "Case 2: positions")
     f.case2_attitude()
     f.case2_omegaz()
-    f.positions("circle", ["proposed", "bs"], "fig9_circle_positions.png", "Circle (experiment, Eq. 70): positions (Fig. 9)")
+    f.positions(
+        "circle", ["proposed", "bs"], "fig9_circle_positions.png", "Circle (experiment, Eq. 70): positions (Fig. 9)"
+    )
     f.circle_xy()
     f.circle_attitude()
     for case in cases:                    # the proposed law against the baselines, one figure per case

@@ -128,7 +128,7 @@ class NumpyClosedLoop:
 
     def integrate(self, t, x, u, dt, method):
         f = lambda tt, xx: self.plant_deriv(tt, xx, u)  # noqa: E731
-        add = lambda x, k, h: [a + h * b for a, b in zip(x, k)]  # noqa: E731
+        add = lambda x, k, h: [a + h * b for a, b in zip(x, k, strict=True)]  # noqa: E731
         if method == "euler":
             x1 = add(x, f(t, x), dt)
         else:
@@ -136,7 +136,7 @@ class NumpyClosedLoop:
             k2 = f(t + dt / 2, add(x, k1, dt / 2))
             k3 = f(t + dt / 2, add(x, k2, dt / 2))
             k4 = f(t + dt, add(x, k3, dt))
-            x1 = [a + dt * (b + 2 * c + 2 * e + h) / 6 for a, b, c, e, h in zip(x, k1, k2, k3, k4)]
+            x1 = [a + dt * (b + 2 * c + 2 * e + h) / 6 for a, b, c, e, h in zip(x, k1, k2, k3, k4, strict=True)]
         x1[2] = _normalize(x1[2])
         return x1
 

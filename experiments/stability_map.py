@@ -22,7 +22,6 @@ import os
 import time
 
 from experiments.common import Progress, add_common_args, file_system_errors, prepare_out, setup_precision, write_json
-
 from ftcjax.stability.bounds import BOUND_SETS  # noqa: E402  (no jax computation at import)
 from ftcjax.stability.margins import STATES  # noqa: E402
 
@@ -41,6 +40,7 @@ def nominal_scenarios(n, dtype, step=(1.0, 1.0, -1.0), model="matched"):
     plant the proofs assume (``matched_plant``); "paper": the section 9 plant (motor lag 0.05 s,
     about 10 % coefficient mismatch)."""
     import jax.numpy as jnp
+
     import ftcjax
     sc = ftcjax.Scenario.case1(dtype)
     big = jnp.asarray([1e6, 1e6, 1e6, 1e6], dtype)
@@ -55,6 +55,7 @@ def nominal_convergence(gains_batch, dtype, duration=10.0, dt=5e-4, tol=0.01, mo
     """Simulate each gain set of ``gains_batch`` (leading axis) on the nominal step; returns
     (converged bool (n,), final-second max error (n,), diverged (n,))."""
     import numpy as np
+
     import ftcjax
     n = ftcjax.batch_size(gains_batch)
     cfg = ftcjax.SimConfig(dt=dt, duration=duration, log_every=20)
@@ -77,6 +78,7 @@ def grid_margins(base, xname, yname, xs, ys, bounds_name, state="unsaturated"):
     import jax
     import jax.numpy as jnp
     import numpy as np
+
     from ftcjax.stability import margin_fn
 
     def one(x, y):
@@ -94,6 +96,7 @@ def random_check(base, n, bounds_name, dtype, seed=0, spread=0.35, tol=0.01, mod
     import jax
     import jax.numpy as jnp
     import numpy as np
+
     import ftcjax
     from ftcjax.stability import TUNABLE, margin_fn
     rng = np.random.default_rng(seed)
@@ -109,7 +112,7 @@ def random_check(base, n, bounds_name, dtype, seed=0, spread=0.35, tol=0.01, mod
         cand = [base.replace(**{k: jnp.asarray(float(getattr(base, k)) * np.exp(spread * rng.standard_normal()), dtype)
                                 for k in names}) for _ in range(4 * n)]
         s = np.asarray(smallest(ftcjax.stack(cand)))
-        kept += [c for c, v in zip(cand, s) if v > 0]
+        kept += [c for c, v in zip(cand, s, strict=True) if v > 0]
         if len(kept) >= n:
             break
     kept = kept[:n]
@@ -117,7 +120,7 @@ def random_check(base, n, bounds_name, dtype, seed=0, spread=0.35, tol=0.01, mod
         return dict(n_feasible=0, n_converged=0, counterexamples=[])
     conv, late, div = nominal_convergence(ftcjax.stack(kept), dtype, tol=tol, model=model)
     bad = [dict(gains={k: float(getattr(g, k)) for k in names}, late_error=float(e), diverged=bool(d))
-           for g, c, e, d in zip(kept, conv, late, div) if not c]
+           for g, c, e, d in zip(kept, conv, late, div, strict=True) if not c]
     return dict(n_feasible=len(kept), n_converged=int(conv.sum()), late_error_max=float(np.max(late)),
                 counterexamples=bad, spread=spread, bounds=bounds_name, tol=tol, model=model)
 
@@ -181,7 +184,9 @@ def findings_table(paper):
     lines = ["| max-min relative margin | " + " | ".join(sets) + " |", "|---" * (len(sets) + 1) + "|"]
     for loop in ("inner", "outer"):
         for s in ("unsaturated", "saturating"):
-            lines.append(f"| {loop}, {s} | " + " | ".join(f"{paper[b]['loops'][f'{loop}[{s}]']:+.3f}" for b in sets) + " |")
+            lines.append(
+                f"| {loop}, {s} | " + " | ".join(f"{paper[b]['loops'][f'{loop}[{s}]']:+.3f}" for b in sets) + " |"
+            )
     lines.append("| verdict (unsaturated) | " + " | ".join("holds" if paper[b]["ok"] else "fails" for b in sets) + " |")
     if all("ablation" in paper[b] for b in sets):
         lines += ["", "| conditions | loop | " + " | ".join(sets) + " |", "|---" * (len(sets) + 2) + "|"]
@@ -206,7 +211,9 @@ def ablation(gains, bounds_name):
     radial-eigenvalue bounds, weights 1), ``part weights`` (free weights, earlier bounds) and
     ``both`` (the conditions of ftcjax.stability)."""
     import dataclasses
+
     import jax
+
     from ftcjax.stability import terms as T
     from ftcjax.stability.solver import relative, softmin, solve_weights
     b = bounds_for(bounds_name, gains)
@@ -231,7 +238,9 @@ def ablation(gains, bounds_name):
             lv = variant(loop, tight, weights)
             for state in ("unsaturated", "saturating"):
                 sat = state == "saturating"
-                f = jax.jit(lambda g, bb, lv=lv, sat=sat: softmin(relative(lv, g, bb, solve_weights(lv, g, bb, sat), sat)))
+                f = jax.jit(
+                    lambda g, bb, lv=lv, sat=sat: softmin(relative(lv, g, bb, solve_weights(lv, g, bb, sat), sat))
+                )
                 out[label][f"{name}[{state}]"] = float(f(gains, b))
     return out
 
@@ -275,10 +284,11 @@ def map_pair(args, base, paper, xn, yn, dtype):
     """One gain pair: the smallest margin on a log grid, the simulated convergence overlaid (a
     figure), and the JSON record."""
     import jax.numpy as jnp
-    import numpy as np
     import matplotlib
+    import numpy as np
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     import ftcjax
     t0 = time.time()
     xs = float(getattr(base, xn)) * np.geomspace(1 / args.span, args.span, args.n)
@@ -286,7 +296,7 @@ def map_pair(args, base, paper, xn, yn, dtype):
     M = grid_margins(base, xn, yn, xs, ys, args.bounds, args.state)
     X, Y = np.meshgrid(xs, ys)
     gb = ftcjax.stack([base.replace(**{xn: jnp.asarray(x, dtype), yn: jnp.asarray(y, dtype)})
-                       for x, y in zip(X.ravel(), Y.ravel())])
+                       for x, y in zip(X.ravel(), Y.ravel(), strict=True)])
     prog = Progress(1, f"simulating {X.size} gain sets ({xn} x {yn})")
     conv, late, div = nominal_convergence(gb, dtype, tol=args.tol, model=args.model)
     prog.update()
@@ -334,10 +344,9 @@ def main(argv=None):
     p, args, pairs = parse(argv)
     dtype = setup_precision(args)
     import ftcjax
+    from experiments.common import resolve_gains
     from ftcjax import stability as st
     from ftcjax.devices import device_summary
-
-    from experiments.common import resolve_gains
     base = resolve_gains(p, args.gains, ["proposed"], dtype)["proposed"] if args.gains else None   # inputs first
     paper = ftcjax.Gains.paper(dtype)
     out = {"precision": "float32" if args.float32 else "float64", "dt": 5e-4, "state": args.state,

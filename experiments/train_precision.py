@@ -26,8 +26,14 @@ import os
 import sys
 import time
 
-from experiments.common import add_cache_arg, add_plugin_arg, apply_cache_arg, file_system_errors, prepare_out, \
-    write_json
+from experiments.common import (
+    add_cache_arg,
+    add_plugin_arg,
+    apply_cache_arg,
+    file_system_errors,
+    prepare_out,
+    write_json,
+)
 
 
 def parse(argv=None):
@@ -65,6 +71,7 @@ def measure(args):
     import jax
     import jax.numpy as jnp
     import numpy as np
+
     import ftcjax
     import tuning
     from ftcjax.sampling import sample_scenarios
@@ -80,7 +87,7 @@ def measure(args):
             batch = ftcjax.shard_samples(batch)
         theta = tuning.parametrization(tuner, g).to_theta(g)
         t0 = time.time()
-        sc, G = jax.jit(lambda th, b: tuning.sample_costs(tuner, g, th, b, "reverse"))(theta, batch)
+        sc, G = jax.jit(lambda th, b, g=g: tuning.sample_costs(tuner, g, th, b, "reverse"))(theta, batch)
         G = np.asarray(G, np.float64)
         sys.stderr.write(f"{name}: {time.time() - t0:.0f} s (with compilation)\n")
         w = np.asarray(tuner.objective.weights(jnp.asarray(sc.J)), np.float64)
@@ -96,19 +103,42 @@ def measure(args):
     loss = {k: float(out[k]["w"] @ out[k]["J"]) for k in out}
     per = cos[ok]
     return dict(
-        settings=dict(samples=args.samples, seed=args.seed, controller=args.controller, gains=args.gains or "defaults",
-                      dt=tuner.sim.dt, duration=args.duration, log_every=tuner.sim.log_every,
-                      surrogate=dict(tuner.surrogate), reference="float64", devices=jax.device_count()),
-        flights_compared=int(ok.sum()), crashed_float64=int(a["crashed"].sum()), crashed_float32=int(b["crashed"].sum()),
-        per_sample_cosine=dict(min=float(per.min()), p05=float(np.percentile(per, 5)), median=float(np.median(per)),
-                               below_0_999=int((per < 0.999).sum()), below_0_99=int((per < 0.99).sum())),
-        per_sample_rel_norm_error=dict(median=float(np.median(rel[ok])), p95=float(np.percentile(rel[ok], 95)),
-                                       max=float(rel[ok].max())),
-        batch_exact=dict(cosine=_cos(exact["float32"], exact["float64"]), rel_error=_rel(exact["float32"], exact["float64"])),
-        batch_robust=dict(cosine=_cos(robust["float32"], robust["float64"]),
-                          rel_error=_rel(robust["float32"], robust["float64"])),
-        loss=dict(float64=loss["float64"], float32=loss["float32"],
-                  rel_diff=abs(loss["float32"] - loss["float64"]) / abs(loss["float64"])),
+        settings=dict(
+            samples=args.samples,
+            seed=args.seed,
+            controller=args.controller,
+            gains=args.gains or "defaults",
+            dt=tuner.sim.dt,
+            duration=args.duration,
+            log_every=tuner.sim.log_every,
+            surrogate=dict(tuner.surrogate),
+            reference="float64",
+            devices=jax.device_count(),
+        ),
+        flights_compared=int(ok.sum()),
+        crashed_float64=int(a["crashed"].sum()),
+        crashed_float32=int(b["crashed"].sum()),
+        per_sample_cosine=dict(
+            min=float(per.min()),
+            p05=float(np.percentile(per, 5)),
+            median=float(np.median(per)),
+            below_0_999=int((per < 0.999).sum()),
+            below_0_99=int((per < 0.99).sum()),
+        ),
+        per_sample_rel_norm_error=dict(
+            median=float(np.median(rel[ok])), p95=float(np.percentile(rel[ok], 95)), max=float(rel[ok].max())
+        ),
+        batch_exact=dict(
+            cosine=_cos(exact["float32"], exact["float64"]), rel_error=_rel(exact["float32"], exact["float64"])
+        ),
+        batch_robust=dict(
+            cosine=_cos(robust["float32"], robust["float64"]), rel_error=_rel(robust["float32"], robust["float64"])
+        ),
+        loss=dict(
+            float64=loss["float64"],
+            float32=loss["float32"],
+            rel_diff=abs(loss["float32"] - loss["float64"]) / abs(loss["float64"]),
+        ),
         per_sample=dict(cosine=cos.tolist(), rel_norm_error=rel.tolist(), compared=ok.tolist()),
     )
 

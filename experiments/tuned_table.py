@@ -60,10 +60,21 @@ def summarise(comparison):
                              n_diverged=r["n_diverged"], margins=r["margins"],
                              change_pct=100 * (r["mean"] - paper["rmse_mean"]) / paper["rmse_mean"]))
     labels = [r["label"] for r in rows]
-    carry = {name: dict(n=v["n"], entries={lb: dict(mean=v["entries"][lb]["rmse_mean"], cvar95=v["entries"][lb]["rmse_cvar95"],
-                                                    n_diverged=v["entries"][lb]["n_diverged"])
-                                           for lb in labels if lb in v["entries"]})
-             for name, v in comparison["scenarios"].items()}
+    carry = {
+        name: dict(
+            n=v["n"],
+            entries={
+                lb: dict(
+                    mean=v["entries"][lb]["rmse_mean"],
+                    cvar95=v["entries"][lb]["rmse_cvar95"],
+                    n_diverged=v["entries"][lb]["n_diverged"],
+                )
+                for lb in labels
+                if lb in v["entries"]
+            },
+        )
+        for name, v in comparison["scenarios"].items()
+    }
     return dict(scenario="case2", n=sc["n"], seed=st["seed"], dt=st["dt"], precision=st["precision"],
                 devices=st.get("devices"), tuned=rows, certification=cert, scenarios=carry)
 
@@ -75,11 +86,16 @@ def _m(v):
 def render(summary):
     """The README's tables (markdown) from summary.json's content."""
     n = summary["n"]
-    out = [f"| gains | mean RMSE (m) | CVaR95 (m) | diverged of {n} | defaults: mean, CVaR95, diverged | change of the mean |",
-           "|---|---|---|---|---|---|"]
+    out = [
+        f"| gains | mean RMSE (m) | CVaR95 (m) | diverged of {n} |"
+        f" defaults: mean, CVaR95, diverged | change of the mean |",
+        "|---|---|---|---|---|---|",
+    ]
     for r in summary["tuned"]:
-        out.append(f"| `{r['gains_file']}` | {r['mean']:.4f} | {r['cvar95']:.4f} | {r['n_diverged']} | "
-                   f"{r['default_mean']:.4f}, {r['default_cvar95']:.4f}, {r['default_diverged']} | {r['change_pct']:+.1f} % |")
+        out.append(
+            f"| `{r['gains_file']}` | {r['mean']:.4f} | {r['cvar95']:.4f} | {r['n_diverged']} | "
+            f"{r['default_mean']:.4f}, {r['default_cvar95']:.4f}, {r['default_diverged']} | {r['change_pct']:+.1f} % |"
+        )
     out += ["", "| paper's law | tuned under | mean RMSE (m) | CVaR95 (m) | diverged | margin near hover | "
                 "margin ±20 % band | margin full envelope | mean against the paper's gains |",
             "|---|---|---|---|---|---|---|---|---|"]
@@ -116,7 +132,9 @@ def pair_sentences(comparison):
     lines = []
     for sc in [s for s in ("case2", "case1", "circle", "slalom") if s in comparison["scenarios"]]:
         parts = [f"proposed − {b}: {pair(sc, 'proposed', b)}" for b in ("bs", "se3", "px4", "apm")]
-        parts.append(f"proposed_full_envelope − proposed(default): {pair(sc, 'proposed_full_envelope', 'proposed(default)')}")
+        parts.append(
+            f"proposed_full_envelope − proposed(default): {pair(sc, 'proposed_full_envelope', 'proposed(default)')}"
+        )
         parts.append(f"CVaR95 proposed − bs: {pair(sc, 'proposed', 'bs', 'rmse_cvar95')}")
         lines.append(f"- **{sc}** (mean RMSE differences, 95 % CI): " + "; ".join(parts) + ".")
     return "\n".join(lines)

@@ -8,32 +8,114 @@ Quick use::
     log = ftcjax.rollout(cfg, ftcjax.Gains.paper(), ftcjax.Scenario.case1())
 """
 
-from . import compile_cache, controllers, devices, faults, metrics, numerics, quaternion, sampling, sensors, stability, sweep, turbulence
-from .controllers import (BASELINES, CONTROLLERS, APMGains, ControllerInfo, ControllerSpec, OpenLoopGains,
-                          PaperState, PaperVariant, PX4Gains, SE3Gains, exponents, get_controller,
-                          paper_controller, register_controller, unregister_controller)
-from .model import hover_state, plant_derivative
-from .params import DisturbanceParams, Gains, NominalCoeffs, PlantParams
+from . import (
+    compile_cache,
+    controllers,
+    devices,
+    faults,
+    metrics,
+    numerics,
+    quaternion,
+    sampling,
+    sensors,
+    stability,
+    sweep,
+    turbulence,
+)
+from .controllers import (
+    BASELINES,
+    CONTROLLERS,
+    APMGains,
+    ControllerInfo,
+    ControllerSpec,
+    OpenLoopGains,
+    PaperState,
+    PaperVariant,
+    PX4Gains,
+    SE3Gains,
+    exponents,
+    get_controller,
+    paper_controller,
+    register_controller,
+    unregister_controller,
+)
 from .faults import FaultParams
-from .params import GainsJSON
+from .model import hover_state, plant_derivative
+from .params import DisturbanceParams, Gains, GainsJSON, NominalCoeffs, PlantParams
 from .references import Reference, RefSample, ref_eval, ref_position
-from .sensors import SensorParams
 from .scenarios import Scenario, batch_size, index, stack
-from .simulate import (closed_loop_step, integrate, resolve_micro_batch, rollout, rollout_batch, sample_mesh,
-                       shard_samples)
-from .simulate import LoopCarry
+from .sensors import SensorParams
+from .simulate import (
+    LoopCarry,
+    closed_loop_step,
+    integrate,
+    resolve_micro_batch,
+    rollout,
+    rollout_batch,
+    sample_mesh,
+    shard_samples,
+)
 from .types import Log, PlantState, SimConfig, pytree, static_field, tree_cast
 
 __version__ = "0.1.0"
 
 __all__ = [
-    "compile_cache", "APMGains", "BASELINES", "CONTROLLERS", "ControllerInfo", "ControllerSpec", "PX4Gains", "SE3Gains", "controllers",
-    "unregister_controller", "DisturbanceParams", "Gains", "Log", "NominalCoeffs", "devices", "faults", "sensors",
-    "FaultParams", "SensorParams", "GainsJSON", "RefSample", "LoopCarry", "pytree", "static_field",
-    "OpenLoopGains", "PaperState", "PlantParams", "PlantState", "Reference", "Scenario", "SimConfig",
-    "batch_size", "closed_loop_step", "exponents", "get_controller", "hover_state", "index",
-    "integrate", "metrics", "numerics", "plant_derivative", "quaternion", "ref_eval", "ref_position",
-    "register_controller", "resolve_micro_batch", "rollout", "rollout_batch", "sample_mesh", "sampling", "shard_samples", "stability",
-    "stack", "sweep", "turbulence",
-    "tree_cast", "paper_controller", "PaperVariant",
+    "compile_cache",
+    "APMGains",
+    "BASELINES",
+    "CONTROLLERS",
+    "ControllerInfo",
+    "ControllerSpec",
+    "PX4Gains",
+    "SE3Gains",
+    "controllers",
+    "unregister_controller",
+    "DisturbanceParams",
+    "Gains",
+    "Log",
+    "NominalCoeffs",
+    "devices",
+    "faults",
+    "sensors",
+    "FaultParams",
+    "SensorParams",
+    "GainsJSON",
+    "RefSample",
+    "LoopCarry",
+    "pytree",
+    "static_field",
+    "OpenLoopGains",
+    "PaperState",
+    "PlantParams",
+    "PlantState",
+    "Reference",
+    "Scenario",
+    "SimConfig",
+    "batch_size",
+    "closed_loop_step",
+    "exponents",
+    "get_controller",
+    "hover_state",
+    "index",
+    "integrate",
+    "metrics",
+    "numerics",
+    "plant_derivative",
+    "quaternion",
+    "ref_eval",
+    "ref_position",
+    "register_controller",
+    "resolve_micro_batch",
+    "rollout",
+    "rollout_batch",
+    "sample_mesh",
+    "sampling",
+    "shard_samples",
+    "stability",
+    "stack",
+    "sweep",
+    "turbulence",
+    "tree_cast",
+    "paper_controller",
+    "PaperVariant",
 ]

@@ -38,7 +38,8 @@ __all__ = ["rollout", "rollout_impl", "closed_loop_step", "LoopCarry", "stage_wi
 
 def stage_winds(t, dist, dt, method: str = "rk4"):
     """The earth-frame wind at the step's distinct integrator stage times (``Integrator.stage_times``:
-    RK4 t, t + dt/2, t + dt; Heun t, t + dt; Euler t), each evaluated once (not once per stage). Dryden turbulence is held over
+    RK4 t, t + dt/2, t + dt; Heun t, t + dt; Euler t), each evaluated once (not once per stage).
+    Dryden turbulence is held over
     the step at its value at t: its band ends near 20 V/L ~ 20 rad/s << 1/dt, and one n-cosine
     sum per step instead of one per stage is most of its cost."""
     turb = turbulence_wind(t, dist) if dist.turb_amp.shape[-2] > 0 else 0.0   # static: shape

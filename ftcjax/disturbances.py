@@ -19,11 +19,19 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from . import quaternion as quat
-from .params import DisturbanceParams, PlantParams
 from .numerics import sum_last
+from .params import DisturbanceParams, PlantParams
 from .turbulence import turbulence_signal
 
-__all__ = ["wind_velocity", "steady_gust_wind", "turbulence_wind", "drag_force_b", "com_moment_b", "disturbance_wrench_b", "COM_MODELS"]
+__all__ = [
+    "wind_velocity",
+    "steady_gust_wind",
+    "turbulence_wind",
+    "drag_force_b",
+    "com_moment_b",
+    "disturbance_wrench_b",
+    "COM_MODELS",
+]
 
 COM_MODELS = ("literal", "physical", "none")
 

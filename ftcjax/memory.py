@@ -55,9 +55,12 @@ def available_bytes(device=None) -> int | None:
 
 
 def _spec(tree, drop_axis):
-    return jax.tree_util.tree_map(lambda l: jax.ShapeDtypeStruct(np.shape(l)[1:] if drop_axis else np.shape(l),
-                                                                 np.asarray(l).dtype if not hasattr(l, "dtype") else l.dtype),
-                                  tree)
+    return jax.tree_util.tree_map(
+        lambda l: jax.ShapeDtypeStruct(
+            np.shape(l)[1:] if drop_axis else np.shape(l), np.asarray(l).dtype if not hasattr(l, "dtype") else l.dtype
+        ),
+        tree,
+    )
 
 
 @functools.lru_cache(maxsize=64)

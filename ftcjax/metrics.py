@@ -11,9 +11,28 @@ import jax.numpy as jnp
 
 from .types import Log
 
-__all__ = ["position_rmse", "mse_norm", "rmse_norm", "error_norm", "max_error", "final_error", "max_abs_error",
-           "final_abs_error", "steady_abs_error", "steady_abs_error_std", "sat_fraction", "sat_any_fraction", "sat_excess", "effort",
-           "desaturation_time", "settling_time", "summary", "CHANNELS", "tail_count", "cvar"]
+__all__ = [
+    "position_rmse",
+    "mse_norm",
+    "rmse_norm",
+    "error_norm",
+    "max_error",
+    "final_error",
+    "max_abs_error",
+    "final_abs_error",
+    "steady_abs_error",
+    "steady_abs_error_std",
+    "sat_fraction",
+    "sat_any_fraction",
+    "sat_excess",
+    "effort",
+    "desaturation_time",
+    "settling_time",
+    "summary",
+    "CHANNELS",
+    "tail_count",
+    "cvar",
+]
 
 CHANNELS = ("ut", "uphi", "utheta", "upsi")
 
@@ -177,7 +196,7 @@ def summary(log: Log, steady_window: float = 5.0) -> dict:
         "steady_abs_error": lst(steady_abs_error(log, steady_window)),
         "steady_abs_error_std": lst(steady_abs_error_std(log, steady_window)),
         "max_abs_error": lst(max_abs_error(log)),
-        "sat_fraction": {c: float(v) for c, v in zip(CHANNELS, sf)},
+        "sat_fraction": {c: float(v) for c, v in zip(CHANNELS, sf, strict=True)},
         "desaturation_time": float(desaturation_time(log)),
         "settling_time": float(settling_time(log)),
         "diverged": bool(log.diverged),

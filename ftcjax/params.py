@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .gain_transforms import Interval
-from .types import pytree, is_concrete
+from .types import is_concrete, pytree
 
 __all__ = ["PlantParams", "NominalCoeffs", "DisturbanceParams", "Gains", "GainsJSON", "check_finite_leaves", "as_float"]
 
@@ -76,10 +76,18 @@ class PlantParams:
     @classmethod
     def paper(cls, dtype=None):
         """The proposed true plant (docs/readings.md: Table 1 is missing), with the Section V input limits."""
-        return cls(m=as_float(0.55, dtype), g=as_float(9.81, dtype), J=as_float([1.15e-3, 1.55e-3, 2.4e-3], dtype),
-                   kf=as_float(5.0, dtype), kq=as_float(0.80, dtype), l1=as_float(0.10, dtype), l2=as_float(0.11, dtype),
-                   Tr=as_float(0.05, dtype), u_min=as_float([0.1, -1.0, -1.0, -1.0], dtype),
-                   u_max=as_float([2.0, 1.0, 1.0, 1.0], dtype))
+        return cls(
+            m=as_float(0.55, dtype),
+            g=as_float(9.81, dtype),
+            J=as_float([1.15e-3, 1.55e-3, 2.4e-3], dtype),
+            kf=as_float(5.0, dtype),
+            kq=as_float(0.80, dtype),
+            l1=as_float(0.10, dtype),
+            l2=as_float(0.11, dtype),
+            Tr=as_float(0.05, dtype),
+            u_min=as_float([0.1, -1.0, -1.0, -1.0], dtype),
+            u_max=as_float([2.0, 1.0, 1.0, 1.0], dtype),
+        )
 
     @classmethod
     def experiment(cls, dtype=None):
@@ -88,10 +96,18 @@ class PlantParams:
         kf/m = 42.0 (+4 %), kf l1/Jxx = 1274 (0 %), kf l2/Jyy = 979 (+11 %), kq/Jzz = 257 (-7 %).
         The input scale is 4.2x smaller than the simulation's (hover u_t = mg/kf = 0.234), so the
         limits are scaled by 1/4: u_t in [0.025, 0.5] (thrust/weight 2.1), |u_i| <= 0.25."""
-        return cls(m=as_float(0.55, dtype), g=as_float(9.81, dtype), J=as_float([1.45e-3, 2.36e-3, 3.6e-3], dtype),
-                   kf=as_float(23.1, dtype), kq=as_float(0.925, dtype), l1=as_float(0.08, dtype), l2=as_float(0.10, dtype),
-                   Tr=as_float(0.03, dtype), u_min=as_float([0.025, -0.25, -0.25, -0.25], dtype),
-                   u_max=as_float([0.5, 0.25, 0.25, 0.25], dtype))
+        return cls(
+            m=as_float(0.55, dtype),
+            g=as_float(9.81, dtype),
+            J=as_float([1.45e-3, 2.36e-3, 3.6e-3], dtype),
+            kf=as_float(23.1, dtype),
+            kq=as_float(0.925, dtype),
+            l1=as_float(0.08, dtype),
+            l2=as_float(0.10, dtype),
+            Tr=as_float(0.03, dtype),
+            u_min=as_float([0.025, -0.25, -0.25, -0.25], dtype),
+            u_max=as_float([0.5, 0.25, 0.25, 0.25], dtype),
+        )
 
     def validate(self, nb=0):
         """Raise ValueError for shapes or (concrete) values outside the valid ranges."""

@@ -135,15 +135,21 @@ class Reference:
         except Exception as e:  # the user's function does not trace: say so at the boundary
             raise ValueError(f"Reference.from_fn: fn(params, t) failed on a scalar time: {e}") from e
         if getattr(out, "shape", None) != (3,):
-            raise ValueError(f"Reference.from_fn: fn(params, t) must return shape (3,), got {getattr(out, 'shape', out)}")
+            raise ValueError(
+                f"Reference.from_fn: fn(params, t) must return shape (3,), got {getattr(out, 'shape', out)}"
+            )
         if self.yaw_fn is not None:
             y = jax.eval_shape(self.yaw_fn, params, t)
             if getattr(y, "shape", None) != ():
-                raise ValueError(f"Reference.from_fn: yaw_rate(params, t) must return a scalar, got {getattr(y, 'shape', y)}")
+                raise ValueError(
+                    f"Reference.from_fn: yaw_rate(params, t) must return a scalar, got {getattr(y, 'shape', y)}"
+                )
         if self.derivatives is not None:
             d = jax.eval_shape(self.derivatives, params, t)
             if not (isinstance(d, (tuple, list)) and len(d) == 4 and all(getattr(x, "shape", None) == (3,) for x in d)):
-                raise ValueError("Reference.from_fn: derivatives(params, t) must return (pos, vel, acc, jerk), each (3,)")
+                raise ValueError(
+                    "Reference.from_fn: derivatives(params, t) must return (pos, vel, acc, jerk), each (3,)"
+                )
 
     def validate(self, nb=0):
         if self.kind not in REFERENCE_KINDS:
@@ -345,6 +351,6 @@ def waypoint_derivatives(params, t):
     s, T, c, inside = _segment(params, t)
     out = []
     for k in range(4):
-        v = sum(c[j] * (np.prod(np.arange(j - k + 1, j + 1)) if k else 1.0) * s ** (j - k) for j in range(k, 8)) / T ** k
+        v = sum(c[j] * (np.prod(np.arange(j - k + 1, j + 1)) if k else 1.0) * s ** (j - k) for j in range(k, 8)) / T**k
         out.append(v if k == 0 else jnp.where(inside, v, jnp.zeros_like(v)))
     return tuple(out)

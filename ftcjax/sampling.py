@@ -185,7 +185,7 @@ def _sample_one(key, base: Scenario, r: ScenarioRanges):
     com = jnp.asarray(r.com) * jax.random.uniform(ks[7], (3,), minval=-1.0, maxval=1.0)
     mass = _u(ks[8], r.mass)
     inert = _u(ks[9], r.inertia, (3,))
-    kf, kq, Tr = (_u(k, v) for k, v in zip(jax.random.split(ks[10], 3), (r.kf, r.kq, r.Tr)))
+    kf, kq, Tr = (_u(k, v) for k, v in zip(jax.random.split(ks[10], 3), (r.kf, r.kq, r.Tr), strict=True))
     dp = jnp.asarray(r.pos0) * jax.random.uniform(ks[11], (3,), minval=-1.0, maxval=1.0)
     dv = jnp.asarray(r.vel0) * jax.random.uniform(ks[12], (3,), minval=-1.0, maxval=1.0)
     att = jnp.asarray(r.att0) * jax.random.uniform(ks[13], (3,), minval=-1.0, maxval=1.0)
@@ -214,9 +214,12 @@ def _sample_one(key, base: Scenario, r: ScenarioRanges):
     z = jnp.zeros(())
     sens = (z, z, z, z, z)
     if r.has_sensors:
-        stds = [_u(k, getattr(r, n)) for k, n in zip(kk[:4], ("pos_noise", "vel_noise", "att_noise", "rate_noise"))]
+        stds = [
+            _u(k, getattr(r, n))
+            for k, n in zip(kk[:4], ("pos_noise", "vel_noise", "att_noise", "rate_noise"), strict=True)
+        ]
         biases = [jnp.asarray(getattr(r, n)) * jax.random.uniform(k, (3,), minval=-1.0, maxval=1.0)
-                  for k, n in zip(kk[4:8], ("pos_bias", "vel_bias", "att_bias", "rate_bias"))]
+                  for k, n in zip(kk[4:8], ("pos_bias", "vel_bias", "att_bias", "rate_bias"), strict=True)]
         lo, hi = r.delay
         delay = jax.random.randint(kk[8], (), lo, hi + 1) if hi > lo else jnp.asarray(lo, jnp.int32)
         sc = sc.replace(sensors=SensorParams(

@@ -154,8 +154,10 @@ def batch_size(tree) -> int:
     """Size of the leading axis shared by every leaf; ValueError if they disagree."""
     sizes = {int(np.shape(l)[0]) if np.ndim(l) else None for l in jax.tree_util.tree_leaves(tree)}
     if None in sizes or len(sizes) != 1:
-        raise ValueError(f"every leaf must have the same leading sample axis, got sizes {sorted(s for s in sizes if s is not None)}"
-                         + (" and scalars" if None in sizes else ""))
+        raise ValueError(
+            f"every leaf must have the same leading sample axis, got sizes {sorted(s for s in sizes if s is not None)}"
+            + (" and scalars" if None in sizes else "")
+        )
     return sizes.pop()
 
 

@@ -55,7 +55,12 @@ class SensorParams:
             if x is None:
                 continue
             a = np.asarray(x)
-            if a.dtype == bool or not np.issubdtype(a.dtype, np.number) or not np.all(a == np.round(a)) or np.any(a < 0):
+            if (
+                a.dtype == bool
+                or not np.issubdtype(a.dtype, np.number)
+                or not np.all(a == np.round(a))
+                or np.any(a < 0)
+            ):
                 raise ValueError(f"SensorParams.make: {name} must be a whole number of steps >= 0, got {x!r}")
         buffer = int(np.max(delay)) if buffer is None else int(buffer)
         return cls(pos_std=v(pos_std), vel_std=v(vel_std), att_std=v(att_std), rate_std=v(rate_std),
@@ -71,8 +76,12 @@ class SensorParams:
                 raise ValueError(f"SensorParams.{name} must be >= 0, got {np.asarray(x)}")
         if not (isinstance(self.buffer, int) and 0 <= self.buffer <= 1000):
             raise ValueError(f"SensorParams.buffer must be an int in [0, 1000] (steps), got {self.buffer!r}")
-        if is_concrete(self.delay) and not np.all((np.asarray(self.delay) >= 0) & (np.asarray(self.delay) <= self.buffer)):
-            raise ValueError(f"SensorParams.delay must be in [0, buffer={self.buffer}] steps, got {np.asarray(self.delay)}")
+        if is_concrete(self.delay) and not np.all(
+            (np.asarray(self.delay) >= 0) & (np.asarray(self.delay) <= self.buffer)
+        ):
+            raise ValueError(
+                f"SensorParams.delay must be in [0, buffer={self.buffer}] steps, got {np.asarray(self.delay)}"
+            )
         check_finite_leaves("SensorParams", self)
         return self
 

@@ -5,10 +5,25 @@ docs/architecture.md has the data flow and each module's contract."""
 
 from __future__ import annotations
 
-from .batching import (DEFAULT_MICRO_BATCH, MICRO_BATCH_SIZES, lower_rollout_batch, resolve_micro_batch,
-                       rollout_batch, sample_mesh, shard_samples)
-from .closed_loop import (LoopCarry, all_finite, closed_loop_step, exogenous, rollout, rollout_impl,
-                          rollout_jit, stage_winds)
+from .batching import (
+    DEFAULT_MICRO_BATCH,
+    MICRO_BATCH_SIZES,
+    lower_rollout_batch,
+    resolve_micro_batch,
+    rollout_batch,
+    sample_mesh,
+    shard_samples,
+)
+from .closed_loop import (
+    LoopCarry,
+    all_finite,
+    closed_loop_step,
+    exogenous,
+    rollout,
+    rollout_impl,
+    rollout_jit,
+    stage_winds,
+)
 from .integrators import INTEGRATORS, Integrator, get_integrator, integrate
 from .validation import canonical, controller_spec, resolved, validate_config, validate_gains
 

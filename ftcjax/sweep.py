@@ -44,8 +44,18 @@ from .sampling import PARAM_NAMES, ScenarioRanges, sample_scenarios
 from .simulate import resolve_micro_batch, rollout_batch, validate_config
 from .types import SimConfig
 
-__all__ = ["METRICS", "SweepResult", "sample_metrics", "run_sweep", "statistics", "fault_statistics", "resimulate", "SweepSpec", "settings_key",
-           "load_partial"]
+__all__ = [
+    "METRICS",
+    "SweepResult",
+    "sample_metrics",
+    "run_sweep",
+    "statistics",
+    "fault_statistics",
+    "resimulate",
+    "SweepSpec",
+    "settings_key",
+    "load_partial",
+]
 
 METRICS = ("rmse", "max_error", "final_error", "settling_time", "sat_any_fraction", "effort")
 QUANTILES = (50, 90, 95, 99)
@@ -211,7 +221,9 @@ def settings_key(cfg, gains, seed, base, ranges, chunk, settle_tol, t_from, micr
     settings, the gains, the sample stream and the chunking)."""
     h = hashlib.sha256()
     cfg_d = {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg)}
-    cfg_d.update(controller=controller_label(cfg.controller), integrator=str(getattr(cfg.integrator, "name", cfg.integrator)))
+    cfg_d.update(
+        controller=controller_label(cfg.controller), integrator=str(getattr(cfg.integrator, "name", cfg.integrator))
+    )
     h.update(json.dumps(dict(cfg=cfg_d, seed=int(seed), ranges=dataclasses.asdict(ranges),
                              chunk=int(chunk), settle_tol=float(settle_tol), t_from=t_from,
                              micro_batch=micro_batch), sort_keys=True, default=str).encode())
@@ -278,9 +290,22 @@ def _assemble(parts, cfg, gains, sp: SweepSpec, wall, resumed, complete):
                        err=np.concatenate([p["err"] for p in parts]), success=success, info=info, spec=sp)
 
 
-def run_sweep(cfg: SimConfig, gains, n, seed: int = 0, base=None, ranges: ScenarioRanges | None = None,
-              chunk: int = 2048, success_tol: float = 0.5, settle_tol: float = 0.1, t_from=None,
-              progress=None, micro_batch: int | str = "auto", out_dir: str | None = None, resume: bool = False) -> SweepResult:
+def run_sweep(
+    cfg: SimConfig,
+    gains,
+    n,
+    seed: int = 0,
+    base=None,
+    ranges: ScenarioRanges | None = None,
+    chunk: int = 2048,
+    success_tol: float = 0.5,
+    settle_tol: float = 0.1,
+    t_from=None,
+    progress=None,
+    micro_batch: int | str = "auto",
+    out_dir: str | None = None,
+    resume: bool = False,
+) -> SweepResult:
     """Evaluate samples 0..n-1 of the (seed, base, ranges) stream with controller ``cfg.controller``.
 
     n: the number of samples, or a ``SweepSpec`` (then the loose settings after it are not read).
@@ -356,14 +381,15 @@ def resimulate(cfg: SimConfig, gains, indices, seed: int = 0, base=None, ranges=
     """Full Logs (batched, in the order of ``indices``) of the given samples of a sweep's stream.
 
     sweep: the sweep's ``SweepSpec`` (``SweepResult.spec``); or micro_batch, chunk, n: its
-    (``SweepResult.info["micro_batch"]``, ``["chunk"]``, ``["n"]``). With them, each sample is drawn within its own chunk (the sampler's vectorised
+    (``SweepResult.info["micro_batch"]``, ``["chunk"]``, ``["n"]``).
+    With them, each sample is drawn within its own chunk (the sampler's vectorised
     arithmetic rounds by batch layout) and simulated at its sweep position modulo the
     micro-batch (``rollout_batch``'s reproducibility rule), so its trajectory is bitwise the one
     the sweep scored on the same devices; samples whose positions collide go into further groups,
     filled with copies. Without them, or with micro_batch 0 (one vmap per device), the samples
     are drawn one by one and run as one batch, and agree with the scored run only to round-off
     (~1e-4 m on the paper's law, whose observers amplify it)."""
-    from .scenarios import stack, index
+    from .scenarios import index, stack
     if sweep is not None:                         # a sweep's (resolved) spec: its stream and layout
         sp = sweep.resolved()                     # idempotent: a resolved spec is returned as it is
         seed, base, ranges, micro_batch, chunk, n = sp.seed, sp.base, sp.ranges, sp.micro_batch, sp.chunk, sp.n

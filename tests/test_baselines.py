@@ -186,8 +186,8 @@ def test_baseline_gain_gradients_are_finite_and_match_fd(name, mode):
     one = jnp.ones(len(names), jnp.float64)
     d = jax.jit(jax.grad(loss) if mode == "reverse" else jax.jacfwd(loss))(one)
     d = np.asarray(d)
-    assert np.all(np.isfinite(d)), dict(zip(names, d))
-    assert np.count_nonzero(d) >= len(names) // 2, dict(zip(names, d))
+    assert np.all(np.isfinite(d)), dict(zip(names, d, strict=True))
+    assert np.count_nonzero(d) >= len(names) // 2, dict(zip(names, d, strict=True))
     # Central difference on the most sensitive gain (float64; a relative step of 1e-5 gives
     # truncation ~1e-10 and round-off ~1e-11 relative to the loss, so 1e-4 is safe).
     i = int(np.argmax(np.abs(d)))

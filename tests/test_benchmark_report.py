@@ -57,8 +57,11 @@ def test_tuner_targets_read_the_right_profiles():
 
 
 def test_peer_flags_are_checked_before_anything_runs():
-    for argv, msg in ((["--tuning-only"], "--tuning-only needs --tuning"), (["--peer-only"], "--peer-only needs --peer"),
-                      (["--peer", "crazyflow", "--peer-rounds", "0"], "--peer-rounds must be >= 1")):
+    for argv, msg in (
+        (["--tuning-only"], "--tuning-only needs --tuning"),
+        (["--peer-only"], "--peer-only needs --peer"),
+        (["--peer", "crazyflow", "--peer-rounds", "0"], "--peer-rounds must be >= 1"),
+    ):
         r = subprocess.run([sys.executable, "-m", "experiments.benchmark", *argv], cwd=ROOT, capture_output=True,
                            text=True)
         assert r.returncode == 2 and msg in r.stderr, r.stderr

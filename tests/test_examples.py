@@ -3,7 +3,6 @@ README exactly as it is in examples/pd_controller.py."""
 
 import os
 
-import jax.numpy as jnp
 import numpy as np
 
 import ftcjax
@@ -61,7 +60,9 @@ def test_command_line_tools_take_a_plugin_controller(tmp_path, capsys):
     import json
     import subprocess
     import sys
+
     import pytest
+
     from experiments import monte_carlo
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1", JAX_ENABLE_X64="1")
     out = tmp_path / "mc"

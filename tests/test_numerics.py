@@ -181,7 +181,7 @@ def test_smooth_surrogates_match_formula_and_are_smooth_at_zero(a):
     n2 = np.sum(x * x, -1, keepdims=True) + eps ** 2
     np.testing.assert_allclose(smooth_vsig(jnp.asarray(x), a, eps), n2 ** ((a - 1) / 2) * x, rtol=1e-13)
     for exponent in (a, jnp.asarray(a)):
-        d = jax.grad(lambda z: smooth_sig(z, exponent, eps))(jnp.asarray(0.0))
+        d = jax.grad(lambda z, exponent=exponent: smooth_sig(z, exponent, eps))(jnp.asarray(0.0))
         np.testing.assert_allclose(d, eps ** (a - 1), rtol=1e-13)
     J = jax.jacobian(lambda z: smooth_vsig(z, a, eps))(jnp.zeros(3))
     np.testing.assert_allclose(J, eps ** (a - 1) * np.eye(3), rtol=1e-13)

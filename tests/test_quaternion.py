@@ -1,5 +1,4 @@
 """Quaternion functions against scipy.spatial.transform.Rotation (scalar-last, Hamilton)."""
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest

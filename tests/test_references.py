@@ -13,17 +13,28 @@ def test_figure8_derivatives(t):
     r = ref_eval(Reference.figure8(), t)
     w1, w2 = 2 * np.pi / 12, 2 * np.pi / 6
     tau = t - 4
-    np.testing.assert_allclose(r.pos, [8 - 8 * np.cos(w1 * tau), 4 * np.sin(w2 * tau), -4 * (1 - np.exp(-0.3 * t))], atol=TOL)
-    np.testing.assert_allclose(r.vel, [8 * w1 * np.sin(w1 * tau), 4 * w2 * np.cos(w2 * tau), -1.2 * np.exp(-0.3 * t)], atol=TOL)
-    np.testing.assert_allclose(r.acc, [8 * w1 ** 2 * np.cos(w1 * tau), -4 * w2 ** 2 * np.sin(w2 * tau), 0.36 * np.exp(-0.3 * t)], atol=TOL)
-    np.testing.assert_allclose(r.jerk, [-8 * w1 ** 3 * np.sin(w1 * tau), -4 * w2 ** 3 * np.cos(w2 * tau), -0.108 * np.exp(-0.3 * t)], atol=TOL)
-    np.testing.assert_allclose(r.snap, [-8 * w1 ** 4 * np.cos(w1 * tau), 4 * w2 ** 4 * np.sin(w2 * tau), 0.0324 * np.exp(-0.3 * t)], atol=TOL)
+    np.testing.assert_allclose(
+        r.pos, [8 - 8 * np.cos(w1 * tau), 4 * np.sin(w2 * tau), -4 * (1 - np.exp(-0.3 * t))], atol=TOL
+    )
+    np.testing.assert_allclose(
+        r.vel, [8 * w1 * np.sin(w1 * tau), 4 * w2 * np.cos(w2 * tau), -1.2 * np.exp(-0.3 * t)], atol=TOL
+    )
+    np.testing.assert_allclose(
+        r.acc, [8 * w1**2 * np.cos(w1 * tau), -4 * w2**2 * np.sin(w2 * tau), 0.36 * np.exp(-0.3 * t)], atol=TOL
+    )
+    np.testing.assert_allclose(
+        r.jerk, [-8 * w1**3 * np.sin(w1 * tau), -4 * w2**3 * np.cos(w2 * tau), -0.108 * np.exp(-0.3 * t)], atol=TOL
+    )
+    np.testing.assert_allclose(
+        r.snap, [-8 * w1**4 * np.cos(w1 * tau), 4 * w2**4 * np.sin(w2 * tau), 0.0324 * np.exp(-0.3 * t)], atol=TOL
+    )
 
 
 def test_figure8_take_off_and_switch():
     r = ref_eval(Reference.figure8(), 2.0)
     np.testing.assert_allclose(r.vel[:2], 0.0)
-    # continuity of position at 4 s; the y velocity jumps from 0 to 4 * 4 pi / 12 (docs/readings.md, the experiment's circle and Case 2)
+    # continuity of position at 4 s; the y velocity jumps from 0 to 4 * 4 pi / 12
+    # (docs/readings.md, the experiment's circle and Case 2)
     a, b = ref_position(Reference.figure8(), 4.0), ref_position(Reference.figure8(), 4.0 + 1e-9)
     np.testing.assert_allclose(a, b, atol=1e-8)
     np.testing.assert_allclose(ref_eval(Reference.figure8(), 4.0 + 1e-9).vel[1], 4 * 4 * np.pi / 12, rtol=1e-9)
@@ -112,7 +123,9 @@ def test_from_fn_params_vary_per_sample():
     import ftcjax
     cfg = ftcjax.SimConfig(dt=2e-3, duration=1.0, log_every=50)
     base = ftcjax.Scenario.case1()
-    refs = [Reference.from_fn(lambda p, t: p["c"] + 0.0 * t, dict(c=jnp.asarray([float(i), 0.0, -1.0]))) for i in range(2)]
+    refs = [
+        Reference.from_fn(lambda p, t: p["c"] + 0.0 * t, dict(c=jnp.asarray([float(i), 0.0, -1.0]))) for i in range(2)
+    ]
     fn = refs[0].fn
     refs = [r.replace(fn=fn) for r in refs]
     batch = ftcjax.stack([base.replace(ref=r) for r in refs])
@@ -140,7 +153,7 @@ def test_waypoints_pass_through_with_continuous_derivatives():
     times = np.array([0.0, 1.5, 3.0, 5.0, 6.0])
     pts = np.array([[0, 0, 0], [2, 1, -1], [3, -1, -2], [5, 0, -2], [5, 2, -1.0]])
     r = Reference.waypoints(times, pts)
-    for t, p in zip(times, pts):
+    for t, p in zip(times, pts, strict=True):
         np.testing.assert_allclose(ref_eval(r, t).pos, p, atol=1e-9)
     for t in (times[0], times[-1]):
         s = ref_eval(r, t)

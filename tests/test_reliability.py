@@ -113,11 +113,15 @@ def test_cli_errors_of_every_command(tmp_path, capsys):
     assert "--out" in _cli_error(paper.main, ["--out", str(f)], capsys)
     assert "--dt" in _cli_error(paper.main, ["--dt", "0"], capsys)
     assert "--gains" in _cli_error(paper.main, ["--gains", str(bad_json), "--out", str(tmp_path / "p")], capsys)
-    assert "--gains" in _cli_error(stability_map.main, ["--gains", "proposed=/none.json", "--out", str(tmp_path / "s")], capsys)
+    assert "--gains" in _cli_error(
+        stability_map.main, ["--gains", "proposed=/none.json", "--out", str(tmp_path / "s")], capsys
+    )
     assert "--pairs" in _cli_error(stability_map.main, ["--pairs", "K_q", "--out", str(tmp_path / "s")], capsys)
     assert "--h" in _cli_error(gradcheck.main, ["--h", "0"], capsys)
     assert "lr" in _cli_error(tune.main, ["--lr", "-1", "--out", str(tmp_path / "t")], capsys)
-    assert "--gains" in _cli_error(tune.main, ["--gains", str(tmp_path / "none.json"), "--out", str(tmp_path / "t")], capsys)
+    assert "--gains" in _cli_error(
+        tune.main, ["--gains", str(tmp_path / "none.json"), "--out", str(tmp_path / "t")], capsys
+    )
 
 
 def test_initial_state_gradient_on_the_smooth_sign():
@@ -161,7 +165,7 @@ def test_stack_is_one_host_stack_per_leaf():
     items = [ftcjax.index(b, i) for i in range(6)]
     new = ftcjax.stack(items)
     old = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *items)
-    for a, c in zip(jax.tree_util.tree_leaves(new), jax.tree_util.tree_leaves(old)):
+    for a, c in zip(jax.tree_util.tree_leaves(new), jax.tree_util.tree_leaves(old), strict=True):
         assert a.dtype == c.dtype and a.shape == c.shape and np.array_equal(np.asarray(a), np.asarray(c))
     assert ftcjax.batch_size(ftcjax.stack([items[0]] * 2000)) == 2000
 
@@ -208,8 +212,8 @@ def test_log_memory_estimate_is_exact_and_a_log_too_large_is_refused(monkeypatch
     """log_bytes_per_sample equals the bytes of the Log rollout_batch returns (per sample); with
     the available memory patched down, rollout_batch refuses before allocating, naming the
     estimate and what to change, and a sweep refuses the same way."""
-    from ftcjax import memory
     import ftcjax.sweep as sweep
+    from ftcjax import memory
     scs = ftcjax.stack([ftcjax.Scenario.case2()] * 3)
     cfg = ftcjax.SimConfig(dt=2e-3, duration=0.2, log_every=5)
     log = ftcjax.rollout_batch(cfg, ftcjax.Gains.paper(), scs, micro_batch=0, shard=False)
@@ -229,6 +233,7 @@ def test_waypoint_files_and_sensor_delays_refused_by_name(tmp_path, capsys):
     refused in one line saying what the file must hold; SensorParams refuses a fractional or
     negative delay by name instead of truncating it."""
     import argparse
+
     from experiments.common import scenario_from_arg
     p = argparse.ArgumentParser(prog="t")
     cases = [({"times": ["0", 1], "points": [[0, 0, 0], [1, 0, 0]]}, "times must be a list of numbers"),

@@ -21,7 +21,7 @@ def test_zero_sensor_model_is_bitwise_the_true_state():
     a = ftcjax.rollout(CFG, ftcjax.Gains.paper(), sc)
     for s in (SensorParams.make(), SensorParams.make(buffer=3)):
         b = ftcjax.rollout(CFG, ftcjax.Gains.paper(), sc.replace(sensors=s))
-        for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+        for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True):
             np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
@@ -72,7 +72,9 @@ def test_sampled_sensors_reproducible_per_sample_and_faults_act():
     u = jnp.full(4, 0.27)
     np.testing.assert_array_equal(np.asarray(effective_throttles(f, 0.4, u)), np.asarray(u))
     np.testing.assert_allclose(np.asarray(effective_throttles(f, 0.6, u)), [0.135, 0.27, 0.27, 0.27])
-    sc = ftcjax.Scenario.case1().replace(dist=ftcjax.DisturbanceParams.none(), ref=ftcjax.Reference.step((0.0, 0.0, 0.0)))
+    sc = ftcjax.Scenario.case1().replace(
+        dist=ftcjax.DisturbanceParams.none(), ref=ftcjax.Reference.step((0.0, 0.0, 0.0))
+    )
     cfg = ftcjax.SimConfig(dt=2e-3, duration=1.0, log_every=5, controller="open_loop")
     hold = ftcjax.OpenLoopGains.hover(sc.plant)
     healthy = ftcjax.rollout(cfg, hold, sc)

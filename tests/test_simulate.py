@@ -15,7 +15,7 @@ def _batch(n, seed=0):
     rng = np.random.default_rng(seed)
     base = ftcjax.Scenario.case2()
     items = []
-    for i in range(n):
+    for _ in range(n):
         p = base.plant.replace(m=jnp.asarray(0.55 * (1 + 0.1 * rng.uniform(-1, 1))))
         x0 = base.x0.replace(pos_w=jnp.asarray(rng.normal(size=3) * 0.3))
         items.append(base.replace(plant=p, x0=x0))
@@ -50,7 +50,7 @@ def test_auto_micro_batch_pads_by_at_most_an_eighth(devices):
     sizes = simulate.MICRO_BATCH_SIZES
     for B in range(1, 20001):
         mb = ftcjax.resolve_micro_batch("auto", B, devices, "cpu")
-        pad = lambda s: -(-B // (s * devices)) * s * devices - B  # noqa: E731
+        pad = lambda s, B=B: -(-B // (s * devices)) * s * devices - B  # noqa: E731
         ok = [s for s in sizes if pad(s) <= B / 8]
         assert mb == (max(ok) if ok else 64), (B, mb)
     assert ftcjax.resolve_micro_batch("auto", 4096, 2, "cpu") == 512
@@ -182,7 +182,9 @@ def test_divergence_flagged_frozen_and_finite():
         if jnp.issubdtype(leaf.dtype, jnp.floating):
             assert np.all(np.isfinite(np.asarray(leaf)))
     k = int(np.argmax(np.asarray(logs.diverged_t[1])))
-    np.testing.assert_array_equal(logs.state.pos_w[1, k:], np.broadcast_to(logs.state.pos_w[1, k], logs.state.pos_w[1, k:].shape))
+    np.testing.assert_array_equal(
+        logs.state.pos_w[1, k:], np.broadcast_to(logs.state.pos_w[1, k], logs.state.pos_w[1, k:].shape)
+    )
 
 
 SHARD_SCRIPT = r"""
@@ -236,7 +238,7 @@ def test_true_plant_reaches_the_controller_only_through_the_state():
     other = sc.replace(plant=p.replace(m=p.m * 1.3, J=p.J * 0.7, kf=p.kf * 1.1, kq=p.kq * 0.9, Tr=p.Tr * 2,
                                        l1=p.l1 * 1.2, l2=p.l2 * 0.8))
     a, b = ftcjax.ControllerInfo.from_scenario(sc), ftcjax.ControllerInfo.from_scenario(other)
-    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     cfg = ftcjax.SimConfig(dt=1e-3, duration=0.01, log_every=1)
 

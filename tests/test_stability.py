@@ -157,7 +157,7 @@ def test_weights_are_the_max_min():
     rng = np.random.default_rng(3)
     for gains, b in ((ftcjax.Gains.paper(), HOVER), (feasible(), st.StabilityBounds.named("band20"))):
         for loop in st.LOOPS.values():
-            f = jax.jit(lambda z, loop=loop: softmin(relative(loop, gains, b, z, False)))
+            f = jax.jit(lambda z, loop=loop, gains=gains, b=b: softmin(relative(loop, gains, b, z, False)))
             z = solve_weights(loop, gains, b, False)
             f0 = float(f(z))
             for _ in range(20):
@@ -191,8 +191,12 @@ def test_grad_smallest_margin_matches_finite_differences():
     g = np.asarray(jax.jit(jax.grad(f))(x0))
     assert np.all(np.isfinite(g))
     fj = jax.jit(f)
-    fd = np.array([(float(fj(x0.at[i].add(1e-5 * x0[i]))) - float(fj(x0.at[i].add(-1e-5 * x0[i])))) / (2e-5 * float(x0[i]))
-                   for i in range(len(names))])
+    fd = np.array(
+        [
+            (float(fj(x0.at[i].add(1e-5 * x0[i]))) - float(fj(x0.at[i].add(-1e-5 * x0[i])))) / (2e-5 * float(x0[i]))
+            for i in range(len(names))
+        ]
+    )
     scale = np.max(np.abs(fd))
     assert np.allclose(g, fd, rtol=1e-4, atol=1e-4 * scale), (g, fd)
     assert scale > 0
@@ -240,7 +244,8 @@ def test_theory_meets_simulation():
 
 
 def test_nearest_feasible_restores():
-    """Breaking the inner loop by a large K_q (above its threshold of about 31), the search restores it by moving K_q and K_omegaf
+    """Breaking the inner loop by a large K_q (above its threshold of about 31), the search restores it
+    by moving K_q and K_omegaf
     only (the outer loop is untouched and already feasible)."""
     g, info = st.nearest_feasible(feasible().replace(K_q=jnp.asarray(40.0)), HOVER, target=0.02,
                                   free=("K_q", "K_omegaf"))

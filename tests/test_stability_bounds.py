@@ -42,7 +42,7 @@ def test_omega_d_rate_radial_part_is_exact():
         a, K_q = A1[i], float(np.exp(RNG.uniform(-1, 4)))
         q_e = _rand_quat()
 
-        def omega_ed(q):
+        def omega_ed(q, K_q=K_q, a=a):
             return -K_q * sign_pm(q[0]) * vsig(q[1:], a)
 
         w = omega_ed(q_e)
@@ -62,7 +62,7 @@ def test_omega_d_rate_remaining_part_bound():
         a, K_q = A1[i], float(np.exp(RNG.uniform(-1, 4)))
         q_e, v = _rand_quat(), _rand_vec()
 
-        def omega_ed(q):
+        def omega_ed(q, K_q=K_q, a=a):
             return -K_q * sign_pm(q[0]) * vsig(q[1:], a)
 
         qdot = 0.5 * quat.mul(q_e, jnp.concatenate([jnp.zeros(1), v]))
@@ -84,7 +84,7 @@ def test_radial_rate_terms_are_exact(which):
         p = a if which == "V_d" else 2 - 1 / a
         coef = T.V_d_rate_coef(K, a) if which == "V_d" else T.U_vd_rate_coef(K, p)
 
-        def f(y):
+        def f(y, K=K, p=p):
             return -K * vsig(y, p)
 
         _, d = jax.jvp(f, (x,), (f(x),))

@@ -97,7 +97,9 @@ def test_sampler_none_is_the_base():
     s, _ = sample_scenarios(0, 2, base, ScenarioRanges.none())
     s1 = ftcjax.index(s, 1)
     for part in ("plant", "ref", "coeffs", "x0"):
-        for x, y in zip(jax.tree_util.tree_leaves(getattr(s1, part)), jax.tree_util.tree_leaves(getattr(base, part))):
+        for x, y in zip(
+            jax.tree_util.tree_leaves(getattr(s1, part)), jax.tree_util.tree_leaves(getattr(base, part)), strict=True
+        ):
             np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=1e-15)
     assert not np.any(np.asarray(s.dist.wind_w)) and not np.any(np.asarray(s.dist.P_C))
     assert s.dist.turb_amp.shape == (2, 0, 3)
@@ -332,6 +334,7 @@ def test_a_second_writer_and_a_fresh_sweep_over_another_are_refused(tmp_path, ca
     --overwrite, which replaces it."""
     import subprocess
     import sys
+
     from experiments import monte_carlo
     held = tmp_path / "held"
     held.mkdir()
@@ -412,6 +415,7 @@ def test_a_full_disk_is_one_line_and_leaves_no_temporary(tmp_path, monkeypatch, 
     """The disk fills while a chunk is written: the command ends with one line naming the file
     and the cause (exit status non-zero, no traceback), and no temporary file is left behind."""
     import errno
+
     from experiments import monte_carlo
     real = np.savez
 

@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 
 import ftcjax
+import tuning
 from ftcjax.params import GainsJSON
 from ftcjax.sampling import sample_scenarios
 from ftcjax.types import pytree
-import tuning
 from tuning import core
 from tuning.parametrize import GROUPS, PAPER_TUNED, Parametrization
 from tuning.settings import TuneSettings
@@ -179,7 +179,7 @@ def test_nonfinite_gradients_are_skipped_counted_and_stop_the_run(tmp_path):
         start = core.init(run.tuner, run.g0, run.train, seed=TINY.seed)
         leaves = jax.tree_util.tree_leaves(start)
         names = [str(p) for p, _ in jax.tree_util.tree_flatten_with_path(start)[0]]
-        for i, (nm, leaf) in enumerate(zip(names, leaves)):
+        for i, (nm, leaf) in enumerate(zip(names, leaves, strict=True)):
             if "steps" in nm or "nonfinite" in nm or "key" in nm or "evals" in nm:
                 continue
             if nm == str((jax.tree_util.GetAttrKey("loss"),)):

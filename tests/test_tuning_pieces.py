@@ -110,7 +110,7 @@ def test_a_nonfinite_estimate_leaves_both_states_unchanged(estimator):
     projected optimizer's whole state are bitwise unchanged, the step is counted as non-finite,
     not as refused."""
     from ftcjax.controllers.open_loop import open_loop_init
-    from tests.test_tuning import _OneGain, _nan_grad_step
+    from tests.test_tuning import _nan_grad_step, _OneGain
     name = "nan_grad_pieces"
     ftcjax.register_controller(ftcjax.ControllerSpec(name, open_loop_init, _nan_grad_step, _OneGain,
                                                      default_gains=_OneGain.default, tunable=("k",)))
@@ -124,7 +124,7 @@ def test_a_nonfinite_estimate_leaves_both_states_unchanged(estimator):
         new, info = tuning.step(st, batch)
         assert not bool(info.finite) and int(new.nonfinite) == 1 and not bool(info.refused)
         assert np.array_equal(np.asarray(new.theta), np.asarray(st.theta))
-        for a, b in zip(jax.tree_util.tree_leaves(new.opt), jax.tree_util.tree_leaves(st.opt)):
+        for a, b in zip(jax.tree_util.tree_leaves(new.opt), jax.tree_util.tree_leaves(st.opt), strict=True):
             assert np.array_equal(np.asarray(a), np.asarray(b))
     finally:
         ftcjax.unregister_controller(name)

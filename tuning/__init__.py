@@ -15,14 +15,58 @@ The pieces: ``Objective`` (mean or CVaR, crashes counted: ``tuning.objective``),
 command line (``python -m tuning.tune``) is a host loop over the same pieces.
 """
 
-from .core import (TRAIN_SIM, Constraint, Descent, StepInfo, Tuner, TuneState, adam, gains_of, init, loss_fn, parametrization,
-                   sample_costs, stability_constraint, state_template, step, train_loss)
+from .core import (
+    TRAIN_SIM,
+    Constraint,
+    Descent,
+    StepInfo,
+    Tuner,
+    TuneState,
+    adam,
+    gains_of,
+    init,
+    loss_fn,
+    parametrization,
+    sample_costs,
+    stability_constraint,
+    state_template,
+    step,
+    train_loss,
+)
 from .estimators import Antithetic, Estimate, PerSample
 from .objective import Objective, SampleCosts, batch_loss, crash_cost, per_sample_cost
 from .parametrize import Parametrization
 from .projection import ProjectedState, RestoreError, project, projected, restore
 
-__all__ = ["TRAIN_SIM", "Constraint", "Descent", "StepInfo", "Tuner", "TuneState", "adam", "gains_of", "init", "loss_fn",
-           "parametrization", "sample_costs", "stability_constraint", "state_template", "step", "train_loss", "Antithetic",
-           "Estimate", "PerSample", "Objective", "SampleCosts", "batch_loss", "crash_cost", "per_sample_cost",
-           "Parametrization", "ProjectedState", "RestoreError", "project", "projected", "restore"]
+__all__ = [
+    "TRAIN_SIM",
+    "Constraint",
+    "Descent",
+    "StepInfo",
+    "Tuner",
+    "TuneState",
+    "adam",
+    "gains_of",
+    "init",
+    "loss_fn",
+    "parametrization",
+    "sample_costs",
+    "stability_constraint",
+    "state_template",
+    "step",
+    "train_loss",
+    "Antithetic",
+    "Estimate",
+    "PerSample",
+    "Objective",
+    "SampleCosts",
+    "batch_loss",
+    "crash_cost",
+    "per_sample_cost",
+    "Parametrization",
+    "ProjectedState",
+    "RestoreError",
+    "project",
+    "projected",
+    "restore",
+]

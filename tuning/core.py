@@ -41,12 +41,11 @@ from typing import Any, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
+from jax.sharding import NamedSharding, PartitionSpec
 
 import ftcjax
 from ftcjax.stability import StabilityBounds
 from ftcjax.types import pytree, static_field
-
-from jax.sharding import NamedSharding, PartitionSpec
 
 from .estimators import Estimate
 from .objective import batch_loss, sample_cost
@@ -54,9 +53,26 @@ from .parametrize import Parametrization
 from .projection import accept, initial_state, project, restore, unprojected
 from .tuner import TRAIN_SIM, TRAIN_SURROGATE, Constraint, Descent, Tuner, adam  # noqa: F401  (the static description)
 
-__all__ = ["Tuner", "Constraint", "Descent", "TuneState", "StepInfo", "adam", "init", "step", "gains_of",
-           "parametrization", "stability_constraint", "sample_costs", "loss_fn", "train_loss", "state_template", "Bound",
-           "TRAIN_SIM", "TRAIN_SURROGATE"]
+__all__ = [
+    "Tuner",
+    "Constraint",
+    "Descent",
+    "TuneState",
+    "StepInfo",
+    "adam",
+    "init",
+    "step",
+    "gains_of",
+    "parametrization",
+    "stability_constraint",
+    "sample_costs",
+    "loss_fn",
+    "train_loss",
+    "state_template",
+    "Bound",
+    "TRAIN_SIM",
+    "TRAIN_SURROGATE",
+]
 
 class Bound(NamedTuple):
     """A constraint bound to the base gains: values theta -> (m,), floor, iters."""

@@ -29,7 +29,6 @@ their spread).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import statistics
 import sys
@@ -56,7 +55,12 @@ def _parser():
     a("--sign-eps", type=float, default=0.05, help="observer sign surrogate (default 0.05)")
     a("--aux-eps", type=float, default=0.01, help="anti-windup cube-root surrogate (default 0.01)")
     a("--aux-grad-clip", type=float, default=0.0, help="cotangent clip (default 0: off)")
-    a("--tol", type=float, default=1e-4, help="relative distance to the differences accepted when their spread is smaller (default 1e-4)")
+    a(
+        "--tol",
+        type=float,
+        default=1e-4,
+        help="relative distance to the differences accepted when their spread is smaller (default 1e-4)",
+    )
     a("--forward-tol", type=float, default=1e-6, help="relative reverse-forward agreement to pass (default 1e-6)")
     a("--growth", default="", help="also the gradient norm at these horizons, e.g. 2,5,10,20")
     a("--controller", default="proposed")
@@ -126,6 +130,7 @@ def main(argv=None):
     jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
     import numpy as np
+
     import ftcjax
     from ftcjax.sampling import sample_scenarios
     from tuning.objective import batch_loss
@@ -201,10 +206,22 @@ def direction_row(i, rev, fwd, fds, tol, forward_tol):
     verdict = ("wrong gradient (reverse != forward mode)" if not fwd_ok else
                "farther from the differences than their spread" if not within else
                "rough loss (the differences move across h); gradient exact" if rough else "exact")
-    return dict(direction=i, reverse=rev, forward=fwd, forward_rel_error=fwd_rel,
-                fd={f"{h:g}": v for h, v in fds.items()}, rel_error={f"{h:g}": v for h, v in rel.items()},
-                best_rel_error=min(rel.values()), fd_spread=spread, fd_distance=dist, rough=rough, within_fd_spread=within,
-                forward_ok=fwd_ok, passed=fwd_ok and within, verdict=verdict)
+    return dict(
+        direction=i,
+        reverse=rev,
+        forward=fwd,
+        forward_rel_error=fwd_rel,
+        fd={f"{h:g}": v for h, v in fds.items()},
+        rel_error={f"{h:g}": v for h, v in rel.items()},
+        best_rel_error=min(rel.values()),
+        fd_spread=spread,
+        fd_distance=dist,
+        rough=rough,
+        within_fd_spread=within,
+        forward_ok=fwd_ok,
+        passed=fwd_ok and within,
+        verdict=verdict,
+    )
 
 
 def _figure(out, path):
@@ -220,8 +237,11 @@ def _figure(out, path):
     a.set_xlabel("finite-difference step h (theta units)")
     a.set_ylabel("|reverse - central FD| / |FD|")
     s = out["settings"]
-    a.set_title(f"reverse mode vs FD: {s['horizon']:g} s, dt {s['dt']:g}, {s['samples']} samples,\n"
-                f"sign_eps {s['sign_eps']:g}, aux_eps {s['aux_eps']:g}, clip {s['aux_grad_clip']:g}, float64", fontsize=9)
+    a.set_title(
+        f"reverse mode vs FD: {s['horizon']:g} s, dt {s['dt']:g}, {s['samples']} samples,\n"
+        f"sign_eps {s['sign_eps']:g}, aux_eps {s['aux_eps']:g}, clip {s['aux_grad_clip']:g}, float64",
+        fontsize=9,
+    )
     a.legend(fontsize=7)
     if out["growth"]:
         b = ax[0, 1]

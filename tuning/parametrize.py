@@ -2,7 +2,8 @@
 
 Each field's map is the one its gains class declares (``ftcjax.gain_transforms``): every
 positive gain is ``exp(theta)``; the paper's alpha1 is ``2/3 + (1/3) sigmoid(theta)``, so that
-2/3 < alpha1 < 1 holds by construction. Works for any gains pytree: fields named in ``names`` (a controller's ``ControllerSpec.tunable``) are tuned, the
+2/3 < alpha1 < 1 holds by construction.
+Works for any gains pytree: fields named in ``names`` (a controller's ``ControllerSpec.tunable``) are tuned, the
 rest are kept from the base. Usable inside jit with a traced base (the checks run on concrete
 values only).
 """
@@ -11,7 +12,6 @@ from __future__ import annotations
 
 import dataclasses
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 

@@ -30,7 +30,17 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-__all__ = ["BUFFER", "project", "projected", "accept", "initial_state", "unprojected", "ProjectedState", "restore", "RestoreError"]
+__all__ = [
+    "BUFFER",
+    "project",
+    "projected",
+    "accept",
+    "initial_state",
+    "unprojected",
+    "ProjectedState",
+    "restore",
+    "RestoreError",
+]
 
 BUFFER = 1e-3           # the projection aims at floor + BUFFER (relative margin), so that it lands inside
 _DUAL_SWEEPS = 100
@@ -209,9 +219,11 @@ def restore(constraint: Callable, theta, floor: float = 0.01, iters: int = 400, 
         x = x + step * g / jnp.maximum(jnp.linalg.norm(g), 1e-30)
         best = float(cmin(x))
     if best < floor:
-        raise RestoreError(f"the starting gains violate the stability constraint (smallest margin {float(cmin(theta)):+.4f}) "
-                           f"and no feasible point was found near them (best {best:+.4f} after {iters} ascent steps); "
-                           "start from other gains, a lower margin floor or another bound set")
+        raise RestoreError(
+            f"the starting gains violate the stability constraint (smallest margin {float(cmin(theta)):+.4f}) "
+            f"and no feasible point was found near them (best {best:+.4f} after {iters} ascent steps); "
+            "start from other gains, a lower margin floor or another bound set"
+        )
     lo, hi = 0.0, 1.0
     for _ in range(30):
         mid = 0.5 * (lo + hi)

@@ -31,7 +31,9 @@ def summary_line(history, s: TuneSettings, state):
     chosen = next((h for h in reversed(history) if h["phase"] == "chosen"), None)
     vals = [h for h in history if h.get("val_rmse") is not None and h["phase"] in ("tune", "es", "start")]
     tune = [h for h in history if h["phase"] in ("tune", "es")]
-    margins = [h["smallest"] for h in history if h["phase"] in ("tune", "es", "start") and h.get("smallest") is not None]
+    margins = [
+        h["smallest"] for h in history if h["phase"] in ("tune", "es", "start") and h.get("smallest") is not None
+    ]
     end = chosen if chosen and chosen.get("val_rmse") is not None else (vals[-1] if vals else None)
     parts = []
     if end and first.get("val_rmse"):
@@ -43,8 +45,10 @@ def summary_line(history, s: TuneSettings, state):
         if defaults and defaults.get("val_rmse"):
             txt += f", {_change(defaults['val_rmse'], end['val_rmse'])} against the defaults"
         parts.append(txt + f"; CVaR95 {fmt(first.get('val_cvar95'))} -> {fmt(end.get('val_cvar95'))} m")
-    parts.append(f"{len(tune)} steps, {int(state.refused)} refused by the constraint, {int(getattr(state, 'rejected', 0))} "
-                 f"rejected by the descent check, {int(state.nonfinite)} non-finite gradients")
+    parts.append(
+        f"{len(tune)} steps, {int(state.refused)} refused by the constraint, {int(getattr(state, 'rejected', 0))} "
+        f"rejected by the descent check, {int(state.nonfinite)} non-finite gradients"
+    )
     if margins:
         parts.append(f"smallest margin at every iterate >= {min(margins):.4f} (floor {s.margin_floor}); "
                      f"final {margins[-1]:.4f}")
@@ -60,10 +64,11 @@ def summary_line(history, s: TuneSettings, state):
 
 def figures(run, history, out):
     """tune_loss.png, tune_gains.png and tune_tracking.png of a finished ``tune.Run`` in ``out``."""
-    import numpy as np
     import matplotlib
+    import numpy as np
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     import ftcjax
     tune = [h for h in history if h["phase"] in ("tune", "es", "start")]
     fig, ax = plt.subplots(1, 2, figsize=(11, 3.8))

@@ -36,7 +36,8 @@ class TuneSettings:
     duration, dt, log_every: the training simulation; val_dt: the validation step (the exact
       controller, no surrogate).
     sign_eps, aux_eps: the smooth training surrogates of the observers' sign and of the
-      anti-windup cube root (``ftcjax.PaperVariant``, the paper's law only); aux_grad_clip: opt-in cotangent clip (0: off).
+      anti-windup cube root (``ftcjax.PaperVariant``, the paper's law only);
+      aux_grad_clip: opt-in cotangent clip (0: off).
     cvar: optimise CVaR at this level (e.g. 0.9) instead of the mean; w_sat, w_effort: loss weights;
       crash_weight: a crashed flight costs crash_weight x D^2 T (``tuning.objective``).
     bounds, state: bound set (``near_hover``, ``band20``, ``full_envelope``) and anti-windup state
@@ -99,7 +100,9 @@ class TuneSettings:
                      "projection_iters"):
             v = getattr(self, name)
             need(isinstance(v, int) and not isinstance(v, bool) and v >= 1, name, "an int >= 1")
-        need(isinstance(self.descent_steps, int) and 0 <= self.descent_steps <= 20, "descent_steps", "an int in [0, 20]")
+        need(
+            isinstance(self.descent_steps, int) and 0 <= self.descent_steps <= 20, "descent_steps", "an int in [0, 20]"
+        )
         need(isinstance(self.seed, int) and 0 <= self.seed < 2 ** 31 - 1, "seed", "an int in [0, 2**31 - 1)")
         for name in ("lr", "clip", "duration", "dt", "val_dt", "es_sigma"):
             v = getattr(self, name)
@@ -130,6 +133,7 @@ class TuneSettings:
     def tuner(self):
         """The static ``tuning.Tuner`` these settings describe."""
         import ftcjax
+
         from .core import Constraint, Descent, Tuner, adam
         from .estimators import Antithetic, PerSample
         from .objective import Objective

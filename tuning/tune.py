@@ -28,7 +28,8 @@ Resume: ``--resume DIR`` continues from DIR/checkpoint.npz with DIR/settings.jso
 any other flag is refused.
 
 Writes DIR/tuned_gains.json (the last iterate), DIR/best_gains.json (lowest held-out objective so
-far, marked ``best`` in the history; its validation in ``history.json``'s last record as ``chosen``), DIR/history.json, DIR/settings.json, DIR/checkpoint.npz,
+far, marked ``best`` in the history; its validation in ``history.json``'s last record as ``chosen``),
+DIR/history.json, DIR/settings.json, DIR/checkpoint.npz,
 DIR/tune_loss.png, DIR/tune_gains.png, DIR/tune_tracking.png. Before starting it uses one XLA
 device per CPU core (``ftcjax.devices.use_all_cores``) unless XLA_FLAGS already sets a count.
 """
@@ -78,8 +79,12 @@ def _choices():
 
 
 def _parser():
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter,
-                                epilog=__doc__.split("\n\n", 1)[1], argument_default=argparse.SUPPRESS)
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=__doc__.split("\n\n", 1)[1],
+        argument_default=argparse.SUPPRESS,
+    )
     add_plugin_arg(p)
     p.add_argument("--out", help="output folder (default results/tune)")
     p.add_argument("--resume", help="continue the run saved in this folder (its settings are reused; "
@@ -104,6 +109,7 @@ class Run:
     def __init__(self, settings: TuneSettings, out: str, progress: bool = True):
         import jax
         import jax.numpy as jnp
+
         import ftcjax
         from ftcjax.sampling import sample_scenarios
         self.s, self.out, self.progress = settings, out, progress
@@ -127,6 +133,7 @@ class Run:
         """Held-out objective (crashes counted), mean RMSE and CVaR95 over the flights that did not
         crash, and the crashed count."""
         import numpy as np
+
         import ftcjax
         from tuning.objective import per_sample_cost
         log = ftcjax.rollout_batch(self.val_cfg, gains, self.val)
@@ -152,6 +159,7 @@ class Run:
         import jax
         import jax.numpy as jnp
         import numpy as np
+
         from tuning import core
         template = core.state_template(self.tuner, self.g0, self.train)
         leaves, tdef = jax.tree_util.tree_flatten(template)
@@ -184,6 +192,7 @@ class Run:
         restored start; raises RestoreError (one line, what to change) if it cannot be restored."""
         import jax.numpy as jnp
         import numpy as np
+
         from tuning import core
         state = core.init(self.tuner, self.g0, self.train, seed=self.s.seed)    # restore first: fail fast
         tv = time.time()
@@ -205,7 +214,6 @@ class Run:
         return state, history
 
     def run(self, resume=False):
-        import numpy as np
         from tuning import core
         s = self.s
         if resume:
@@ -243,7 +251,11 @@ class Run:
                 tv = time.time()
                 v = self.validate(core.gains_of(state))
                 val_times.append(time.time() - tv)
-                prev = [h["val_loss"] for h in history if h.get("val_loss") is not None and h["phase"] in ("tune", "es", "start")]
+                prev = [
+                    h["val_loss"]
+                    for h in history
+                    if h.get("val_loss") is not None and h["phase"] in ("tune", "es", "start")
+                ]
                 if not prev or v["val_loss"] < min(prev):
                     core.gains_of(state).to_json(os.path.join(self.out, "best_gains.json"))
                     rec["best"] = True
@@ -346,8 +358,10 @@ def main(argv=None):
             ftcjax.get_controller(s.controller).gains_cls.from_json(s.gains)
         except (ValueError, OSError, TypeError) as e:
             p.error(f"--gains {s.gains}: {e}")
-    write_json(os.path.join(out, "settings.json"), dict(settings=s.to_dict(), precision="float32" if s.float32 else "float64",
-                                                    **device_summary()))
+    write_json(
+        os.path.join(out, "settings.json"),
+        dict(settings=s.to_dict(), precision="float32" if s.float32 else "float64", **device_summary()),
+    )
     from tuning.projection import RestoreError
     run = Run(s, out, progress=not getattr(args, "no_progress", False))
     try:

@@ -76,7 +76,8 @@ class Tuner:
     ``sim``: the training simulation (its ``controller`` and ``remat`` fields are set from
     ``controller`` and the estimator). ``surrogate``: (name, value) pairs of the controller's own
     options for training (the paper law's smooth sign and cube root), applied through its
-    ``ControllerSpec.configure``; ignored for a controller without options. ``constraint``: applied when the controller declares one
+    ``ControllerSpec.configure``; ignored for a controller without options.
+    ``constraint``: applied when the controller declares one
     (None: unconstrained); a controller without one is tuned unconstrained."""
 
     controller: Union[str, ControllerSpec] = "proposed"
@@ -107,7 +108,9 @@ class Tuner:
         if not isinstance(self.estimator, (PerSample, Antithetic)):
             raise TypeError(f"Tuner.estimator must be PerSample or Antithetic, got {type(self.estimator).__name__}")
         if not isinstance(self.optimizer, optax.GradientTransformation):
-            raise TypeError(f"Tuner.optimizer must be an optax GradientTransformation, got {type(self.optimizer).__name__}")
+            raise TypeError(
+                f"Tuner.optimizer must be an optax GradientTransformation, got {type(self.optimizer).__name__}"
+            )
         if self.constraint is not None and not isinstance(self.constraint, Constraint):
             raise TypeError(f"Tuner.constraint must be None or a Constraint, got {type(self.constraint).__name__}")
         from ftcjax.simulate import validate_config

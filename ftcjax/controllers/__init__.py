@@ -11,11 +11,22 @@ Importing this package registers every built-in controller. Add your own with an
 and one ``register_controller(ControllerSpec(...))`` call (README, "Adding a controller").
 """
 
-from .registry import CONTROLLERS, ControllerInfo, ControllerSpec, get_controller, register_controller, unregister_controller
-from . import paper, open_loop, apm, px4, se3, cascade  # noqa: E402,F401  (registration)
-from .paper import PAPER_TUNED, PAPER_VARIANTS, PaperState, PaperVariant, exponents, paper_controller
-from .open_loop import OpenLoopGains
+from .registry import (
+    CONTROLLERS,
+    ControllerInfo,
+    ControllerSpec,
+    get_controller,
+    register_controller,
+    unregister_controller,
+)
+
+# isort: off
+# Importing registers; the order is CONTROLLERS' listing order (the paper's variants first).
+from . import paper, open_loop, apm, px4, se3, cascade  # noqa: E402,F401
+# isort: on
 from .apm import APMGains
+from .open_loop import OpenLoopGains
+from .paper import PAPER_TUNED, PAPER_VARIANTS, PaperState, PaperVariant, exponents, paper_controller
 from .px4 import PX4Gains
 from .se3 import SE3Gains
 

@@ -25,11 +25,21 @@ import jax
 import jax.numpy as jnp
 
 from .. import quaternion as quat
-from .registry import ControllerSpec, register_controller
 from ..params import as_float
 from ..types import pytree
-from .cascade import (GainsIO, initial_yaw, limit_norm, lowpass, pid_integrate, rotation_vector,
-                     sqrt_controller, sqrt_controller_vec, thrust_priority_mix, thrust_to_quat)
+from .cascade import (
+    GainsIO,
+    initial_yaw,
+    limit_norm,
+    lowpass,
+    pid_integrate,
+    rotation_vector,
+    sqrt_controller,
+    sqrt_controller_vec,
+    thrust_priority_mix,
+    thrust_to_quat,
+)
+from .registry import ControllerSpec, register_controller
 
 __all__ = ["APMGains", "APMState", "apm_init", "apm_step"]
 
@@ -184,6 +194,14 @@ def apm_step(cfg, g: APMGains, info, s: APMState, x, ref, t):
     return u, nxt, diag
 
 
-register_controller(ControllerSpec("apm", apm_init, apm_step, APMGains, default_gains=APMGains.default,
-                                   tunable=APMGains.TUNABLE, description="ArduPilot-style cascade: sqrt_controller, PIDs, tilt limit, "
-                                   "thrust-priority mixer"))
+register_controller(
+    ControllerSpec(
+        "apm",
+        apm_init,
+        apm_step,
+        APMGains,
+        default_gains=APMGains.default,
+        tunable=APMGains.TUNABLE,
+        description="ArduPilot-style cascade: sqrt_controller, PIDs, tilt limit, thrust-priority mixer",
+    )
+)

@@ -29,7 +29,18 @@ import jax.numpy as jnp
 
 from .. import quaternion as quat
 from ..filters import ft_filter_update, quat_filter_update, thrust_direction_rate
-from ..numerics import clip_cotangent, dot_last, norm_pow, real_cbrt, safe_norm, sig, sign_pm, smooth_cbrt, smooth_sig, vsig
+from ..numerics import (
+    clip_cotangent,
+    dot_last,
+    norm_pow,
+    real_cbrt,
+    safe_norm,
+    sig,
+    sign_pm,
+    smooth_cbrt,
+    smooth_sig,
+    vsig,
+)
 from ..observer import ObserverState, observer_init, observer_update
 from ..params import Gains
 from ..references import RefSample
@@ -72,8 +83,10 @@ class PaperVariant:
         for name in ("sign_eps", "aux_eps", "aux_grad_clip"):
             v = getattr(self, name)
             if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
-                raise ValueError(f"{name} must be a finite number >= 0 (0 = {'off' if name == 'aux_grad_clip' else 'exact'}), "
-                                 f"got {v!r}")
+                raise ValueError(
+                    f"{name} must be a finite number >= 0 (0 = {'off' if name == 'aux_grad_clip' else 'exact'}), "
+                    f"got {v!r}"
+                )
 
     @property
     def certified(self) -> bool:
@@ -304,7 +317,12 @@ def stability_constraint(gains, bounds=None, state="unsaturated", *, variant: Pa
     """(6,) relative margins the tuner keeps above its floor: each loop's max-min (Eq. 52, 62) and
     the four observer conditions (Eq. 17), at the variant's alpha1 (``ftcjax.stability``)."""
     from .. import stability
-    g = gains if variant.alpha1 is None else gains.replace(alpha1=jnp.asarray(variant.alpha1, jnp.result_type(gains.alpha1)))
+
+    g = (
+        gains
+        if variant.alpha1 is None
+        else gains.replace(alpha1=jnp.asarray(variant.alpha1, jnp.result_type(gains.alpha1)))
+    )
     b = stability.StabilityBounds.full_envelope(g) if bounds is None else bounds
     m = stability.margin_fn(g, b, state)
     return jnp.stack([m["inner_smallest"], m["outer_smallest"]] + [m[k] for k in stability.OBSERVER])

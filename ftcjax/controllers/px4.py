@@ -18,12 +18,20 @@ import jax
 import jax.numpy as jnp
 
 from .. import quaternion as quat
-from .registry import ControllerSpec, register_controller
 from ..numerics import safe_norm, sqrt_pos
 from ..params import as_float
 from ..types import pytree
-from .cascade import (GainsIO, initial_yaw, limit_norm, lowpass, pid_integrate,
-                     reduced_attitude_target, thrust_priority_mix, thrust_to_quat)
+from .cascade import (
+    GainsIO,
+    initial_yaw,
+    limit_norm,
+    lowpass,
+    pid_integrate,
+    reduced_attitude_target,
+    thrust_priority_mix,
+    thrust_to_quat,
+)
+from .registry import ControllerSpec, register_controller
 
 __all__ = ["PX4Gains", "PX4State", "px4_init", "px4_step"]
 
@@ -182,6 +190,14 @@ def px4_step(cfg, g: PX4Gains, info, s: PX4State, x, ref, t):
     return u, nxt, diag
 
 
-register_controller(ControllerSpec("px4", px4_init, px4_step, PX4Gains, default_gains=PX4Gains.default,
-                                   tunable=PX4Gains.TUNABLE, description="PX4-style cascade: P-PID position/velocity, reduced attitude, "
-                                   "rate PID"))
+register_controller(
+    ControllerSpec(
+        "px4",
+        px4_init,
+        px4_step,
+        PX4Gains,
+        default_gains=PX4Gains.default,
+        tunable=PX4Gains.TUNABLE,
+        description="PX4-style cascade: P-PID position/velocity, reduced attitude, rate PID",
+    )
+)

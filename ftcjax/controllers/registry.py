@@ -91,7 +91,9 @@ class ControllerSpec:
         for f in ("init", "step", "default_gains"):
             if not callable(getattr(self, f)):
                 raise ValueError(f"ControllerSpec.{f} must be callable, got {getattr(self, f)!r}")
-        names = {f.name for f in dataclasses.fields(self.gains_cls)} if dataclasses.is_dataclass(self.gains_cls) else set()
+        names = (
+            {f.name for f in dataclasses.fields(self.gains_cls)} if dataclasses.is_dataclass(self.gains_cls) else set()
+        )
         bad = [n for n in self.tunable if n not in names]
         if bad:
             raise ValueError(f"ControllerSpec.tunable names {bad} are not fields of {self.gains_cls.__name__}")

@@ -49,11 +49,11 @@ import jax
 import jax.numpy as jnp
 
 from .. import quaternion as quat
-from .registry import ControllerSpec, register_controller
 from ..numerics import safe_norm
 from ..params import as_float
 from ..types import pytree
 from .cascade import GainsIO, initial_yaw
+from .registry import ControllerSpec, register_controller
 
 __all__ = ["SE3Gains", "SE3State", "se3_init", "se3_step", "desired_rotation", "desired_attitude", "upward",
            "force_derivatives", "gyroscopic", "vee"]
@@ -176,5 +176,14 @@ def se3_step(cfg, g: SE3Gains, info, s: SE3State, x, ref, t):
     return u, nxt, diag
 
 
-register_controller(ControllerSpec("se3", se3_init, se3_step, SE3Gains, default_gains=SE3Gains.default,
-                                   tunable=SE3Gains.TUNABLE, description="geometric tracking on SE(3) (Lee, Leok & McClamroch 2010)"))
+register_controller(
+    ControllerSpec(
+        "se3",
+        se3_init,
+        se3_step,
+        SE3Gains,
+        default_gains=SE3Gains.default,
+        tunable=SE3Gains.TUNABLE,
+        description="geometric tracking on SE(3) (Lee, Leok & McClamroch 2010)",
+    )
+)

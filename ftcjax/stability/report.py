@@ -42,7 +42,7 @@ def _named_failures(m, loo, state):
     for name, loop in LOOPS.items():
         if m[f"{name}_smallest"] > 0:
             continue
-        named = [k for k, v in zip(loop.names, loo[state][name]) if v > 0]
+        named = [k for k, v in zip(loop.names, loo[state][name], strict=True) if v > 0]
         out += [f"{k}[{state}]" for k in (named or loop.names)]
     return out
 

@@ -108,7 +108,9 @@ def feasible_intervals(gains, names, what="inner", bounds=None, state="unsaturat
     names = (names,) if isinstance(names, str) else tuple(names)
     bad = [nm for nm in names if nm not in Gains.POSITIVE + Gains.NONNEG]
     if bad or not names:
-        raise ValueError(f"names must be gains > 0 of Gains, got {bad or names}; valid: {Gains.POSITIVE + Gains.NONNEG}")
+        raise ValueError(
+            f"names must be gains > 0 of Gains, got {bad or names}; valid: {Gains.POSITIVE + Gains.NONNEG}"
+        )
     if what not in _WHAT:
         raise ValueError(f"what must be one of {_WHAT}, got {what!r}")
     if not (span > 1 and n >= 3 and bisect >= 0):

@@ -205,7 +205,7 @@ def loop_margins(loop: Loop, g, b, z, saturating: bool):
             charges[cond].append(v)
             gammas[name] = gammas.get(name, 0.0) + v
     else:
-        for cond, (name, v) in loop.saturating(g, e).items():
+        for _cond, (name, v) in loop.saturating(g, e).items():
             gammas[name] = 0.0 * v
     gains = {c.name: c.gain(g, e) for c in loop.conditions}
     C = {n: gains[n] - sum(charges[n]) for n in gains}
