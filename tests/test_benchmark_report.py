@@ -1,5 +1,5 @@
-"""The README's benchmark table is the committed benchmark run, and the benchmark's peer worker
-refuses clearly where Crazyflow is absent (nothing here times anything: speed is measured by
+"""The user guide's benchmark table (docs/guide/benchmark.md) is the committed benchmark run, and
+the benchmark's peer worker refuses clearly where Crazyflow is absent (nothing here times anything: speed is measured by
 ``python -m experiments.benchmark``, never asserted in tests)."""
 
 import json
@@ -17,7 +17,7 @@ TUNING = os.path.join(ROOT, "docs", "bench_tuning.json")
 def test_readme_benchmark_table_is_the_committed_run():
     with open(BENCH) as f:
         res = json.load(f)
-    with open(os.path.join(ROOT, "README.md")) as f:
+    with open(os.path.join(ROOT, "docs", "guide", "benchmark.md")) as f:
         readme = f.read()
     t = benchmark.table(res)
     assert t in readme
@@ -29,7 +29,7 @@ def test_readme_benchmark_table_is_the_committed_run():
 def test_readme_tuner_profile_is_the_committed_run():
     with open(TUNING) as f:
         res = json.load(f)
-    with open(os.path.join(ROOT, "README.md")) as f:
+    with open(os.path.join(ROOT, "docs", "guide", "benchmark.md")) as f:
         readme = f.read()
     prof = res["tuning_profile"]
     assert bench_tuning.profile_table(prof) in readme

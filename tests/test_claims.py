@@ -1,5 +1,5 @@
-"""Three-valued verdicts of the paper's claims (experiments.claims) and the README's tables of the
-paper run, tied to the committed results."""
+"""Three-valued verdicts of the paper's claims (experiments.claims) and the tables of the
+paper run (the README, docs/guide/baselines.md), tied to the committed results."""
 
 import copy
 import json
@@ -74,5 +74,6 @@ def test_every_claim_has_a_verdict_and_the_readme_tables_are_the_committed_run()
     with open(os.path.join(ROOT, "README.md")) as f:
         readme = f.read()
     assert table(res) in readme
-    assert baselines_table(res) in readme
+    with open(os.path.join(ROOT, "docs", "guide", "baselines.md")) as f:
+        assert baselines_table(res) in f.read()
     np.testing.assert_equal(res["settings"]["dtype"], "float64")

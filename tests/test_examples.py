@@ -1,5 +1,5 @@
-"""The README's example controller: registered by one call, flown by the engine, and printed in the
-README exactly as it is in examples/pd_controller.py."""
+"""The user guide's example controller: registered by one call, flown by the engine, and printed in
+docs/guide/controllers.md exactly as it is in examples/pd_controller.py."""
 
 import os
 
@@ -12,7 +12,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 def test_example_controller_flies_and_is_the_readme_text():
     """A 2 m / 1 m / 3 m step without disturbances on a plant whose thrust coefficient is the
-    nominal one: the PD cascade (no integral action) settles to < 1 cm in 10 s; the README shows
+    nominal one: the PD cascade (no integral action) settles to < 1 cm in 10 s; the user guide shows
     this very file."""
     from examples.pd_controller import PDGains
     assert "pd_example" in ftcjax.CONTROLLERS
@@ -24,7 +24,7 @@ def test_example_controller_flies_and_is_the_readme_text():
     assert float(ftcjax.metrics.final_error(log)) < 0.01
     assert np.all(np.isfinite(np.asarray(log.u_cmd)))
     src = open(os.path.join(ROOT, "examples", "pd_controller.py")).read()
-    readme = open(os.path.join(ROOT, "README.md")).read()
+    readme = open(os.path.join(ROOT, "docs", "guide", "controllers.md")).read()
     body = src[src.index("@pytree"):src.index('if __name__')].strip()
     assert body in readme
 

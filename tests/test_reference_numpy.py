@@ -34,7 +34,7 @@ def test_same_trajectory_as_numpy_over_2s(variant):
 def test_exact_sign_agrees_until_chatter():
     # With the exact (discontinuous) sign the two agree to round-off while the observer errors are
     # large (first 0.5 s of Case 1: measured 8e-10 m); once the observers slide, a sign decided by
-    # round-off is amplified (documented in README, Numerics), so the check stops there.
+    # round-off is amplified (documented in docs/guide/reliability.md, Numerics), so the check stops there.
     lj, ln = _pair("case1", "proposed", 0.0, duration=0.5)
     np.testing.assert_allclose(ln["pos"], lj.state.pos_w, rtol=0, atol=1e-6)
     # without observers the exact loop stays together over the full 2 s of Case 2 (measured 7e-15)

@@ -129,7 +129,7 @@ def test_initial_state_gradient_on_the_smooth_sign():
     exactly 0) the loss is not differentiable in x0: each fractional power |e|^a sign e, a < 1, has
     an infinite derivative at e = 0 (finite differences there change with h; reverse mode returns
     the guarded powers' 0 derivative), and with the exact sign the chattering observers also make
-    the reverse pass sensitive to round-off (README, "Numerics"). There the gradient is finite (the
+    the reverse pass sensitive to round-off (docs/guide/reliability.md, "Numerics"). There the gradient is finite (the
     guarded powers' 0); away from it (0.3 m off in x, y, z) and on the smooth sign, reverse mode
     with remat (the tuner's configuration) matches central differences (h = 1e-6 m: truncation
     ~1e-12, round-off ~1e-10) to 1e-6 relative."""

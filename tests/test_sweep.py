@@ -302,7 +302,7 @@ def test_sweep_refuses_chunks_of_another_sweep(tmp_path):
 
 def test_fault_statistics_split_and_the_readme_table():
     """fault_statistics splits success and RMSE by the sampled fault (counted by hand on a
-    synthetic result), and the README's sensing-and-faults table is the committed summary."""
+    synthetic result), and the user guide's sensing-and-faults table (docs/guide/sweeps.md) is the committed summary."""
     n = 6
     P = np.zeros((n, len(PARAM_NAMES)))
     P[:, PARAM_NAMES.index("fault_motor")] = [-1, -1, 0, 2, 3, -1]
@@ -321,7 +321,7 @@ def test_fault_statistics_split_and_the_readme_table():
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     with open(os.path.join(root, "docs", "mc_sensing_faults", "summary.json")) as fh:
         summary = json.load(fh)
-    with open(os.path.join(root, "README.md")) as fh:
+    with open(os.path.join(root, "docs", "guide", "sweeps.md")) as fh:
         assert faults_table(summary) in fh.read()
 
 

@@ -17,7 +17,8 @@ def test_readme_holds_the_tables_of_summary_json():
     readme = open(os.path.join(ROOT, "README.md")).read()
     assert render(summary) in readme
     comparison = json.load(open(os.path.join(ROOT, "docs", "compare", "comparison.json")))
-    assert pair_sentences(comparison) in readme        # the "Tuned against tuned" pair lines
+    guide = open(os.path.join(ROOT, "docs", "guide", "baselines.md")).read()
+    assert pair_sentences(comparison) in guide         # the "Tuned against tuned" pair lines
     for r in summary["tuned"]:      # every committed tuned gains file is in the scorecard
         assert os.path.isfile(os.path.join(ROOT, r["gains_file"]))
 

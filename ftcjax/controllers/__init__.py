@@ -8,7 +8,7 @@
 * ``open_loop``: constant channel commands.
 
 Importing this package registers every built-in controller. Add your own with an init/step pair
-and one ``register_controller(ControllerSpec(...))`` call (README, "Adding a controller").
+and one ``register_controller(ControllerSpec(...))`` call (docs/guide/controllers.md, "Adding a controller").
 """
 
 from .registry import (
