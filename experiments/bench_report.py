@@ -3,6 +3,8 @@ by ``python -m experiments.benchmark`` and the README's table (``table``)."""
 
 from __future__ import annotations
 
+from experiments.common import save_figure
+
 
 def plot(res, path):
     """Forward throughput against B from a ``bench.json`` dict: each device count with the default
@@ -32,7 +34,7 @@ def plot(res, path):
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, dpi=110)
     plt.close(fig)
 
 

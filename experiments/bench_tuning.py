@@ -26,6 +26,8 @@ import shutil
 import tempfile
 import time
 
+from experiments.common import save_npz, write_json
+
 TUNE_BATCHES = (64, 1024)
 VAL_EVERY = 10
 
@@ -78,9 +80,8 @@ def worker_tuning(args):
             t0 = time.perf_counter()                           # tuning.tune's host work of one step
             leaves = [np.asarray(x) for x in jax.tree_util.tree_leaves(state)]
             rec = {k: np.asarray(v).tolist() for k, v in info._asdict().items()}
-            np.savez(os.path.join(tmp, "checkpoint.npz"), **{f"leaf_{i}": x for i, x in enumerate(leaves)})
-            with open(os.path.join(tmp, "history.json"), "w") as fh:
-                json.dump([rec] * (len(walls) + 1), fh)
+            save_npz(os.path.join(tmp, "checkpoint.npz"), **{f"leaf_{i}": x for i, x in enumerate(leaves)})
+            write_json(os.path.join(tmp, "history.json"), [rec] * (len(walls) + 1))
             host.append(time.perf_counter() - t0)
     val_cfg = ftcjax.SimConfig(dt=1e-3, duration=steps * 1e-3, log_every=min(steps, 100), controller="proposed")
     val = _scenarios(ftcjax, jnp, jax, dtype, args.tune_val_samples)

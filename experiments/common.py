@@ -350,19 +350,37 @@ def resolve_gains(p: argparse.ArgumentParser, spec: str | None, controllers, dty
     return out
 
 
-def write_json(path, obj):
-    """Write JSON atomically (a temporary file, then a rename; the temporary is removed if the
-    write fails)."""
-    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    tmp = f"{path}.tmp"
-    try:
-        with open(tmp, "w") as fh:
-            json.dump(obj, fh, indent=2, sort_keys=False)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
+# The one atomic writer, ``ftcjax.files``. Imported when called, because this module is imported
+# before JAX is configured (precision, devices) and importing ``ftcjax`` imports JAX.
+
+def write_json(path, obj, indent=2):
+    """``ftcjax.files.write_json``: JSON written atomically."""
+    from ftcjax import files
+    files.write_json(path, obj, indent)
+
+
+def write_text(path, text):
+    """``ftcjax.files.write_text``: text written atomically."""
+    from ftcjax import files
+    files.write_text(path, text)
+
+
+def save_npz(path, compressed=False, **arrays):
+    """``ftcjax.files.save_npz``: arrays written atomically."""
+    from ftcjax import files
+    files.save_npz(path, compressed, **arrays)
+
+
+def atomic_path(path):
+    """``ftcjax.files.atomic_path``: a temporary to write, renamed over ``path`` when complete."""
+    from ftcjax import files
+    return files.atomic_path(path)
+
+
+def save_figure(fig, path, **savefig_kw):
+    """``ftcjax.files.save_figure``: a figure written atomically."""
+    from ftcjax import files
+    files.save_figure(fig, path, **savefig_kw)
 
 
 def file_system_errors(prog: str):

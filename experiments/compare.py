@@ -36,8 +36,10 @@ from experiments.common import (
     add_micro_batch_arg,
     add_plugin_arg,
     add_precision_arg,
+    atomic_path,
     file_system_errors,
     prepare_out,
+    save_figure,
     scenario_help,
     setup_precision,
     write_json,
@@ -189,7 +191,7 @@ def figure(results, comp, path):
         ax.set_title(f"{sc}: {comp['scenarios'][sc]['n']} samples (box 25-75 %, whiskers 5-95 %)", fontsize=9)
     axs[0, 0].legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=130)
+    save_figure(fig, path, dpi=130)
     plt.close(fig)
 
 
@@ -311,7 +313,7 @@ def main(argv=None):
             print(f"  {s}: {v}")
     comp["wall_s"] = time.time() - t0
     write_json(os.path.join(args.out, "comparison.json"), comp)
-    with open(os.path.join(args.out, "comparison.md"), "w") as fh:
+    with atomic_path(os.path.join(args.out, "comparison.md")) as tmp, open(tmp, "w") as fh:
         fh.write(tables(comp))
     figure(results, comp, os.path.join(args.out, "comparison.png"))
     print(tables(comp))

@@ -17,7 +17,7 @@ import argparse
 import json
 import re
 
-from experiments.common import add_precision_arg
+from experiments.common import add_precision_arg, write_json
 
 _BYTES = {"f16": 2, "bf16": 2, "f32": 4, "f64": 8, "s32": 4, "u32": 4, "s64": 8, "u64": 8, "pred": 1,
           "s8": 1, "u8": 1}
@@ -138,8 +138,7 @@ def main(argv=None):
     out.update(float64=a.float64, micro_batch=a.micro_batch)
     print(json.dumps(out, indent=1))
     if a.json:
-        with open(a.json, "w") as f:
-            json.dump(out, f, indent=1)
+        write_json(a.json, out, indent=1)
     return out
 
 

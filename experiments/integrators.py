@@ -19,7 +19,7 @@ import os
 import sys
 import time
 
-from experiments.common import prepare_out, setup_precision, write_json
+from experiments.common import atomic_path, prepare_out, setup_precision, write_json
 from ftcjax.integrators import INTEGRATORS
 from ftcjax.scenarios import DURATIONS
 
@@ -121,7 +121,7 @@ def main(argv=None):
     print(table)
     write_json(os.path.join(args.out, "integrators.json"), dict(rows=rows, table=table, precision="float64",
                                                                devices=jax.device_count(), wall_s=time.time() - t0))
-    with open(os.path.join(args.out, "integrators.md"), "w") as fh:
+    with atomic_path(os.path.join(args.out, "integrators.md")) as tmp, open(tmp, "w") as fh:
         fh.write(table + "\n")
     return 0
 

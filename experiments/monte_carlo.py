@@ -35,6 +35,8 @@ from experiments.common import (
     prepare_out,
     refuse_other_run,
     resolve_gains,
+    save_figure,
+    save_npz,
     scenario_from_arg,
     scenario_help,
     setup_precision,
@@ -245,7 +247,7 @@ def _run(p, args, names, writer):
         return 143 if terminated else 130
     if not writer:
         return 0
-    np.savez_compressed(os.path.join(args.out, "samples.npz"), param_names=np.asarray(PARAM_NAMES),
+    save_npz(os.path.join(args.out, "samples.npz"), True, param_names=np.asarray(PARAM_NAMES),
                         params=results[names[0]].params,
                         **{f"{c}_{k}": v for c, r in results.items() for k, v in r.metrics.items()},
                         **{f"{c}_success": r.success for c, r in results.items()})
@@ -265,7 +267,7 @@ def _save_worst(args, name, res, cfg, gains, writer=True):
     logs = sweep.resimulate(cfg, gains, idx, sweep=res.spec)     # every process (collectives)
     if not writer:
         return
-    np.savez_compressed(os.path.join(args.out, f"worst_{name}.npz"), index=np.asarray(idx),
+    save_npz(os.path.join(args.out, f"worst_{name}.npz"), True, index=np.asarray(idx),
                         t=np.asarray(logs.t[0]), pos=np.asarray(logs.state.pos_w),
                         ref=np.asarray(logs.ref_pos), u_sat=np.asarray(logs.u_sat),
                         diverged=np.asarray(logs.diverged),
@@ -292,7 +294,7 @@ def figures(results, args):
         ax.plot(r.t, med, color=f"C{i}", label=f"{name} (median, 5-95 %)")
     ax.set_yscale("log"), ax.set_xlabel("t (s)"), ax.set_ylabel("||P - P_d|| (m)")
     ax.set_title(f"{args.samples} sampled {args.scenario} scenarios (dt {args.dt} s)")
-    ax.legend(), fig.tight_layout(), fig.savefig(os.path.join(args.out, "mc_envelope.png"), dpi=130)
+    ax.legend(), fig.tight_layout(), save_figure(fig, os.path.join(args.out, "mc_envelope.png"), dpi=130)
     plt.close(fig)
     # histograms
     fig, axs = plt.subplots(1, 4, figsize=(14, 3.4))
@@ -302,7 +304,7 @@ def figures(results, args):
             if v.size:
                 ax.hist(v, bins=60, histtype="step", color=f"C{i}", label=name, log=True)
         ax.set_xlabel(metric + (" (m)" if "error" in metric or metric == "rmse" else ""))
-    axs[0].legend(), fig.tight_layout(), fig.savefig(os.path.join(args.out, "mc_histograms.png"), dpi=130)
+    axs[0].legend(), fig.tight_layout(), save_figure(fig, os.path.join(args.out, "mc_histograms.png"), dpi=130)
     plt.close(fig)
     # robustness map: wind speed x mass multiplier
     iw, im = PARAM_NAMES.index("wind_speed"), PARAM_NAMES.index("mass")
@@ -325,7 +327,7 @@ def figures(results, args):
             pc = ax.pcolormesh(be[0], be[1], val.T, cmap=cmap, **({"vmin": 0, "vmax": 1} if row == 0 else {}))
             fig.colorbar(pc, ax=ax, label=lab)
             ax.set_xlabel("wind speed (m/s)"), ax.set_ylabel("mass multiplier"), ax.set_title(name)
-    fig.tight_layout(), fig.savefig(os.path.join(args.out, "mc_robustness_map.png"), dpi=130)
+    fig.tight_layout(), save_figure(fig, os.path.join(args.out, "mc_robustness_map.png"), dpi=130)
     plt.close(fig)
     # motor faults: success rate against the remaining effectiveness of the faulted motor
     im, ie = PARAM_NAMES.index("fault_motor"), PARAM_NAMES.index("fault_eff")
@@ -342,7 +344,7 @@ def figures(results, args):
         ax.set_xlabel("effectiveness of the faulted motor"), ax.set_ylabel("success rate (final error < tol)")
         ax.set_ylim(-0.02, 1.02), ax.legend(fontsize=8)
         ax.set_title(f"motor faults: {args.samples} samples, fault probability {args.faults}", fontsize=9)
-        fig.tight_layout(), fig.savefig(os.path.join(args.out, "mc_faults.png"), dpi=130)
+        fig.tight_layout(), save_figure(fig, os.path.join(args.out, "mc_faults.png"), dpi=130)
         plt.close(fig)
 
 

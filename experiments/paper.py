@@ -29,6 +29,7 @@ from experiments.common import (
     file_system_errors,
     prepare_out,
     resolve_gains,
+    save_npz,
     setup_precision,
     write_json,
 )
@@ -116,7 +117,7 @@ def settings_of(args, gains):
 
 
 def save_trajectories(path, logs):
-    np.savez_compressed(path, **{
+    save_npz(path, True, **{
         f"{case}_{c}_{f}": np.asarray(v) for case, L in logs.items() for c, log in L.items()
         for f, v in (("t", log.t), ("pos", log.state.pos_w), ("ref", log.ref_pos), ("quat", log.state.quat),
                      ("u_cmd", log.u_cmd), ("u_sat", log.u_sat))})

@@ -8,6 +8,7 @@ import os
 import numpy as np
 
 from experiments.claims import PAPER
+from experiments.common import save_figure
 
 NAMES = {"proposed": "Proposed", "no_do": "Without DO", "bs": "BS", "no_aux": "Without AU",
          "apm": "APM-style", "px4": "PX4-style", "se3": "SE(3)"}
@@ -25,7 +26,7 @@ class Figures:
 
     def save(self, fig, name):
         fig.tight_layout()
-        fig.savefig(os.path.join(self.out_dir, name), dpi=110)
+        save_figure(fig, os.path.join(self.out_dir, name), dpi=110)
         self.plt.close(fig)
         self.files.append(name)
 

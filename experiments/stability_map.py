@@ -21,7 +21,15 @@ import argparse
 import os
 import time
 
-from experiments.common import Progress, add_common_args, file_system_errors, prepare_out, setup_precision, write_json
+from experiments.common import (
+    Progress,
+    add_common_args,
+    file_system_errors,
+    prepare_out,
+    save_figure,
+    setup_precision,
+    write_json,
+)
 from ftcjax.stability.bounds import BOUND_SETS  # noqa: E402  (no jax computation at import)
 from ftcjax.stability.margins import STATES  # noqa: E402
 
@@ -321,7 +329,7 @@ def map_pair(args, base, paper, xn, yn, dtype):
                  f"({args.model} plant, other gains at base; black line: margin 0)", fontsize=9)
     ax.legend(loc="lower right", fontsize=7)
     fig.tight_layout()
-    fig.savefig(os.path.join(args.out, f"stability_map_{xn}_{yn}.png"), dpi=130)
+    save_figure(fig, os.path.join(args.out, f"stability_map_{xn}_{yn}.png"), dpi=130)
     plt.close(fig)
     return rec
 

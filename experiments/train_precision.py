@@ -32,6 +32,7 @@ from experiments.common import (
     apply_cache_arg,
     file_system_errors,
     prepare_out,
+    save_figure,
     write_json,
 )
 
@@ -158,7 +159,7 @@ def figure(res, path):
                  f"{res['settings']['dt'] * 1e3:g} ms", fontsize=9)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    save_figure(fig, path, dpi=120)
     plt.close(fig)
 
 

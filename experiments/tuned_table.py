@@ -18,7 +18,7 @@ import argparse
 import json
 import os
 
-from experiments.common import prepare_out, write_json
+from experiments.common import atomic_path, prepare_out, write_json
 
 CERTIFIED = ("proposed", "proposed_band20", "proposed_full_envelope")     # the paper's law, one per bound set
 BOUND_OF = {"proposed": "near_hover", "proposed_band20": "band20", "proposed_full_envelope": "full_envelope"}
@@ -157,7 +157,7 @@ def main(argv=None):
     jax.config.update("jax_enable_x64", True)
     summary = summarise(comparison)
     write_json(os.path.join(args.out, "summary.json"), summary)
-    with open(os.path.join(args.out, "summary.md"), "w") as fh:
+    with atomic_path(os.path.join(args.out, "summary.md")) as tmp, open(tmp, "w") as fh:
         fh.write(render(summary) + "\n")
     print(render(summary))
     print(f"wrote {args.out}/summary.json, summary.md")

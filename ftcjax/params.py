@@ -279,12 +279,9 @@ class GainsJSON:
             raise ValueError(f"{where}{e}") from None
 
     def to_json(self, path):
-        import json
-        tmp = f"{path}.tmp"
-        with open(tmp, "w") as fh:
-            json.dump({"controller_gains": type(self).__name__, "gains": self.to_dict()}, fh, indent=2)
-        import os
-        os.replace(tmp, path)
+        """Write ``{"controller_gains": class name, "gains": to_dict()}`` to ``path`` atomically."""
+        from .files import write_json
+        write_json(path, {"controller_gains": type(self).__name__, "gains": self.to_dict()})
 
     @classmethod
     def from_json(cls, path, dtype=None, partial=False):

@@ -40,6 +40,7 @@ import numpy as np
 
 from . import metrics as M
 from .controllers.registry import controller_label
+from .files import save_npz
 from .sampling import PARAM_NAMES, ScenarioRanges, sample_scenarios
 from .simulate import resolve_micro_batch, rollout_batch, validate_config
 from .types import SimConfig
@@ -237,14 +238,7 @@ def _chunk_path(out_dir, start):
 
 
 def _save_chunk(out_dir, start, key, part):
-    tmp = os.path.join(out_dir, f".{start:010d}.tmp.npz")
-    try:
-        np.savez(tmp, key=np.asarray(key), **part)
-        os.replace(tmp, _chunk_path(out_dir, start))
-    except BaseException:                              # a full disk, an interrupt: no stray temporary
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
+    save_npz(_chunk_path(out_dir, start), key=np.asarray(key), **part)   # a full disk: no stray temporary
 
 
 def _load_chunk(out_dir, start, key, m=None):

@@ -34,7 +34,8 @@ import statistics
 import sys
 import time
 
-from experiments.common import add_cache_arg, add_plugin_arg, apply_cache_arg, write_json
+from experiments.common import add_cache_arg, add_plugin_arg, apply_cache_arg
+from ftcjax.files import save_figure, write_json
 
 
 def _parser():
@@ -248,7 +249,7 @@ def _figure(out, path):
         b.semilogy([g["horizon"] for g in out["growth"]], [g["grad_norm"] for g in out["growth"]], "o-")
         b.set_xlabel("horizon (s)"), b.set_ylabel("|grad L|"), b.set_title("gradient norm against horizon", fontsize=9)
     fig.tight_layout()
-    fig.savefig(path, dpi=130)
+    save_figure(fig, path, dpi=130)
     plt.close(fig)
 
 

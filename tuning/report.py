@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import os
 
+from ftcjax.files import save_figure
 from tuning.settings import TuneSettings
 
 __all__ = ["summary_line", "figures", "fmt"]
@@ -95,7 +96,7 @@ def figures(run, history, out):
         ax[1].legend(fontsize=8)
     else:
         ax[1].text(0.5, 0.5, f"{run.s.controller}: no stability constraint", ha="center", transform=ax[1].transAxes)
-    fig.tight_layout(), fig.savefig(os.path.join(out, "tune_loss.png"), dpi=130), plt.close(fig)
+    fig.tight_layout(), save_figure(fig, os.path.join(out, "tune_loss.png"), dpi=130), plt.close(fig)
     spec = ftcjax.get_controller(run.s.controller)
     g1 = spec.gains_cls.from_json(os.path.join(out, "tuned_gains.json"), run.dtype)
     names = list(spec.tunable)
@@ -103,7 +104,7 @@ def figures(run, history, out):
     ratio = [float(np.asarray(getattr(g1, n))) / float(np.asarray(getattr(run.g0, n))) for n in names]
     ax.bar(range(len(names)), ratio), ax.axhline(1, color="k", lw=0.8)
     ax.set_xticks(range(len(names)), names, rotation=60), ax.set_ylabel("tuned / initial"), ax.set_yscale("log")
-    fig.tight_layout(), fig.savefig(os.path.join(out, "tune_gains.png"), dpi=130), plt.close(fig)
+    fig.tight_layout(), save_figure(fig, os.path.join(out, "tune_gains.png"), dpi=130), plt.close(fig)
     sub = ftcjax.stack([ftcjax.index(run.val, i) for i in range(min(3, run.s.val_samples))])
     before = ftcjax.rollout_batch(run.val_cfg, run.g0, sub)
     after = ftcjax.rollout_batch(run.val_cfg, g1, sub)
@@ -116,4 +117,4 @@ def figures(run, history, out):
         a.plot(np.asarray(after.state.pos_w[i, :, 0]), np.asarray(after.state.pos_w[i, :, 1]), label="tuned gains")
         a.set_xlabel("x (m)"), a.set_ylabel("y (m)"), a.set_title(f"validation sample {i}")
     ax[0, 0].legend(fontsize=8)
-    fig.tight_layout(), fig.savefig(os.path.join(out, "tune_tracking.png"), dpi=130), plt.close(fig)
+    fig.tight_layout(), save_figure(fig, os.path.join(out, "tune_tracking.png"), dpi=130), plt.close(fig)

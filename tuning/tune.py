@@ -43,7 +43,8 @@ import os
 import sys
 import time
 
-from experiments.common import add_cache_arg, add_plugin_arg, apply_cache_arg, file_system_errors, write_json
+from experiments.common import add_cache_arg, add_plugin_arg, apply_cache_arg, file_system_errors
+from ftcjax.files import save_npz, write_json
 from tuning.report import figures, fmt, summary_line
 from tuning.settings import RESUMABLE, SCENARIOS, TuneSettings
 
@@ -150,9 +151,7 @@ class Run:
         import jax
         import numpy as np
         leaves = jax.tree_util.tree_leaves(state)
-        tmp = os.path.join(self.out, "checkpoint.tmp.npz")
-        np.savez(tmp, **{f"leaf_{i}": np.asarray(l) for i, l in enumerate(leaves)})
-        os.replace(tmp, os.path.join(self.out, "checkpoint.npz"))
+        save_npz(os.path.join(self.out, "checkpoint.npz"), **{f"leaf_{i}": np.asarray(l) for i, l in enumerate(leaves)})
         write_json(os.path.join(self.out, "history.json"), history)
 
     def load(self):
