@@ -3,7 +3,7 @@ by ``python -m experiments.benchmark`` and the README's table (``table``)."""
 
 from __future__ import annotations
 
-from experiments.common import save_figure
+from ftcjax.cli import save_figure
 
 
 def plot(res, path):

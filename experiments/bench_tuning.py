@@ -26,7 +26,7 @@ import shutil
 import tempfile
 import time
 
-from experiments.common import save_npz, write_json
+from ftcjax.cli import save_npz, write_json
 
 TUNE_BATCHES = (64, 1024)
 VAL_EVERY = 10

@@ -35,7 +35,7 @@ import time
 
 from experiments import bench_tuning, peer_crazyflow
 from experiments.bench_report import plot, report, table  # noqa: F401  (table: the README's, re-exported)
-from experiments.common import add_precision_arg, micro_batch_arg, write_json
+from ftcjax.cli import add_precision_arg, micro_batch_arg, write_json
 
 BATCHES = (1, 64, 1024, 4096, 16384)
 

@@ -31,7 +31,7 @@ import os
 import sys
 import time
 
-from experiments.common import (
+from ftcjax.cli import (
     Progress,
     add_micro_batch_arg,
     add_plugin_arg,
@@ -45,7 +45,7 @@ from experiments.common import (
     write_json,
 )
 from ftcjax.scenarios import DURATIONS
-from tuning.core import TRAIN_SIM
+from tuning import TRAIN_SIM
 
 # The scenarios' own durations (ftcjax.scenarios.DURATIONS), except Case 2, scored over the tuning
 # horizon (tuning.TRAIN_SIM, 20 s) on which the gains were tuned.
@@ -293,7 +293,7 @@ def main(argv=None):
     dtype = setup_precision(args)
     import jax
 
-    from experiments.common import scenario_from_arg
+    from ftcjax.cli import scenario_from_arg
     from ftcjax.devices import device_summary
 
     gains = load_gains(p, entries, dtype)

@@ -17,7 +17,7 @@ import argparse
 import json
 import re
 
-from experiments.common import add_precision_arg, write_json
+from ftcjax.cli import add_precision_arg, write_json
 
 _BYTES = {"f16": 2, "bf16": 2, "f32": 4, "f64": 8, "s32": 4, "u32": 4, "s64": 8, "u64": 8, "pred": 1,
           "s8": 1, "u8": 1}

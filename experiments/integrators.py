@@ -19,7 +19,7 @@ import os
 import sys
 import time
 
-from experiments.common import atomic_path, prepare_out, setup_precision, write_json
+from ftcjax.cli import atomic_path, prepare_out, setup_precision, write_json
 from ftcjax.integrators import INTEGRATORS
 from ftcjax.scenarios import DURATIONS
 

@@ -22,7 +22,7 @@ import os
 import sys
 import time
 
-from experiments.common import (
+from ftcjax.cli import (
     Progress,
     Terminated,
     add_common_args,

@@ -20,7 +20,7 @@ import os
 import sys
 import time
 
-from experiments.common import prepare_out, setup_precision, write_json
+from ftcjax.cli import prepare_out, setup_precision, write_json
 
 GROUPS = {
     "none (exact)": [],

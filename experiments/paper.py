@@ -23,7 +23,8 @@ import time
 import numpy as np
 
 from experiments.claims import PAPER, claims
-from experiments.common import (
+from experiments.paper_figures import figures
+from ftcjax.cli import (
     Progress,
     add_common_args,
     file_system_errors,
@@ -33,7 +34,6 @@ from experiments.common import (
     setup_precision,
     write_json,
 )
-from experiments.paper_figures import figures
 from ftcjax.scenarios import DURATIONS
 
 CASES = {

@@ -8,7 +8,7 @@ import os
 import numpy as np
 
 from experiments.claims import PAPER
-from experiments.common import save_figure
+from ftcjax.cli import save_figure
 
 NAMES = {"proposed": "Proposed", "no_do": "Without DO", "bs": "BS", "no_aux": "Without AU",
          "apm": "APM-style", "px4": "PX4-style", "se3": "SE(3)"}

@@ -21,7 +21,7 @@ import argparse
 import os
 import time
 
-from experiments.common import (
+from ftcjax.cli import (
     Progress,
     add_common_args,
     file_system_errors,
@@ -352,8 +352,8 @@ def main(argv=None):
     p, args, pairs = parse(argv)
     dtype = setup_precision(args)
     import ftcjax
-    from experiments.common import resolve_gains
     from ftcjax import stability as st
+    from ftcjax.cli import resolve_gains
     from ftcjax.devices import device_summary
     base = resolve_gains(p, args.gains, ["proposed"], dtype)["proposed"] if args.gains else None   # inputs first
     paper = ftcjax.Gains.paper(dtype)

@@ -26,7 +26,7 @@ import os
 import sys
 import time
 
-from experiments.common import (
+from ftcjax.cli import (
     add_cache_arg,
     add_plugin_arg,
     apply_cache_arg,

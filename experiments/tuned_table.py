@@ -18,7 +18,7 @@ import argparse
 import json
 import os
 
-from experiments.common import atomic_path, prepare_out, write_json
+from ftcjax.cli import atomic_path, prepare_out, write_json
 
 CERTIFIED = ("proposed", "proposed_band20", "proposed_full_envelope")     # the paper's law, one per bound set
 BOUND_OF = {"proposed": "near_hover", "proposed_band20": "band20", "proposed_full_envelope": "full_envelope"}

@@ -53,7 +53,7 @@ def test_compare_command_on_a_tiny_setting(tmp_path):
 def test_micro_batch_flag_parsing():
     import argparse
 
-    from experiments.common import micro_batch_arg
+    from ftcjax.cli import micro_batch_arg
     assert micro_batch_arg("auto") == "auto" and micro_batch_arg("512") == 512 and micro_batch_arg("0") == 0
     for bad in ("-3", "fast", "2.5"):
         with pytest.raises(argparse.ArgumentTypeError, match="'auto' or an int >= 0"):

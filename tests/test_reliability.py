@@ -234,7 +234,7 @@ def test_waypoint_files_and_sensor_delays_refused_by_name(tmp_path, capsys):
     negative delay by name instead of truncating it."""
     import argparse
 
-    from experiments.common import scenario_from_arg
+    from ftcjax.cli import scenario_from_arg
     p = argparse.ArgumentParser(prog="t")
     cases = [({"times": ["0", 1], "points": [[0, 0, 0], [1, 0, 0]]}, "times must be a list of numbers"),
              ({"times": [0, 1], "points": [[0, 0, 0], [1, 0, 0]], "speed": 2}, "unknown speed"),

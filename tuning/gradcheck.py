@@ -34,7 +34,7 @@ import statistics
 import sys
 import time
 
-from experiments.common import add_cache_arg, add_plugin_arg, apply_cache_arg
+from ftcjax.cli import add_cache_arg, add_plugin_arg, apply_cache_arg
 from ftcjax.files import save_figure, write_json
 
 

@@ -43,7 +43,7 @@ import os
 import sys
 import time
 
-from experiments.common import add_cache_arg, add_plugin_arg, apply_cache_arg, file_system_errors
+from ftcjax.cli import add_cache_arg, add_plugin_arg, apply_cache_arg, file_system_errors
 from ftcjax.files import save_npz, write_json
 from tuning.report import figures, fmt, summary_line
 from tuning.settings import RESUMABLE, SCENARIOS, TuneSettings

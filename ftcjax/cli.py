@@ -1,6 +1,8 @@
-"""Shared command-line plumbing for the experiment scripts: precision and devices, output folders
+"""Command-line plumbing shared by every command (``experiments.*`` and ``tuning.tune``,
+``tuning.gradcheck``), below both: precision and devices, output folders
 (probes, one-writer locks, refusing another run's folder), gains files, simulation settings and
-scenario names, plugins, signals, one-line file-system errors, progress.
+scenario names, plugins, signals, one-line file-system errors, progress, and the writers of
+``ftcjax.files`` re-exported.
 
 Imports inside functions: a command must choose its XLA host device count
 (``devices.use_all_cores``, through ``setup_precision``) and its precision before jax starts a
@@ -14,6 +16,8 @@ import json
 import os
 import sys
 import time
+
+from .files import atomic_path, save_figure, save_npz, write_json, write_text  # noqa: F401  (the commands' writers)
 
 PRECISIONS = ("float32", "float64")
 
@@ -348,39 +352,6 @@ def resolve_gains(p: argparse.ArgumentParser, spec: str | None, controllers, dty
     for c in fits:
         out[c] = load(spec, ftcjax.get_controller(c).gains_cls)
     return out
-
-
-# The one atomic writer, ``ftcjax.files``. Imported when called, because this module is imported
-# before JAX is configured (precision, devices) and importing ``ftcjax`` imports JAX.
-
-def write_json(path, obj, indent=2):
-    """``ftcjax.files.write_json``: JSON written atomically."""
-    from ftcjax import files
-    files.write_json(path, obj, indent)
-
-
-def write_text(path, text):
-    """``ftcjax.files.write_text``: text written atomically."""
-    from ftcjax import files
-    files.write_text(path, text)
-
-
-def save_npz(path, compressed=False, **arrays):
-    """``ftcjax.files.save_npz``: arrays written atomically."""
-    from ftcjax import files
-    files.save_npz(path, compressed, **arrays)
-
-
-def atomic_path(path):
-    """``ftcjax.files.atomic_path``: a temporary to write, renamed over ``path`` when complete."""
-    from ftcjax import files
-    return files.atomic_path(path)
-
-
-def save_figure(fig, path, **savefig_kw):
-    """``ftcjax.files.save_figure``: a figure written atomically."""
-    from ftcjax import files
-    files.save_figure(fig, path, **savefig_kw)
 
 
 def file_system_errors(prog: str):

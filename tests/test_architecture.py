@@ -1,0 +1,36 @@
+"""The layers import only downward: ``ftcjax`` (the library, its command-line plumbing ``ftcjax.cli``
+and its writer ``ftcjax.files`` included) -> ``tuning`` -> the commands (``experiments``). Drawn
+from every import statement of every module, function-local ones included."""
+
+import ast
+import os
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ORDER = ("ftcjax", "tuning", "experiments")          # each may import only those before it
+
+
+def _imports(package):
+    for folder, _, files in os.walk(os.path.join(ROOT, package)):
+        for f in files:
+            if f.endswith(".py"):
+                path = os.path.join(folder, f)
+                for node in ast.walk(ast.parse(open(path).read())):
+                    if isinstance(node, ast.Import):
+                        yield path, [a.name for a in node.names]
+                    elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+                        yield path, [node.module]
+
+
+def test_no_module_imports_a_layer_above_its_own():
+    upward = []
+    for i, package in enumerate(ORDER):
+        above = set(ORDER[i + 1:])
+        for path, modules in _imports(package):
+            upward += [(os.path.relpath(path, ROOT), m) for m in modules if m.split(".")[0] in above]
+    assert not upward, upward
+
+
+def test_the_check_sees_imports():
+    """The walk finds the downward imports it should (a check that reads nothing cannot fail)."""
+    found = {m.split(".")[0] for _, ms in _imports("experiments") for m in ms}
+    assert {"ftcjax", "tuning"} <= found
