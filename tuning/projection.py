@@ -30,6 +30,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from ftcjax.stability import ascend_then_pull_back
+
 __all__ = [
     "BUFFER",
     "project",
@@ -192,10 +194,11 @@ def restore(constraint: Callable, theta, floor: float = 0.01, iters: int = 400, 
 
     1. ``theta`` itself if every constraint >= floor;
     2. the projection (``project``, ``projection_iters`` Gauss-Newton updates), if it lands inside;
-    3. else the search of ``ftcjax.stability.nearest_feasible``, in theta: normalised ascent
-       (``step`` per iteration, at most ``iters``) of a soft minimum of the constraints until all
-       are >= floor + 2 BUFFER, then bisection back toward ``theta`` along the segment to the least
-       fraction that stays >= floor + 2 BUFFER.
+    3. else the search of ``ftcjax.stability.nearest_feasible`` (``ascend_then_pull_back``, the
+       one implementation of both), in theta: normalised ascent (``step`` per iteration, at most
+       ``iters``) of a soft minimum of the constraints until all are >= floor + 2 BUFFER, then 30
+       bisections back toward ``theta`` along the segment to the least fraction that stays
+       >= floor + 2 BUFFER.
     Raises RestoreError if none reaches the set."""
     theta = jnp.asarray(theta)
     cmin = jax.jit(lambda x: jnp.min(constraint(x)))
@@ -205,31 +208,13 @@ def restore(constraint: Callable, theta, floor: float = 0.01, iters: int = 400, 
     x, c = proj(theta)
     if bool(jnp.all(jnp.isfinite(x))) and float(jnp.min(c)) >= floor:
         return x, float(jnp.min(c)), "projected"
-    target = floor + 2 * BUFFER
     tau = 0.01
     vg = jax.jit(jax.value_and_grad(lambda x: -tau * jax.nn.logsumexp(-constraint(x) / tau)))
-    x = theta
-    best = float(cmin(x))
-    for _ in range(iters):
-        if best >= target:
-            break
-        _, g = vg(x)
-        if not bool(jnp.all(jnp.isfinite(g))):
-            break
-        x = x + step * g / jnp.maximum(jnp.linalg.norm(g), 1e-30)
-        best = float(cmin(x))
-    if best < floor:
+    x, history = ascend_then_pull_back(vg, cmin, theta, floor + 2 * BUFFER, iters, step, bisections=30)
+    if history[-1] < floor:
         raise RestoreError(
-            f"the starting gains violate the stability constraint (smallest margin {float(cmin(theta)):+.4f}) "
-            f"and no feasible point was found near them (best {best:+.4f} after {iters} ascent steps); "
+            f"the starting gains violate the stability constraint (smallest margin {history[0]:+.4f}) "
+            f"and no feasible point was found near them (best {history[-1]:+.4f} after {iters} ascent steps); "
             "start from other gains, a lower margin floor or another bound set"
         )
-    lo, hi = 0.0, 1.0
-    for _ in range(30):
-        mid = 0.5 * (lo + hi)
-        if float(cmin(theta + mid * (x - theta))) >= target:
-            hi = mid
-        else:
-            lo = mid
-    x = theta + hi * (x - theta)
     return x, float(cmin(x)), "ascent"

@@ -31,10 +31,10 @@ Conventions (docs/stability.md):
 from .bounds import BOUND_SETS, StabilityBounds
 from .margins import EXPONENT, GAIN_OF, OBSERVER, STATES, margin_fn, margins, smallest_margin
 from .report import StabilityReport, check
-from .search import TUNABLE, feasible_intervals, nearest_feasible, sensitivity
+from .search import TUNABLE, ascend_then_pull_back, feasible_intervals, nearest_feasible, sensitivity
 from .solver import TAU
 from .terms import INNER, LOOPS, OUTER
 
 __all__ = ["StabilityBounds", "StabilityReport", "margins", "margin_fn", "check", "smallest_margin",
-           "nearest_feasible", "feasible_intervals", "sensitivity", "INNER", "OUTER", "OBSERVER",
-           "EXPONENT", "STATES", "TAU", "TUNABLE", "GAIN_OF", "LOOPS", "BOUND_SETS"]
+           "nearest_feasible", "ascend_then_pull_back", "feasible_intervals", "sensitivity", "INNER", "OUTER",
+           "OBSERVER", "EXPONENT", "STATES", "TAU", "TUNABLE", "GAIN_OF", "LOOPS", "BOUND_SETS"]

@@ -13,7 +13,7 @@ from ..params import Gains
 from .bounds import StabilityBounds
 from .margins import OBSERVER, STATES, canonical, margin_fn, validate_inputs
 
-__all__ = ["TUNABLE", "nearest_feasible", "feasible_intervals", "sensitivity"]
+__all__ = ["TUNABLE", "nearest_feasible", "ascend_then_pull_back", "feasible_intervals", "sensitivity"]
 
 TUNABLE = ("K_P", "K_V", "K_q", "K_omega", "K_Vf", "K_gamma", "K_omegaf", "K_1d", "K_2d", "K_3d",
            "K_4d", "K_chit", "K_chitf", "K_chiM", "K_chiMf")
@@ -23,6 +23,39 @@ _WHAT = ("inner", "outer", "all")
 
 def _key(what):
     return "smallest" if what == "all" else f"{what}_smallest"
+
+
+def ascend_then_pull_back(value_and_grad, smallest, x0, target, iters=400, step=0.05, bisections=20):
+    """The search behind ``nearest_feasible`` and ``tuning.restore``, in any coordinates x.
+
+    (A) Normalised gradient ascent (``step`` per iteration, at most ``iters``) of a soft minimum
+    of the constraints, whose ``value_and_grad`` is given, from ``x0`` until ``smallest(x)`` (the
+    least constraint) is >= ``target``; a non-finite gradient stops it. (B) If the target was
+    reached: bisection (``bisections`` halvings) back toward ``x0`` along the straight segment, to
+    the least fraction of the move that stays >= target. Runs on the host (eager loops).
+
+    Returns (x, history): history[k] is ``smallest`` at the k-th ascent iterate (history[0] at
+    x0; the last, at the end of (A), is >= target iff the target was reached)."""
+    x = x0
+    history = [float(smallest(x))]
+    for _ in range(iters):
+        if history[-1] >= target:
+            break
+        _, g = value_and_grad(x)
+        if not bool(jnp.all(jnp.isfinite(g))):
+            break
+        x = x + step * g / jnp.maximum(jnp.linalg.norm(g), 1e-30)
+        history.append(float(smallest(x)))
+    if history[-1] >= target:
+        lo, hi = 0.0, 1.0
+        for _ in range(bisections):
+            mid = 0.5 * (lo + hi)
+            if float(smallest(x0 + mid * (x - x0))) >= target:
+                hi = mid
+            else:
+                lo = mid
+        x = x0 + hi * (x - x0)
+    return x, history
 
 
 def nearest_feasible(gains, bounds=None, target=0.02, free=TUNABLE, state="unsaturated", iters=400,
@@ -56,23 +89,7 @@ def nearest_feasible(gains, bounds=None, target=0.02, free=TUNABLE, state="unsat
 
     vg = jax.jit(jax.value_and_grad(smin))
     mn = jax.jit(lambda x: jnp.min(cons(x)))
-    x = x0
-    history = []
-    for _ in range(iters):  # phase A: normalised ascent of the smallest constraint
-        v, gr = vg(x)
-        history.append(float(mn(x)))
-        if history[-1] >= target:
-            break
-        x = x + step * gr / jnp.maximum(jnp.linalg.norm(gr), 1e-30)
-    lo, hi = 0.0, 1.0  # phase B: pull back toward x0 along the segment while feasible
-    if history[-1] >= target:
-        for _ in range(20):
-            mid = 0.5 * (lo + hi)
-            if float(mn(x0 + mid * (x - x0))) >= target:
-                hi = mid
-            else:
-                lo = mid
-        x = x0 + hi * (x - x0)
+    x, history = ascend_then_pull_back(vg, mn, x0, target, iters, step, bisections=20)
     v = float(mn(x))
     new = gains.replace(**{n: jnp.exp(x[i]).astype(jnp.result_type(getattr(gains, n)))
                            for i, n in enumerate(free)})
