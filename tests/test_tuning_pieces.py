@@ -3,6 +3,7 @@ optimizer inside the constraint, every estimator takes the one update path (a no
 leaves both states unchanged), an infeasible start is restored (or refused in one line), and the
 gradient check separates a wrong gradient from a rough loss."""
 
+import dataclasses
 import json
 
 import jax
@@ -158,3 +159,81 @@ def test_gradcheck_records_forward_mode(tmp_path):
     assert rc == 0 and out["passed"]
     assert all("forward" in r and r["forward_rel_error"] <= 1e-6 for r in out["directions"])
     assert "worst_forward_rel_error" in out
+
+
+# --- user-written pieces through Tuner ---------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class _BandObjective:
+    """A user's objective: the squared excursion of the position error above a band,
+    J = int relu(||P - P_d|| - band)^2 dt, crashes penalised as the built-in objective does."""
+
+    band: float = 0.1
+
+    def costs(self, log, scenarios, cfg):
+        e = jnp.linalg.norm(log.state.pos_w - log.ref_pos, axis=-1)
+        raw = jnp.sum(jnp.maximum(e - self.band, 0.0) ** 2, -1) * cfg.dt * cfg.log_every
+        return tuning.crash_penalized(raw, log, cfg), {}
+
+    def weights(self, J):
+        return jnp.full_like(J, 1.0 / J.shape[0])
+
+    def aggregate(self, J):
+        return jnp.mean(J)
+
+
+@dataclasses.dataclass(frozen=True)
+class _CentralDifferences:
+    """A user's estimator: central differences of the batch loss along each theta axis."""
+
+    h: float = 1e-5
+    remat: bool = False
+
+    def __call__(self, costs, theta, batch, key, objective, constraint=None):
+        n = theta.shape[0]
+        E = self.h * jnp.eye(n, dtype=theta.dtype)
+        losses = jax.lax.map(lambda th: objective.aggregate(costs(th, batch, None).J), jnp.concatenate([E, -E]) + theta[None, :])
+        grad = (losses[:n] - losses[n:]) / (2 * self.h)
+        here = costs(theta, batch, None)
+        loss = objective.aggregate(here.J)
+        z = jnp.asarray(0, jnp.int32)
+        return tuning.Estimate(loss=loss, grad=grad, grad_norm=jnp.linalg.norm(grad),
+                               finite=jnp.all(jnp.isfinite(grad)) & jnp.isfinite(loss),
+                               n_crashed=jnp.sum(here.crashed), rmse=jnp.mean(here.rmse), clipped=z,
+                               evals=jnp.asarray(2 * n + 1, jnp.int32))
+
+
+def test_a_user_objective_and_a_user_estimator_run_through_the_tuner():
+    """Any object with the protocol's methods is accepted (tuning.ObjectiveLike, EstimatorLike):
+    a band objective and a central-difference estimator run init and two steps of a PD tuner.
+    The step's loss is the user's objective recomputed from an independent rollout (1e-12: the
+    same arithmetic in another compiled program); the central differences (h = 1e-5: truncation
+    ~h^2 |L'''| and round-off ~1e-16 |L| / h, both far below 1e-5 relative) agree with the forward-
+    mode derivative of the same objective; the accepted steps do not raise the loss by more than the
+    descent check's tolerance. An object without the methods is refused naming the protocol."""
+    sc = _pd_batch()
+    sc = ftcjax.stack([ftcjax.index(sc, 0).replace(x0=ftcjax.index(sc, 0).x0.replace(
+        pos_w=jnp.asarray([0.5, 0.0, -1.0])))])
+    obj = _BandObjective()
+    tuner = tuning.Tuner(controller="pd_example", sim=PD_SIM, constraint=None, objective=obj,
+                         estimator=_CentralDifferences(), optimizer=optax.sgd(0.02))
+    g = PDGains.default(jnp.float64)
+    st = tuning.init(tuner, g, sc)
+    log = ftcjax.rollout_batch(PD_SIM.replace(controller="pd_example"), g, sc)
+    direct = float(obj.aggregate(obj.costs(log, sc, PD_SIM)[0].J))
+    assert direct > 0
+    new, info = tuning.step(st, sc)
+    assert np.isclose(float(info.loss), direct, rtol=1e-12, atol=0), (float(info.loss), direct)
+    theta = tuning.parametrization(tuner, g).to_theta(g)
+    est = _CentralDifferences()(lambda th, b, m=None: tuning.sample_costs(tuner, g, th, b, m), theta, sc,
+                                None, obj)
+    exact = jax.jacfwd(lambda th: obj.aggregate(tuning.sample_costs(tuner, g, th, sc).J))(theta)
+    np.testing.assert_allclose(np.asarray(est.grad), np.asarray(exact), rtol=1e-5, atol=1e-12)
+    new2, info2 = tuning.step(new, sc)
+    for i in (info, info2):
+        assert bool(i.finite) and (bool(i.rejected) or float(i.new_loss) <= float(i.loss) * (1 + 5e-3))
+    with pytest.raises(TypeError, match="ObjectiveLike"):
+        tuning.Tuner(controller="pd_example", sim=PD_SIM, constraint=None, objective=object())
+    with pytest.raises(TypeError, match="EstimatorLike"):
+        tuning.Tuner(controller="pd_example", sim=PD_SIM, constraint=None, estimator=lambda *a: None)

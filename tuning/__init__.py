@@ -33,8 +33,16 @@ from .core import (
     step,
     train_loss,
 )
-from .estimators import Antithetic, Estimate, PerSample
-from .objective import Objective, SampleCosts, batch_loss, crash_cost, per_sample_cost
+from .estimators import Antithetic, Estimate, EstimatorLike, PerSample
+from .objective import (
+    Objective,
+    ObjectiveLike,
+    SampleCosts,
+    batch_loss,
+    crash_cost,
+    crash_penalized,
+    per_sample_cost,
+)
 from .parametrize import Parametrization
 from .projection import ProjectedState, RestoreError, project, projected, restore
 
@@ -58,7 +66,10 @@ __all__ = [
     "Antithetic",
     "Estimate",
     "PerSample",
+    "EstimatorLike",
     "Objective",
+    "ObjectiveLike",
+    "crash_penalized",
     "SampleCosts",
     "batch_loss",
     "crash_cost",

@@ -21,12 +21,12 @@ returns per-sample costs (``mode`` None) or costs and gradients (``mode`` "rever
 from __future__ import annotations
 
 import dataclasses
-from typing import NamedTuple
+from typing import NamedTuple, Protocol, runtime_checkable
 
 import jax
 import jax.numpy as jnp
 
-__all__ = ["Estimate", "PerSample", "Antithetic", "robust_combine"]
+__all__ = ["Estimate", "EstimatorLike", "PerSample", "Antithetic", "robust_combine"]
 
 
 class Estimate(NamedTuple):
@@ -44,6 +44,24 @@ class Estimate(NamedTuple):
     rmse: jax.Array
     clipped: jax.Array
     evals: jax.Array
+
+
+@runtime_checkable
+class EstimatorLike(Protocol):
+    """What ``Tuner`` accepts as its estimator: a hashable (frozen) object with
+
+    * ``remat`` (bool): whether the training rollout should be rematerialised (reverse mode);
+    * ``__call__(costs, theta, batch, key, objective, constraint=None) -> Estimate``, where
+      ``costs(theta, batch, mode)`` gives the per-sample ``SampleCosts`` (``mode`` None) or
+      (SampleCosts, per-sample gradients (B, n)) for ``mode`` "reverse" or "forward";
+      ``objective`` is the tuner's (``weights``, ``aggregate``); ``constraint`` None or an object
+      with ``values(theta)`` and ``floor``; ``key`` a PRNG key for this step.
+
+    ``PerSample`` and ``Antithetic`` are the built-in ones."""
+
+    remat: bool
+
+    def __call__(self, costs, theta, batch, key, objective, constraint=None) -> Estimate: ...
 
 
 def _mean_ok(x, ok):

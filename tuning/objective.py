@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import NamedTuple, Optional
+from typing import NamedTuple, Optional, Protocol, runtime_checkable
 
 import jax
 import jax.numpy as jnp
@@ -42,7 +42,8 @@ import ftcjax
 from ftcjax.closed_loop import rollout_impl
 from ftcjax.validation import resolved
 
-__all__ = ["Objective", "SampleCosts", "crash_cost", "per_sample_cost", "sample_cost", "batch_loss"]
+__all__ = ["Objective", "ObjectiveLike", "SampleCosts", "crash_cost", "crash_penalized", "per_sample_cost",
+           "sample_cost", "batch_loss"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -82,6 +83,39 @@ class Objective:
         """The batch loss w . J of per-sample costs J (B,) (crash penalties already in J)."""
         return jnp.sum(self.weights(J) * J)
 
+    def costs(self, log, scenarios, cfg):
+        """(SampleCosts, parts) of a batched Log flown with ``cfg``: J with the crash penalty
+        (module docstring) and its parts (track, sat, effort: the raw integrals, crashed samples
+        included)."""
+        dt_log = cfg.dt * cfg.log_every
+        span = log.t.shape[-1] * dt_log
+        hover = jnp.stack([scenarios.plant.hover_throttle] + [jnp.zeros_like(scenarios.plant.hover_throttle)] * 3, -1)
+        track = ftcjax.metrics.mse_norm(log) * span
+        sat = ftcjax.metrics.sat_excess(log, scenarios.plant.u_min, scenarios.plant.u_max) * span
+        effort = ftcjax.metrics.effort(log, hover, commanded=True) * span
+        raw = track + self.w_sat * sat + self.w_effort * effort
+        return crash_penalized(raw, log, cfg, self.crash_weight), dict(track=track, sat=sat, effort=effort)
+
+
+@runtime_checkable
+class ObjectiveLike(Protocol):
+    """What ``Tuner`` accepts as its objective: a hashable (frozen) object with
+
+    * ``costs(log, scenarios, cfg) -> (SampleCosts, parts)``: per-sample costs J (B,) of a batched
+      Log flown with ``cfg`` (crash penalty included: ``crash_penalized`` gives the built-in one),
+      whether each sample crashed and its RMSE; ``parts`` a dict of (B,) arrays (may be empty);
+    * ``weights(J) -> w`` (B,), with the batch loss w . J, piecewise constant in J (so that the
+      gradient is w . the per-sample gradients);
+    * ``aggregate(J)``: the batch loss w . J.
+
+    ``Objective`` is the built-in one (tracking, saturation and effort integrals, mean or CVaR)."""
+
+    def costs(self, log, scenarios, cfg): ...
+
+    def weights(self, J): ...
+
+    def aggregate(self, J): ...
+
 
 class SampleCosts(NamedTuple):
     """Per-sample results of one rollout batch: J (B,) the cost (crash penalty included),
@@ -97,21 +131,17 @@ def crash_cost(cfg) -> float:
     return float(cfg.diverge_pos_error) ** 2 * float(cfg.duration)
 
 
-def per_sample_cost(log, scenarios, cfg, objective: Objective = Objective()):
-    """(SampleCosts, parts) of a batched Log flown with ``cfg``: J with the crash penalty (module
-    docstring) and its parts (track, sat, effort: the raw integrals, crashed samples included)."""
-    dt_log = cfg.dt * cfg.log_every
-    span = log.t.shape[-1] * dt_log
-    hover = jnp.stack([scenarios.plant.hover_throttle] + [jnp.zeros_like(scenarios.plant.hover_throttle)] * 3, -1)
-    track = ftcjax.metrics.mse_norm(log) * span
-    sat = ftcjax.metrics.sat_excess(log, scenarios.plant.u_min, scenarios.plant.u_max) * span
-    effort = ftcjax.metrics.effort(log, hover, commanded=True) * span
-    raw = track + objective.w_sat * sat + objective.w_effort * effort
+def crash_penalized(raw, log, cfg, weight: float = 1.0) -> SampleCosts:
+    """SampleCosts from raw per-sample costs (B,) of a batched Log: a crashed sample costs
+    ``weight`` x D^2 T plus its own frozen cost without a gradient (module docstring)."""
     crashed = log.diverged
-    penalty = objective.crash_weight * crash_cost(cfg)
-    J = jnp.where(crashed, jax.lax.stop_gradient(raw) + penalty, raw)
-    return SampleCosts(J=J, crashed=crashed, rmse=ftcjax.metrics.rmse_norm(log)), dict(track=track, sat=sat,
-                                                                                      effort=effort)
+    J = jnp.where(crashed, jax.lax.stop_gradient(raw) + weight * crash_cost(cfg), raw)
+    return SampleCosts(J=J, crashed=crashed, rmse=ftcjax.metrics.rmse_norm(log))
+
+
+def per_sample_cost(log, scenarios, cfg, objective: ObjectiveLike = Objective()):
+    """(SampleCosts, parts) of a batched Log flown with ``cfg``: ``objective.costs``."""
+    return objective.costs(log, scenarios, cfg)
 
 
 def sample_cost(cfg, gains, scenario, objective: Objective = Objective()):

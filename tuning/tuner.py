@@ -14,8 +14,8 @@ import ftcjax
 from ftcjax.controllers import ControllerSpec
 from ftcjax.stability import BOUND_SETS, STATES
 
-from .estimators import Antithetic, PerSample
-from .objective import Objective
+from .estimators import EstimatorLike, PerSample
+from .objective import Objective, ObjectiveLike
 
 __all__ = ["Tuner", "Constraint", "Descent", "adam", "TRAIN_SIM", "TRAIN_SURROGATE"]
 
@@ -82,8 +82,8 @@ class Tuner:
 
     controller: Union[str, ControllerSpec] = "proposed"
     sim: ftcjax.SimConfig = TRAIN_SIM
-    objective: Objective = Objective()
-    estimator: Union[PerSample, Antithetic] = PerSample()
+    objective: ObjectiveLike = Objective()
+    estimator: EstimatorLike = PerSample()
     optimizer: optax.GradientTransformation = dataclasses.field(default_factory=adam)
     constraint: Optional[Constraint] = Constraint()
     descent: Descent = Descent()
@@ -102,11 +102,22 @@ class Tuner:
         if spec.configure is not None and opts:
             spec = spec.configure(**opts)
         object.__setattr__(self, "resolved_spec", spec)
-        for name, cls in (("sim", ftcjax.SimConfig), ("objective", Objective), ("descent", Descent)):
+        for name, cls in (("sim", ftcjax.SimConfig), ("descent", Descent)):
             if not isinstance(getattr(self, name), cls):
                 raise TypeError(f"Tuner.{name} must be a {cls.__name__}, got {type(getattr(self, name)).__name__}")
-        if not isinstance(self.estimator, (PerSample, Antithetic)):
-            raise TypeError(f"Tuner.estimator must be PerSample or Antithetic, got {type(self.estimator).__name__}")
+        needs = {"objective": (ObjectiveLike, "costs(log, scenarios, cfg), weights(J) and aggregate(J)"),
+                 "estimator": (EstimatorLike,
+                               "a bool remat and __call__(costs, theta, batch, key, objective, constraint)")}
+        for name, (proto, what) in needs.items():
+            v = getattr(self, name)
+            if not isinstance(v, proto) or (name == "estimator" and not isinstance(v.remat, bool)):
+                raise TypeError(f"Tuner.{name} must provide {what} (tuning.{proto.__name__}), "
+                                f"got {type(v).__name__}")
+            try:
+                hash(v)
+            except TypeError:
+                raise TypeError(f"Tuner.{name} must be hashable (a frozen dataclass, say): it is a static "
+                                f"argument of the compiled step; got an unhashable {type(v).__name__}") from None
         if not isinstance(self.optimizer, optax.GradientTransformation):
             raise TypeError(
                 f"Tuner.optimizer must be an optax GradientTransformation, got {type(self.optimizer).__name__}"
