@@ -193,7 +193,8 @@ class _CentralDifferences:
     def __call__(self, costs, theta, batch, key, objective, constraint=None):
         n = theta.shape[0]
         E = self.h * jnp.eye(n, dtype=theta.dtype)
-        losses = jax.lax.map(lambda th: objective.aggregate(costs(th, batch, None).J), jnp.concatenate([E, -E]) + theta[None, :])
+        cands = jnp.concatenate([E, -E]) + theta[None, :]
+        losses = jax.lax.map(lambda th: objective.aggregate(costs(th, batch, None).J), cands)
         grad = (losses[:n] - losses[n:]) / (2 * self.h)
         here = costs(theta, batch, None)
         loss = objective.aggregate(here.J)

@@ -48,7 +48,7 @@ from ftcjax.stability import StabilityBounds
 from ftcjax.types import pytree, static_field
 
 from .estimators import Estimate
-from .objective import batch_loss, sample_cost
+from .objective import sample_cost
 from .parametrize import Parametrization
 from .projection import accept, initial_state, project, restore, unprojected
 from .tuner import TRAIN_SIM, TRAIN_SURROGATE, Constraint, Descent, Tuner, adam  # noqa: F401  (the static description)
@@ -138,11 +138,18 @@ def sample_costs(tuner: Tuner, base, theta, batch, mode: Optional[str] = None):
 
 
 def loss_fn(tuner: Tuner, base):
-    """(theta, batch) -> (loss, aux): one batch rollout of the training controller
-    (``tuning.objective.batch_loss``), for gradient checks and your own loops."""
-    par = parametrization(tuner, base)
-    cfg = tuner.train_config
-    return lambda theta, batch: batch_loss(cfg, par.to_gains(theta), batch, tuner.objective)
+    """(theta, batch) -> (loss, aux): the training loss by the path ``step`` runs (the per-sample
+    costs of ``sample_costs``, aggregated by the tuner's objective), for gradient checks and your
+    own loops. aux: n_diverged (crashed samples, counted in the loss), rmse (mean RMSE of the
+    others, m)."""
+
+    def f(theta, batch):
+        sc = sample_costs(tuner, base, theta, batch)
+        ok = ~sc.crashed
+        rmse = jnp.sum(jnp.where(ok, sc.rmse, 0.0)) / jnp.maximum(jnp.sum(ok), 1)
+        return tuner.objective.aggregate(sc.J), dict(n_diverged=jnp.sum(sc.crashed), rmse=rmse)
+
+    return f
 
 
 @pytree

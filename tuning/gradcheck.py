@@ -2,7 +2,9 @@
 
     python -m tuning.gradcheck --horizon 20 --directions 6 --seed 0 --out results/gradcheck
 
-The loss is the tuner's training loss (``tuning.objective.batch_loss``: the Case 2 scenarios of the
+The loss is the tuner's training loss by the path ``tuning.step`` runs (``tuning.sample_costs``
+aggregated by the tuner's objective; the reverse-mode gradient is w . the per-sample gradients,
+the one ``step`` uses before its robust clip): the Case 2 scenarios of the
 tuner's sampler, the smooth training surrogates ``--sign-eps`` and ``--aux-eps``, no cotangent
 clip unless ``--aux-grad-clip``), float64. Gains are drawn at +-``--spread`` in log around the
 paper's (seed ``--seed``); directions are random unit vectors in the tuner's parameters theta
@@ -133,8 +135,8 @@ def main(argv=None):
     import numpy as np
 
     import ftcjax
+    import tuning
     from ftcjax.sampling import sample_scenarios
-    from tuning.objective import batch_loss
     from tuning.parametrize import Parametrization
 
     cfg = config_for(p, args, args.horizon)
@@ -144,12 +146,23 @@ def main(argv=None):
     theta, dirs = start_and_directions(p, args, par, spec)
     scs, _ = sample_scenarios(args.seed, args.samples, ftcjax.Scenario.case2())
 
+    def tuner_at(c):      # the tuner whose step this checks: its per-sample path, its objective
+        return tuning.Tuner(controller=c.controller, sim=c, surrogate=(), constraint=None)
+
     def loss(th, c):
-        return batch_loss(c, par.to_gains(th), scs)[0]
+        t = tuner_at(c)
+        return t.objective.aggregate(tuning.sample_costs(t, par.base, th, scs).J)
+
+    def step_gradient(th, c):
+        """The gradient tuning.step uses, before its robust clip: w . (per-sample reverse-mode gradients)."""
+        t = tuner_at(c)
+        sc, G = tuning.sample_costs(t, par.base, th, scs, "reverse")
+        w = t.objective.weights(sc.J)
+        return jnp.sum(w * sc.J), w @ G
 
     f = jax.jit(lambda th: loss(th, cfg))
     t0 = time.time()
-    value, grad = jax.jit(jax.value_and_grad(lambda th: loss(th, cfg)))(theta)
+    value, grad = jax.jit(lambda th: step_gradient(th, cfg))(theta)
     grad, t_grad = np.asarray(grad), time.time() - t0
     print(f"loss {float(value):.6g}, |grad| {np.linalg.norm(grad):.4g} ({t_grad:.0f} s, horizon {args.horizon} s, "
           f"{args.samples} samples)", flush=True)
@@ -164,7 +177,7 @@ def main(argv=None):
     norms = []
     for T in args.growth_list:
         c = config_for(p, args, T)
-        gT = np.asarray(jax.jit(jax.grad(lambda th, c=c: loss(th, c)))(theta))
+        gT = np.asarray(jax.jit(lambda th, c=c: step_gradient(th, c)[1])(theta))
         norms.append(dict(horizon=T, grad_norm=float(np.linalg.norm(gT)), finite=bool(np.all(np.isfinite(gT)))))
         print(f"horizon {T:g} s: |grad| {norms[-1]['grad_norm']:.4g}", flush=True)
     out = result(args, par, value, grad, t_grad, theta, rows, norms)
