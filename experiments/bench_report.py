@@ -1,5 +1,5 @@
 """The benchmark's outputs from a ``bench.json`` dict: the throughput figure, the tables printed
-by ``python -m experiments.benchmark`` and the README's table (``table``)."""
+by ``python -m experiments.benchmark`` and the user guide's table (``table``, docs/guide/benchmark.md)."""
 
 from __future__ import annotations
 
@@ -43,7 +43,7 @@ def _fmt(v, spec):
 
 
 def table(res) -> str:
-    """The README's benchmark table (markdown) from a ``bench.json`` dict."""
+    """The benchmark table of docs/guide/benchmark.md (markdown) from a ``bench.json`` dict."""
     d, f, s = res["derived"], res["forward"], res["settings"]
     alld = {r["B"]: r for r in f[max(f, key=int)]}
     grad = res["grad"][max(res["grad"], key=int)]

@@ -34,7 +34,7 @@ import sys
 import time
 
 from experiments import bench_tuning, peer_crazyflow
-from experiments.bench_report import plot, report, table  # noqa: F401  (table: the README's, re-exported)
+from experiments.bench_report import plot, report, table  # noqa: F401  (table: the user guide's, re-exported)
 from ftcjax.cli import add_precision_arg, micro_batch_arg, write_json
 
 BATCHES = (1, 64, 1024, 4096, 16384)
@@ -297,7 +297,7 @@ def measure(args, res):
 
 
 def measure_tuning(args, res):
-    """The tuner's profiles (``experiments.bench_tuning``), their targets, and the README's one-line
+    """The tuner's profiles (``experiments.bench_tuning``), their targets, and the user guide's one-line
     figure (``tuning_step``: the first batch in float64 from a cold cache)."""
     res["tuning_profile"] = bench_tuning.measure(args, _spawn)
     res["tuning_targets"] = bench_tuning.targets(res["tuning_profile"])

@@ -184,7 +184,7 @@ BASELINE_ROWS = ("proposed", "bs", "no_do", "no_aux", "apm", "px4", "se3")
 
 
 def baselines_table(results: dict) -> str:
-    """The README's default-gains table from a results.json: RMSE of ||P - P_d|| per case and
+    """The default-gains table of docs/guide/baselines.md from a results.json: RMSE of ||P - P_d|| per case and
     Case 1's steady error norm, for every controller the run flew."""
     def cell(case, c, f):
         s = results.get(case, {}).get(c)

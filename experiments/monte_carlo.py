@@ -353,7 +353,7 @@ if __name__ == "__main__":
 
 
 def faults_table(summary: dict) -> str:
-    """The README's sensing-and-faults table from a summary.json whose sweep sampled faults."""
+    """The sensing-and-faults table of docs/guide/sweeps.md from a summary.json whose sweep sampled faults."""
     rows = ["| controller | success | diverged | RMSE mean (m) | p95 | success, no fault | "
             f"success, motor at ≤ {round(100 * next(iter(summary['controllers'].values()))['faults']['eff_max'])} % |",
             "|---|---|---|---|---|---|---|"]

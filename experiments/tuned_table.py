@@ -119,7 +119,7 @@ def render(summary):
 
 
 def pair_sentences(comparison):
-    """The README's pair lines (paired mean-RMSE differences with their 95 % intervals) from a
+    """The pair lines of docs/guide/baselines.md (paired mean-RMSE differences with their 95 % intervals) from a
     comparison.json (dict), one line per scenario."""
     def pair(sc, a, b, key="rmse_mean"):
         P = comparison["scenarios"][sc]["pairs"]
