@@ -47,7 +47,7 @@ import ftcjax
 from ftcjax.stability import StabilityBounds
 from ftcjax.types import pytree, static_field
 
-from .estimators import Estimate
+from .estimators import Estimate, _mean_ok
 from .objective import sample_cost
 from .parametrize import Parametrization
 from .projection import accept, initial_state, project, restore, unprojected
@@ -145,8 +145,7 @@ def loss_fn(tuner: Tuner, base):
 
     def f(theta, batch):
         sc = sample_costs(tuner, base, theta, batch)
-        ok = ~sc.crashed
-        rmse = jnp.sum(jnp.where(ok, sc.rmse, 0.0)) / jnp.maximum(jnp.sum(ok), 1)
+        rmse = _mean_ok(sc.rmse, ~sc.crashed)
         return tuner.objective.aggregate(sc.J), dict(n_diverged=jnp.sum(sc.crashed), rmse=rmse)
 
     return f

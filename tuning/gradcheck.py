@@ -157,8 +157,7 @@ def main(argv=None):
         """The gradient tuning.step uses, before its robust clip: w . (per-sample reverse-mode gradients)."""
         t = tuner_at(c)
         sc, G = tuning.sample_costs(t, par.base, th, scs, "reverse")
-        w = t.objective.weights(sc.J)
-        return jnp.sum(w * sc.J), w @ G
+        return t.objective.aggregate(sc.J), t.objective.weights(sc.J) @ G
 
     f = jax.jit(lambda th: loss(th, cfg))
     t0 = time.time()

@@ -31,6 +31,7 @@ import numpy as np
 import optax
 
 from ftcjax.stability import ascend_then_pull_back
+from ftcjax.stability.solver import softmin
 
 __all__ = [
     "BUFFER",
@@ -202,14 +203,14 @@ def restore(constraint: Callable, theta, floor: float = 0.01, iters: int = 400, 
     Raises RestoreError if none reaches the set."""
     theta = jnp.asarray(theta)
     cmin = jax.jit(lambda x: jnp.min(constraint(x)))
-    if float(cmin(theta)) >= floor:
-        return theta, float(cmin(theta)), "unchanged"
+    c0 = float(cmin(theta))
+    if c0 >= floor:
+        return theta, c0, "unchanged"
     proj = jax.jit(lambda x: project(constraint, x, floor, projection_iters)[:2])
     x, c = proj(theta)
     if bool(jnp.all(jnp.isfinite(x))) and float(jnp.min(c)) >= floor:
         return x, float(jnp.min(c)), "projected"
-    tau = 0.01
-    vg = jax.jit(jax.value_and_grad(lambda x: -tau * jax.nn.logsumexp(-constraint(x) / tau)))
+    vg = jax.jit(jax.value_and_grad(lambda x: softmin(constraint(x), 0.01)))
     x, history = ascend_then_pull_back(vg, cmin, theta, floor + 2 * BUFFER, iters, step, bisections=30)
     if history[-1] < floor:
         raise RestoreError(

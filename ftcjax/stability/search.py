@@ -12,6 +12,7 @@ import numpy as np
 from ..params import Gains
 from .bounds import StabilityBounds
 from .margins import OBSERVER, STATES, canonical, margin_fn, validate_inputs
+from .solver import softmin
 
 __all__ = ["TUNABLE", "nearest_feasible", "ascend_then_pull_back", "feasible_intervals", "sensitivity"]
 
@@ -85,7 +86,7 @@ def nearest_feasible(gains, bounds=None, target=0.02, free=TUNABLE, state="unsat
         return jnp.stack([m["inner_smallest"], m["outer_smallest"]] + [m[k] for k in OBSERVER])
 
     def smin(x):
-        return -0.01 * jax.nn.logsumexp(-cons(x) / 0.01)
+        return softmin(cons(x), 0.01)
 
     vg = jax.jit(jax.value_and_grad(smin))
     mn = jax.jit(lambda x: jnp.min(cons(x)))
