@@ -8,6 +8,10 @@ Quick use::
     log = ftcjax.rollout(cfg, ftcjax.Gains.paper(), ftcjax.Scenario.case1())
 """
 
+from . import devices as _devices
+
+_devices.multi_output_fusion()        # before JAX's backend starts (ftcjax.devices.multi_output_fusion)
+
 from . import (
     compile_cache,
     controllers,

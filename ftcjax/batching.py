@@ -13,17 +13,31 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from .closed_loop import rollout_impl
 from .memory import check_log_memory
 from .scenarios import Scenario, batch_size
+from .soa import soa_vmap
 from .types import Log, SimConfig, is_concrete
 from .validation import canonical, resolved, validate_config, validate_gains
 
 __all__ = ["rollout_batch", "lower_rollout_batch", "sample_mesh", "shard_samples", "resolve_micro_batch",
-           "MICRO_BATCH_SIZES", "DEFAULT_MICRO_BATCH"]
+           "MICRO_BATCH_SIZES", "DEFAULT_MICRO_BATCH", "ENGINES", "DEFAULT_ENGINE"]
+
+ENGINES = ("fused", "vmap")
+DEFAULT_ENGINE = "fused"
 
 
-def _batch_local(cfg, gains, scenarios, gains_batched, micro_batch):
-    """vmap over samples, in groups of ``micro_batch`` (``lax.map`` over groups)."""
+def vmap_engine(engine: str):
+    """The batching transformation of ``engine``: ``"fused"`` is ``ftcjax.soa.soa_vmap`` (the
+    per-sample program evaluated component by component, the same results to round-off in
+    fewer, vectorised kernels), ``"vmap"`` is ``jax.vmap`` (the reference)."""
+    if engine not in ENGINES:
+        raise ValueError(f"engine must be one of {ENGINES}, got {engine!r}")
+    return soa_vmap if engine == "fused" else jax.vmap
+
+
+def _batch_local(cfg, gains, scenarios, gains_batched, micro_batch, engine=DEFAULT_ENGINE):
+    """vmap over samples (``vmap_engine(engine)``), in groups of ``micro_batch`` (``lax.map``
+    over groups)."""
     in_axes = (0 if gains_batched else None, 0)
-    f = jax.vmap(functools.partial(rollout_impl, cfg), in_axes=in_axes)
+    f = vmap_engine(engine)(functools.partial(rollout_impl, cfg), in_axes=in_axes)
     if not micro_batch:
         return f(gains, scenarios)
     B = batch_size(scenarios)
@@ -36,9 +50,10 @@ def _batch_local(cfg, gains, scenarios, gains_batched, micro_batch):
     return jax.tree_util.tree_map(lambda x: x.reshape((B,) + x.shape[2:]), out)
 
 
-@functools.partial(jax.jit, static_argnums=(0, 3, 4, 5))
-def _rollout_batch_jit(cfg, gains, scenarios, gains_batched, micro_batch, mesh):
-    local = functools.partial(_batch_local, cfg, gains_batched=gains_batched, micro_batch=micro_batch)
+@functools.partial(jax.jit, static_argnums=(0, 3, 4, 5, 6))
+def _rollout_batch_jit(cfg, gains, scenarios, gains_batched, micro_batch, mesh, engine=DEFAULT_ENGINE):
+    local = functools.partial(_batch_local, cfg, gains_batched=gains_batched, micro_batch=micro_batch,
+                              engine=engine)
     if mesh is None:
         return local(gains, scenarios)
     spec = PartitionSpec("samples")
@@ -121,8 +136,9 @@ def resolve_micro_batch(micro_batch, batch: int, devices: int, platform: str | N
 
 
 def rollout_batch(cfg: SimConfig, gains, scenarios: Scenario, *, gains_batched: bool = False,
-                  shard: bool = True, micro_batch: int | str | None = DEFAULT_MICRO_BATCH) -> Log:
-    """Simulate a batch of scenarios (leading sample axis on every leaf), ``vmap`` over samples.
+                  shard: bool = True, micro_batch: int | str | None = DEFAULT_MICRO_BATCH,
+                  engine: str = DEFAULT_ENGINE) -> Log:
+    """Simulate a batch of scenarios (leading sample axis on every leaf), vectorised over samples.
 
     Args:
       cfg: static SimConfig.
@@ -140,12 +156,17 @@ def rollout_batch(cfg: SimConfig, gains, scenarios: Scenario, *, gains_batched: 
         (groups of up to 512 on a CPU, one vmap on an accelerator); results are then bitwise
         reproducible for the same batch size and devices; pass an int to make them independent
         of those too.
+      engine: ``"fused"`` (default): the per-sample closed loop evaluated component by
+        component (``ftcjax.soa``: every 3- and 4-vector as separate contiguous arrays), ~1.5-2.5x
+        faster on a CPU; ``"vmap"``: ``jax.vmap`` of the same per-sample code, the reference.
+        The two agree to round-off (tests/test_soa.py); derivatives through either are exact.
       The batch is padded (with copies of its last sample) to a multiple of
       ``micro_batch x devices`` and trimmed afterwards.
     Returns:
       Log with every field of shape (B, n_log, ...).
     """
     validate_config(cfg)
+    vmap_engine(engine)
     cfg = resolved(cfg)
     if gains_batched:
         try:
@@ -180,7 +201,7 @@ def rollout_batch(cfg: SimConfig, gains, scenarios: Scenario, *, gains_batched: 
     if n_dev > 1 and not traced:
         scenarios = shard_samples(scenarios, mesh)
         gains = shard_samples(gains, mesh) if gains_batched else gains
-    out = _rollout_batch_jit(cfg, gains, scenarios, gains_batched, micro_batch or 0, mesh)
+    out = _rollout_batch_jit(cfg, gains, scenarios, gains_batched, micro_batch or 0, mesh, engine)
     if n_dev > 1 and not traced:
         out = _to_host(out)
         if Bp != B:
@@ -191,7 +212,8 @@ def rollout_batch(cfg: SimConfig, gains, scenarios: Scenario, *, gains_batched: 
     return jax.tree_util.tree_map(lambda a: a[:B], out) if Bp != B else out
 
 
-def lower_rollout_batch(cfg: SimConfig, gains, scenarios: Scenario, micro_batch: int = 0, devices=None):
+def lower_rollout_batch(cfg: SimConfig, gains, scenarios: Scenario, micro_batch: int = 0, devices=None,
+                        engine: str = DEFAULT_ENGINE):
     """The batched rollout lowered (``jax.stages.Lowered``) exactly as ``rollout_batch`` runs it on
     ``devices`` (default: the first device) with groups of ``micro_batch``; ``.compile().as_text()``
     is the program the kernel census reads (experiments.fusion_census). The batch must be a
@@ -199,7 +221,8 @@ def lower_rollout_batch(cfg: SimConfig, gains, scenarios: Scenario, micro_batch:
     validate_config(cfg)
     cfg = resolved(cfg)
     validate_gains(cfg, gains, 0)
+    vmap_engine(engine)
     gains, scenarios = canonical(gains, scenarios)
     devs = jax.devices()[:1] if devices is None else list(devices)
     mesh = sample_mesh(devs) if (micro_batch or len(devs) > 1) else None
-    return _rollout_batch_jit.lower(cfg, gains, scenarios, False, int(micro_batch), mesh)
+    return _rollout_batch_jit.lower(cfg, gains, scenarios, False, int(micro_batch), mesh, engine)

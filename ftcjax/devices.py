@@ -11,7 +11,8 @@ from __future__ import annotations
 
 import os
 
-__all__ = ["use_all_cores", "patient_cpu_collectives", "device_summary", "init_multihost", "CPU_COLLECTIVE_FLAGS"]
+__all__ = ["use_all_cores", "patient_cpu_collectives", "multi_output_fusion", "device_summary", "init_multihost",
+           "CPU_COLLECTIVE_FLAGS", "MULTI_OUTPUT_FUSION_FLAG", "ENV_NO_FUSION_FLAG"]
 
 CPU_COLLECTIVE_FLAGS = ("--xla_cpu_collective_timeout_seconds=86400",
                         "--xla_cpu_collective_call_terminate_timeout_seconds=86400")
@@ -46,6 +47,31 @@ def _jaxlib_version() -> tuple:
         return ()
 
 
+MULTI_OUTPUT_FUSION_FLAG = "--xla_backend_extra_options=xla_cpu_use_multi_output_fusion"
+ENV_NO_FUSION_FLAG = "FTCJAX_NO_FUSION_FLAG"
+
+
+def multi_output_fusion() -> bool:
+    """Turn on the XLA CPU backend's multi-output fusion before the backend starts
+    (``MULTI_OUTPUT_FUSION_FLAG`` appended to ``XLA_FLAGS``); ``import ftcjax`` calls it.
+
+    With it, one kernel may write several of a step's values, so XLA stops recomputing the cheap
+    operations that several kernels read: measured on this project's closed loop (2-core CPU,
+    float32, B = 1024, 500 steps; docs/performance.md, "The fused step"), the gradient ran ~3x
+    faster and compiled ~2x faster, the component-major forward pass ~1.5x faster. It is
+    ignored on accelerators. Left alone when the backend has already started (the flag can no
+    longer act), when ``XLA_FLAGS`` already sets ``xla_backend_extra_options`` (the user
+    chose), or with ``FTCJAX_NO_FUSION_FLAG=1``. Returns whether the flag is now in XLA_FLAGS."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if MULTI_OUTPUT_FUSION_FLAG in flags:
+        return True
+    if os.environ.get(ENV_NO_FUSION_FLAG, "") not in ("", "0") or "xla_backend_extra_options" in flags \
+            or _backend_started():
+        return False
+    os.environ["XLA_FLAGS"] = f"{flags} {MULTI_OUTPUT_FUSION_FLAG}".strip()
+    return True
+
+
 def patient_cpu_collectives():
     """Lift XLA's CPU collective timeouts (40 s by default) before the backend starts.
 
@@ -72,6 +98,7 @@ def use_all_cores(n: int | None = None, compile_cache: bool = True) -> int | Non
     the CPU, or if JAX's backend has already started (then the device count can no longer
     change). Returns the count it set, or None."""
     patient_cpu_collectives()
+    multi_output_fusion()
     if compile_cache:
         from .compile_cache import enable
         enable()

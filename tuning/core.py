@@ -44,6 +44,7 @@ import jax.numpy as jnp
 from jax.sharding import NamedSharding, PartitionSpec
 
 import ftcjax
+from ftcjax.soa import soa_vmap
 from ftcjax.stability import StabilityBounds
 from ftcjax.types import pytree, static_field
 
@@ -128,7 +129,9 @@ def sample_costs(tuner: Tuner, base, theta, batch, mode: Optional[str] = None):
     else:
         def fn(th, sc):
             return one(th, sc)[1], jax.jacfwd(lambda t: one(t, sc)[0])(th)
-    local = jax.vmap(fn, in_axes=(None, 0))
+    # Costs alone (the descent check, validation): the fused engine (ftcjax.soa). Gradients: vmap,
+    # which with XLA's multi-output fusion ran as fast and compiled faster (docs/performance.md).
+    local = (soa_vmap if mode is None else jax.vmap)(fn, in_axes=(None, 0))
     n_dev = jax.device_count()
     if n_dev > 1 and ftcjax.batch_size(batch) % n_dev == 0:
         spec = PartitionSpec("samples")

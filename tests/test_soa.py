@@ -1,0 +1,201 @@
+"""ftcjax.soa: the component-major evaluation equals jax.vmap of the same per-sample code.
+
+The fused program performs the same arithmetic in the same order per element; what differs is
+how XLA groups it into kernels, which may contract a multiply and an add into one rounding or
+sum a vector's three components in another order. Each such difference is one rounding
+(1.1e-16 relative in float64) per operation, so one closed-loop step (a few thousand operations,
+most of them not chained) agrees to 1e-12 relative; over many steps the paper's sliding-mode
+observers amplify round-off (docs/performance.md, "The fused step"), so rollouts are compared
+to 1e-8 over a few hundred steps.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import ftcjax
+from ftcjax import CONTROLLERS
+from ftcjax.closed_loop import LoopCarry, closed_loop_step, exogenous
+from ftcjax.controllers import ControllerInfo
+from ftcjax.numerics import vsig
+from ftcjax.sampling import ScenarioRanges, sample_scenarios
+from ftcjax.soa import soa_vmap
+from ftcjax.validation import controller_spec, resolved
+
+
+def _close(a, b, rtol):
+    """Every leaf of a equals b's to rtol relative to the leaf's largest magnitude (with 1 as a
+    floor, so that values round-off-close to 0 are compared absolutely)."""
+    la, lb = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
+    assert len(la) == len(lb)
+    for x, y in zip(la, lb, strict=True):
+        x, y = np.asarray(x), np.asarray(y)
+        assert x.shape == y.shape and x.dtype == y.dtype, (x.shape, y.shape, x.dtype, y.dtype)
+        if np.issubdtype(x.dtype, np.floating):
+            scale = max(1.0, float(np.max(np.abs(y), initial=0.0)))
+            err = float(np.max(np.abs(x - y), initial=0.0)) / scale
+            assert err <= rtol, (err, rtol, x.shape)
+        else:
+            np.testing.assert_array_equal(x, y)
+
+
+def _random_carries(cfg, gains, scs):
+    """One loop carry per sample, at the sampled (random) initial states, advanced 7 steps by the
+    reference (one traced step in a loop) so that the controllers' observers and filters hold
+    nonzero states."""
+    spec = controller_spec(cfg)
+
+    def init(sc):
+        exo = exogenous(cfg, sc, jnp.asarray(0, jnp.int32))
+        x_meas = sc.x0 if sc.sensors is None else jax.tree_util.tree_map(
+            lambda b: b[0], ftcjax.sensors.sensor_init(sc.sensors, sc.x0))
+        cs = spec.init(cfg, gains, ControllerInfo.from_scenario(sc), x_meas, exo[1])
+        buf = None if sc.sensors is None else ftcjax.sensors.sensor_init(sc.sensors, sc.x0)
+        c = LoopCarry(plant=sc.x0, ctrl=cs, diverged=jnp.asarray(False), sensor=buf, invalid=jnp.asarray(False))
+        return jax.lax.fori_loop(0, 7, lambda k, c: closed_loop_step(cfg, gains, sc, c, k)[0], c)
+
+    return jax.jit(jax.vmap(init))(scs)
+
+
+@pytest.mark.parametrize("name", list(CONTROLLERS))
+def test_one_step_of_every_controller_equals_vmap_on_random_states(name):
+    # Random initial errors, wind, turbulence, CoM offsets, plant multipliers and sensor noise
+    # and delay (the sensor buffer's delayed read is a gather at a run-time index: the one
+    # operation of the step that the fused path applies whole, by vmap).
+    cfg = resolved(ftcjax.SimConfig(dt=1e-3, duration=0.01, controller=name))
+    gains = CONTROLLERS[name].default_gains(jnp.float64)
+    scs, _ = sample_scenarios(3, 4, ranges=ScenarioRanges.sensing(noise=1.0, delay=(0, 2)))
+    carry = _random_carries(cfg, gains, scs)
+    k = jnp.asarray(7, jnp.int32)
+
+    def step(sc, c):
+        return closed_loop_step(cfg, gains, sc, c, k)
+
+    ref = jax.jit(jax.vmap(step))(scs, carry)
+    got = jax.jit(soa_vmap(step))(scs, carry)
+    _close(got, ref, 1e-12)
+
+
+def test_the_backward_pass_equals_the_vjp_of_the_reference_step():
+    # Reverse mode through soa_vmap is the per-sample VJP of the step evaluated component-wise;
+    # it must equal jax.vjp of the vmapped reference, for the gains (shared: summed over the
+    # samples) and for the carry (per sample).
+    cfg = resolved(ftcjax.SimConfig(dt=1e-3, duration=0.01))
+    gains = ftcjax.Gains.paper(jnp.float64)
+    scs, _ = sample_scenarios(5, 4)
+    carry = _random_carries(cfg, gains, scs)
+    k = jnp.asarray(7, jnp.int32)
+
+    def step(g, sc, c):
+        out, rec = closed_loop_step(cfg, g, sc, c, k)
+        return out.plant, rec.u_cmd
+
+    ct = jax.tree_util.tree_map(lambda x: jnp.cos(jnp.arange(x.size, dtype=x.dtype).reshape(x.shape)),
+                                jax.eval_shape(jax.vmap(step, (None, 0, 0)), gains, scs, carry))
+
+    def pull(vm):
+        def f(g, c):
+            return vm(step, (None, 0, 0))(g, scs, c)
+        _, vjp = jax.vjp(f, gains, carry)
+        return vjp(ct)
+
+    ref = jax.jit(lambda: pull(jax.vmap))()
+    got = jax.jit(lambda: pull(soa_vmap))()
+    # float0 cotangents of the integer and boolean carry leaves are compared by shape only
+    fl = lambda t: [x for x in jax.tree_util.tree_leaves(t) if x.dtype != jax.dtypes.float0]  # noqa: E731
+    _close(fl(got), fl(ref), 1e-10)
+
+
+@pytest.mark.parametrize("name", ["proposed", "se3"])
+def test_a_rollout_batch_by_the_fused_engine_equals_the_vmap_engine(name):
+    cfg = ftcjax.SimConfig(dt=1e-3, duration=0.3, controller=name, log_every=10)
+    gains = CONTROLLERS[name].default_gains(jnp.float64)
+    scs, _ = sample_scenarios(11, 6)
+    a = ftcjax.rollout_batch(cfg, gains, scs, engine="fused", micro_batch=2)
+    b = ftcjax.rollout_batch(cfg, gains, scs, engine="vmap", micro_batch=2)
+    _close(a, b, 1e-8)
+
+
+def test_gradients_through_the_fused_engine_equal_the_vmap_engine():
+    cfg = ftcjax.SimConfig(dt=1e-3, duration=0.2, log_every=20, remat=True)
+    gains = ftcjax.Gains.paper(jnp.float64)
+    scs, _ = sample_scenarios(2, 4)
+
+    def loss(g, engine):
+        log = ftcjax.rollout_batch(cfg, g, scs, engine=engine, micro_batch=2)
+        return jnp.mean(jnp.sum((log.state.pos_w - log.ref_pos) ** 2, -1))
+
+    a = jax.grad(loss)(gains, "fused")
+    b = jax.grad(loss)(gains, "vmap")
+    _close(a, b, 1e-8)
+    assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree_util.tree_leaves(a))
+
+
+def test_fractional_powers_keep_finite_exact_derivatives_at_zero():
+    # vsig's custom JVP gives 0 (a < 1) and the identity (a = 1) at x = 0; the component-wise
+    # program must keep that rule, in the per-sample gradient and through the custom VJP.
+    x = jnp.array([[0.0, 0.0, 0.0], [1e-30, 0.0, -2e-30], [0.3, -0.4, 1.2]])
+    a = jnp.array([0.5, 1.0, 0.75])
+
+    def f(x, a):
+        return jnp.sum(vsig(x, a) ** 2 + vsig(x, a))
+
+    ref = jax.vmap(jax.grad(f, argnums=(0, 1)))(x, a)
+    got = jax.jit(soa_vmap(jax.grad(f, argnums=(0, 1))))(x, a)
+    _close(got, ref, 1e-15)
+    through = jax.grad(lambda x, a: jnp.sum(soa_vmap(f)(x, a)), argnums=(0, 1))(x, a)
+    _close(through, ref, 1e-15)
+    assert all(bool(jnp.all(jnp.isfinite(t))) for t in jax.tree_util.tree_leaves(got))
+
+
+def test_data_movement_control_flow_and_whole_values_match_vmap_exactly():
+    # The component rules (cross products, concatenation, scatter at a constant index, norms),
+    # a gather at a run-time index (applied whole), a cond on a per-sample predicate and one on
+    # a shared one, and a scan whose stacked outputs are kept whole.
+    def f(v, w, i, n):
+        c = jnp.cross(v, w)
+        m = jnp.concatenate([c, v[:1] * w[2:]]).at[1].set(jnp.linalg.norm(v))
+        big = jnp.outer(jnp.arange(10.0), v).reshape(-1)              # 30 elements, split
+        table = jnp.tile(m, 20)                                      # 80 elements: kept whole
+        pick = table[i] + big[i]
+        br = jax.lax.cond(pick > 0, lambda q: q * 2.0, lambda q: -q, m)
+        sh = jax.lax.cond(n > 1, lambda q: q + 1.0, lambda q: q - 1.0, m)
+
+        def body(carry, x):
+            return carry * 0.5 + x * v[0], carry[:2]
+
+        last, ys = jax.lax.scan(body, m[:3], jnp.ones((5, 3)) * w[None])
+        return br, sh, last, ys, table * pick
+
+    key = jax.random.PRNGKey(0)
+    v = jax.random.normal(key, (6, 3))
+    w = jax.random.normal(jax.random.fold_in(key, 1), (6, 3))
+    i = jnp.array([0, 5, 17, 29, 3, 11])
+    ref = jax.jit(jax.vmap(f, (0, 0, 0, None)))(v, w, i, 2)
+    got = jax.jit(soa_vmap(f, (0, 0, 0, None)))(v, w, i, 2)
+    _close(got, ref, 1e-15)
+
+
+def test_bad_arguments_are_refused_before_tracing():
+    f = soa_vmap(lambda x: x, in_axes=(1,))
+    with pytest.raises(ValueError, match="in_axes entries must be 0 or None"):
+        f(jnp.ones((2, 3)))
+    with pytest.raises(ValueError, match="one common leading size"):
+        soa_vmap(lambda x, y: x + y)(jnp.ones(2), jnp.ones(3))
+    with pytest.raises(ValueError, match="engine must be one of"):
+        ftcjax.rollout_batch(ftcjax.SimConfig(duration=0.01), ftcjax.Gains.paper(),
+                             sample_scenarios(0, 2)[0], engine="numba")
+
+
+def test_the_fused_engine_keeps_micro_batch_reproducibility():
+    # rollout_batch's promise with an int micro_batch: a sample's result depends only on its own
+    # inputs and its position modulo micro_batch, so the first four samples of a batch of 8 are
+    # bitwise those of the batch of 4.
+    cfg = ftcjax.SimConfig(dt=1e-3, duration=0.1, log_every=10)
+    scs, _ = sample_scenarios(4, 8)
+    a = ftcjax.rollout_batch(cfg, ftcjax.Gains.paper(), scs, micro_batch=4, shard=False)
+    b = ftcjax.rollout_batch(cfg, ftcjax.Gains.paper(), ftcjax.index(scs, slice(0, 4)), micro_batch=4, shard=False)
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True):
+        np.testing.assert_array_equal(np.asarray(x)[:4], np.asarray(y))
+
