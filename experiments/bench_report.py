@@ -82,6 +82,37 @@ def table(res) -> str:
             "",
         ),
         (
+            "kernels per step, forward loop, groups of 64: fused / vmap engine",
+            f"{res['fusion_census']['64']['kernels_per_step']} / "
+            f"{res['fusion_census']['vmap']['64']['kernels_per_step']}",
+            "<= 40",
+        )
+        if "vmap" in res["fusion_census"]
+        else None,
+        (
+            "kernels per step, the gradient's loops (forward, recomputation, reverse)",
+            " + ".join(str(x["kernels_per_step"]) for x in res["fusion_census"]["gradient_loops"])
+            + f" = {d['gradient_kernels_over_forward']:.1f}x the forward loop's",
+            "<= 4x",
+        )
+        if "gradient_loops" in res["fusion_census"]
+        else None,
+        (
+            "forward, fused / vmap engine (same process), B = 64 / 1024 / 4096",
+            " / ".join(_fmt(d.get(f"fused_over_vmap_engine_B{B}"), ".2f") + "x" for B in (64, 1024, 4096)),
+            "",
+        )
+        if "fused_over_vmap_engine_B4096" in d
+        else None,
+        (
+            "against the engine before the fused step (vmap, no multi-output fusion): forward B = 4096 / gradient",
+            _fmt(d.get("forward_over_previous_engine_B4096"), ".2f") + "x / "
+            + _fmt(d.get("grad_over_previous_engine_grad"), ".2f") + "x",
+            "",
+        )
+        if "grad_over_previous_engine_grad" in d
+        else None,
+        (
             "float32 2048^2 matmul rate per device (the machine's hour)",
             f"{res['flops']['matmul_flops_per_s']:.3g} flop/s",
             "",

@@ -63,15 +63,15 @@ def _scenarios(ftcjax, jnp, jax, dtype, B):
     return scs.replace(plant=scs.plant.replace(m=m))
 
 
-def _time_forward(ftcjax, cfg, g, scs, mb, repeats):
+def _time_forward(ftcjax, cfg, g, scs, mb, repeats, engine="fused"):
     import numpy as np
     t0 = time.perf_counter()
-    ftcjax.rollout_batch(cfg, g, scs, micro_batch=mb).t.block_until_ready()
+    ftcjax.rollout_batch(cfg, g, scs, micro_batch=mb, engine=engine).t.block_until_ready()
     first = time.perf_counter() - t0
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        ftcjax.rollout_batch(cfg, g, scs, micro_batch=mb).t.block_until_ready()
+        ftcjax.rollout_batch(cfg, g, scs, micro_batch=mb, engine=engine).t.block_until_ready()
         times.append(time.perf_counter() - t0)
     return first, float(np.median(times))
 
@@ -87,9 +87,14 @@ def worker_forward(args):
         mb = ftcjax.resolve_micro_batch(args.micro_batch, B, jax.device_count())
         if B < mb * jax.device_count():
             mb = 0                                                   # no padding of tiny B
-        first, t = _time_forward(ftcjax, cfg, g, scs, mb, args.repeats)
+        first, t = _time_forward(ftcjax, cfg, g, scs, mb, args.repeats, args.engine)
         row = {"B": B, "steps": steps, "devices": jax.device_count(), "seconds": t, "micro_batch": mb,
-               "sample_steps_per_s": B * steps / t, "first_call_s": first, "compile_s": first - t}
+               "engine": args.engine, "sample_steps_per_s": B * steps / t, "first_call_s": first,
+               "compile_s": first - t}
+        if args.engine == "fused" and B in args.engine_batches:
+            # the reference engine (jax.vmap of the same per-sample code), same process and layout
+            fv, tv = _time_forward(ftcjax, cfg, g, scs, mb, args.repeats, "vmap")
+            row["vmap_engine"] = {"seconds": tv, "sample_steps_per_s": B * steps / tv, "compile_s": fv - tv}
         base = args.baseline_micro_batch
         if base and base != mb and B >= base * jax.device_count():
             # the fixed, batch-size-independent layout, timed in the same process
@@ -101,13 +106,18 @@ def worker_forward(args):
 
 
 def worker_census(args):
-    from experiments.fusion_census import census, forward_hlo
-    out = {}
+    """Kernels per step: the forward loop by each engine (groups of 64 and 512), and each loop of
+    the tuner's gradient (64 samples, 2 blocks of 100 steps)."""
+    from experiments.fusion_census import census, forward_hlo, gradient_hlo, loops
+    out = {"vmap": {}}
     for mb in (64, 512):
-        txt, B = forward_hlo(args.float64, mb)
-        c = census(txt, B)
-        c.pop("loop_body")
-        out[str(mb)] = c
+        for engine in ("fused", "vmap"):
+            txt, B = forward_hlo(args.float64, mb, engine)
+            c = census(txt, B)
+            c.pop("loop_body")
+            (out if engine == "fused" else out["vmap"])[str(mb)] = c
+    txt, B = gradient_hlo(args.float64, 64, 200)
+    out["gradient_loops"] = [{k: v for k, v in c.items() if k != "loop_body"} for c in loops(txt, B)[:3]]
     print(json.dumps(out))
 
 
@@ -201,10 +211,13 @@ def worker_numpy(args):
     print(json.dumps(out))
 
 
-def _spawn(kind, devices, args, extra=(), cache_dir=None):
+def _spawn(kind, devices, args, extra=(), cache_dir=None, env_extra=None):
     """Run a worker in a fresh process with ``devices`` host devices. Compile times are measured
-    cold: no persistent compilation cache unless ``cache_dir`` names one (the tuning profile's)."""
+    cold: no persistent compilation cache unless ``cache_dir`` names one (the tuning profile's).
+    ``env_extra``: more environment (``FTCJAX_NO_FUSION_FLAG=1`` for the runs without XLA's
+    multi-output fusion)."""
     env = {k: v for k, v in os.environ.items() if k not in ("JAX_COMPILATION_CACHE_DIR", "FTCJAX_CACHE_DIR")}
+    env.update(env_extra or {})
     env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={devices}").strip()
     if cache_dir is None:
         env["FTCJAX_NO_CACHE"] = "1"
@@ -215,6 +228,7 @@ def _spawn(kind, devices, args, extra=(), cache_dir=None):
            "--repeats", str(args.repeats), "--grad-batch", str(args.grad_batch),
            "--grad-steps", str(args.grad_steps), "--micro-batch", str(args.micro_batch),
            "--baseline-micro-batch", str(args.baseline_micro_batch),
+           "--engine-batches", ",".join(map(str, args.engine_batches)),
            "--batches", ",".join(map(str, args.batches))] + list(extra)
     if args.float64 and "--precision" not in extra:
         cmd.append("--float64")
@@ -240,6 +254,11 @@ def parse(argv=None):
                    help="horizon of the peak-memory gradient (20000 = 20 s at dt = 1 ms; 0 skips it)")
     p.add_argument("--micro-batch", type=micro_batch_arg, default="auto",
                    help="forward runs' micro_batch (default auto, as ftcjax.rollout_batch; tiny B: one vmap)")
+    p.add_argument("--engine", choices=["fused", "vmap"], default="fused", help=argparse.SUPPRESS)
+    p.add_argument("--engine-batches", default="64,1024,4096",
+                   help="batch sizes at which the vmap engine is timed beside the fused one (default 64,1024,4096)")
+    p.add_argument("--no-previous", dest="previous", action="store_false",
+                   help="skip the runs without XLA's multi-output fusion (the engine before the fused step)")
     p.add_argument("--baseline-micro-batch", type=int, default=64,
                    help="also time each forward B (>= this x devices) with this fixed micro_batch (0: skip)")
     p.add_argument("--devices", type=int, default=os.cpu_count() or 1, help="'all devices' count (default: cores)")
@@ -265,6 +284,7 @@ def parse(argv=None):
     p.add_argument("--worker", default=None, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     args.batches = [int(b) for b in str(args.batches).split(",")]
+    args.engine_batches = [int(b) for b in str(args.engine_batches).split(",")]
     args.peer_batches = [int(b) for b in str(args.peer_batches).split(",")]
     if args.peer_only and not args.peer:
         p.error("--peer-only needs --peer")
@@ -284,6 +304,15 @@ def measure(args, res):
     res["forward"] = {str(d): _spawn("forward", d, args) for d in sorted({1, args.devices})}
     sys.stderr.write("gradient throughput...\n")
     res["grad"] = {str(d): _spawn("grad", d, args) for d in sorted({1, args.devices})}
+    if args.previous:
+        # The engine before the fused step: jax.vmap without XLA's multi-output fusion, all devices.
+        sys.stderr.write("the previous engine (vmap, no multi-output fusion)...\n")
+        off = {"FTCJAX_NO_FUSION_FLAG": "1"}
+        res["previous"] = {
+            "what": "engine='vmap' with FTCJAX_NO_FUSION_FLAG=1 (the engine before the fused step)",
+            "forward": _spawn("forward", args.devices, args, ["--engine", "vmap", "--batches", "64,1024,4096",
+                                                              "--baseline-micro-batch", "0"], env_extra=off),
+            "grad": _spawn("grad", args.devices, args, env_extra=off)}
     if args.memory_steps:
         sys.stderr.write(f"gradient peak memory (1024 x {args.memory_steps} steps)...\n")
         res["grad_memory"] = _spawn("grad", 1, args, ["--grad-steps", str(args.memory_steps), "--grad-batch", "1024",
@@ -325,6 +354,24 @@ def derive(args, res):
         "achieved_flops_per_s": best * f["flops_per_sample_step"],
         "fraction_of_matmul_peak": best * f["flops_per_sample_step"] / (f["matmul_flops_per_s"] * args.devices),
     }
+    d = res["derived"]
+    for B in args.engine_batches:
+        r = by_b.get(B, {})
+        if "vmap_engine" in r:
+            d[f"fused_over_vmap_engine_B{B}"] = r["sample_steps_per_s"] / r["vmap_engine"]["sample_steps_per_s"]
+    if "previous" in res:
+        prev = {r["B"]: r for r in res["previous"]["forward"]}
+        for B in (64, 1024, 4096):
+            if B in prev and B in by_b:
+                d[f"forward_over_previous_engine_B{B}"] = by_b[B]["sample_steps_per_s"] / prev[B]["sample_steps_per_s"]
+        d["grad_over_previous_engine_grad"] = (res["grad"][str(args.devices)]["sample_steps_per_s"]
+                                               / res["previous"]["grad"]["sample_steps_per_s"])
+    c = res["fusion_census"]
+    fwd_k = c["64"]["kernels_per_step"]
+    grad_k = sum(x["kernels_per_step"] for x in c.get("gradient_loops", []))
+    d["kernels_forward_loop_mb64"] = fwd_k
+    d["kernels_gradient_loops_mb64"] = grad_k
+    d["gradient_kernels_over_forward"] = grad_k / fwd_k
     res["targets"] = {
         "forward_B4096_all_devices >= 6.5e6": by_b.get(4096, {}).get("sample_steps_per_s"),
         "numpy_speedup_B4096 >= 10": res["derived"]["speedup_vs_numpy_B4096"],
@@ -332,6 +379,8 @@ def derive(args, res):
         "grad / forward at B1024 >= 0.25": res["derived"]["grad_over_forward_B1024_all_devices"],
         "grad_memory_GiB <= 3.73 (4 GB)": res.get("grad_memory", {}).get("peak_rss_GiB"),
         "first_compile_s <= 10": res["derived"]["first_compile_s_B1024"],
+        "kernels per step, forward loop <= 40": fwd_k,
+        "kernels per step, all gradient loops <= 4x the forward's": d["gradient_kernels_over_forward"],
     }
 
 

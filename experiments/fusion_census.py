@@ -1,6 +1,6 @@
 """Count the XLA fusions in the compiled forward rollout's step loop.
 
-    python -m experiments.fusion_census [--float64] [--micro-batch 64] [--json FILE]
+    python -m experiments.fusion_census [--float64] [--micro-batch 64] [--engine fused|vmap] [--json FILE]
 
 Compiles the forward rollout of the benchmark's case (Case 2 with wind, drag, CoM offset, motor
 lag, RK4; the paper's gains) exactly as ``ftcjax.rollout_batch`` does on one device, reads XLA's
@@ -53,9 +53,9 @@ def _shape_bytes(shape, per):
     return total / per
 
 
-def census(txt: str, per_step_samples: int) -> dict:
-    """The innermost while body's kernels in optimised HLO text ``txt``; byte counts divided by
-    ``per_step_samples`` (the vectorised group size)."""
+def _innermost(txt):
+    """The bodies of the while loops of ``txt`` that run no loop inside (directly, or in a fusion,
+    a branch of a conditional or any other computation they call)."""
     comps = _computations(txt)
     bodies = re.findall(r"while\(.*?body=%?([\w.\-]+)", txt)
     if not bodies:
@@ -81,9 +81,16 @@ def census(txt: str, per_step_samples: int) -> dict:
         return False
 
     body_set = set(bodies)
+    return list(dict.fromkeys(b for b in bodies if not nested(b)))
 
-    inner = [b for b in bodies if not nested(b)]
-    body = max(inner, key=lambda b: len(comps[b]))
+
+def census(txt: str, per_step_samples: int, body: str | None = None) -> dict:
+    """The kernels of a while body in optimised HLO text ``txt`` (default: the innermost loop with
+    the most instructions, one closed-loop step per iteration); byte counts divided by
+    ``per_step_samples`` (the vectorised group size)."""
+    comps = _computations(txt)
+    if body is None:
+        body = max(_innermost(txt), key=lambda b: len(comps[b]))
     kernels, small, ops, bytes_out, kinds = 0, 0, 0, 0.0, {}
     for line in comps[body]:
         p = _instr(line)
@@ -109,7 +116,35 @@ def census(txt: str, per_step_samples: int) -> dict:
             "bytes_materialised_per_sample_step": bytes_out, "by_kind": kinds}
 
 
-def forward_hlo(float64=False, micro_batch=64):
+def loops(txt: str, per_step_samples: int) -> list:
+    """The census of every innermost while loop of ``txt`` (one that runs no loop inside), largest
+    first: for a gradient, the forward pass, the block's recomputation and the reverse pass."""
+    out = [census(txt, per_step_samples, body) for body in _innermost(txt)]
+    return sorted(out, key=lambda c: -c["kernels_per_step"])
+
+
+def gradient_hlo(float64=False, batch=64, steps=200):
+    """The optimised HLO of the tuner's per-sample gradient (``tuning.core.sample_costs(...,
+    "reverse")``) on one device, the benchmark's case, ``steps`` steps in blocks of 100."""
+    import jax
+    jax.config.update("jax_enable_x64", bool(float64))
+    import jax.numpy as jnp
+
+    import ftcjax
+    from tuning import core
+    from tuning.settings import TuneSettings
+    dtype = jnp.float64 if float64 else jnp.float32
+    tuner = TuneSettings(dt=1e-3, duration=steps * 1e-3, log_every=min(steps, 100), float32=not float64,
+                         samples=batch).tuner()
+    sc = ftcjax.Scenario.case2(dtype)
+    scs = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), sc)
+    g = ftcjax.Gains.paper(dtype)
+    theta = core.parametrization(tuner, g).to_theta(g)
+    f = jax.jit(lambda th, b: core.sample_costs(tuner, g, th, b, "reverse")[1])
+    return f.lower(theta, scs).compile().as_text(), batch
+
+
+def forward_hlo(float64=False, micro_batch=64, engine="fused"):
     import jax
     jax.config.update("jax_enable_x64", bool(float64))
     import jax.numpy as jnp
@@ -121,7 +156,7 @@ def forward_hlo(float64=False, micro_batch=64):
     sc = ftcjax.Scenario.case2(dtype)
     scs = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (B,) + x.shape), sc)
     cfg = ftcjax.SimConfig(dt=1e-3, duration=0.1, log_every=100)
-    lowered = batching.lower_rollout_batch(cfg, ftcjax.Gains.paper(dtype), scs, micro_batch)
+    lowered = batching.lower_rollout_batch(cfg, ftcjax.Gains.paper(dtype), scs, micro_batch, engine=engine)
     return lowered.compile().as_text(), B
 
 
@@ -129,13 +164,15 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_precision_arg(ap, "float32")
     ap.add_argument("--micro-batch", type=int, default=64)
+    ap.add_argument("--engine", choices=["fused", "vmap"], default="fused",
+                    help="the batching engine (ftcjax.rollout_batch's engine; default fused)")
     ap.add_argument("--json", default=None, help="also write the counts to this file")
     a = ap.parse_args(argv)
     if a.micro_batch < 1:
         ap.error("--micro-batch must be >= 1")
-    txt, B = forward_hlo(a.float64, a.micro_batch)
+    txt, B = forward_hlo(a.float64, a.micro_batch, a.engine)
     out = census(txt, B)
-    out.update(float64=a.float64, micro_batch=a.micro_batch)
+    out.update(float64=a.float64, micro_batch=a.micro_batch, engine=a.engine)
     print(json.dumps(out, indent=1))
     if a.json:
         write_json(a.json, out, indent=1)

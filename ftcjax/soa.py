@@ -81,6 +81,13 @@ def _lit(value):
     return out
 
 
+def _as(e, dtype):
+    """``e`` as an array of ``dtype``: a tracer of that dtype as it is, a constant by NumPy."""
+    if isinstance(e, jax.core.Tracer) or isinstance(e, jax.Array):
+        return e if e.dtype == dtype else lax.convert_element_type(e, dtype)
+    return np.asarray(e, dtype)
+
+
 def _is_const(e):
     return not isinstance(e, jax.core.Tracer) and np.ndim(e) == 0
 
@@ -93,8 +100,8 @@ class _Ctx:
         return np.shape(e) == (self.B,) and self.B != 0
 
     def widen(self, e, dtype):
-        e = jnp.asarray(e, dtype)
-        return e if e.shape == (self.B,) else jnp.broadcast_to(e, (self.B,))
+        e = _as(e, dtype)
+        return e if e.shape == (self.B,) else lax.broadcast_in_dim(e, (self.B,), ())
 
     # -- conversions between the two forms -------------------------------------------------
     def split(self, v, aval):
@@ -205,6 +212,9 @@ def _apply(ctx, eqn, ins):
     if name in _ELEMENTWISE:
         return _elementwise(ctx, eqn.primitive, eqn.params, ins, [v.aval.dtype for v in eqn.invars])
     if name in _MOVEMENT:
+        r = _np_movement(eqn, ins)
+        if r is not None:
+            return r
         r = _movement(eqn, ins)
         return _fallback(ctx, eqn, ins) if r is None else r
     if name in _REDUCE:
@@ -216,6 +226,33 @@ def _apply(ctx, eqn, ins):
     return _fallback(ctx, eqn, ins)
 
 
+_NP_CONST = {"add": np.add, "sub": np.subtract, "mul": np.multiply, "neg": np.negative, "max": np.maximum,
+             "min": np.minimum, "eq": np.equal, "ne": np.not_equal, "lt": np.less, "le": np.less_equal,
+             "gt": np.greater, "ge": np.greater_equal, "and": np.logical_and, "or": np.logical_or,
+             "not": np.logical_not, "abs": np.abs}
+
+
+def _const_elementwise(prim, params, es, dtypes):
+    """A constant operation, folded by NumPy where its result is exact and the same as XLA's (so
+    that index arithmetic stays constant for the movement rules); None otherwise."""
+    name = prim.name
+    if any(np.dtype(d).kind not in "biu" for d in dtypes) and name not in ("select_n", "convert_element_type"):
+        return None                      # floating constants: left to XLA's own folding
+    xs = [np.asarray(e, d) for e, d in zip(es, dtypes, strict=True)]
+    if name in _NP_CONST:
+        f = _NP_CONST[name]
+        if name in ("and", "or", "not") and xs[0].dtype != np.bool_:
+            return None
+        return np.asarray(f(*xs)).astype(xs[0].dtype if name not in ("eq", "ne", "lt", "le", "gt", "ge")
+                                          else np.bool_)
+    if name == "select_n":
+        return xs[1 + int(xs[0])]
+    if name == "convert_element_type" and np.dtype(params["new_dtype"]).kind in "biu" \
+            and xs[0].dtype.kind in "biu":
+        return xs[0].astype(params["new_dtype"])
+    return None
+
+
 def _elementwise(ctx, prim, params, ins, dtypes):
     shape = np.broadcast_shapes(*[a.shape for a in ins])
     ins = [np.broadcast_to(a, shape) for a in ins]
@@ -223,15 +260,63 @@ def _elementwise(ctx, prim, params, ins, dtypes):
     for i in np.ndindex(shape):
         es = [a[i] for a in ins]
         if all(_is_const(e) for e in es):
-            with jax.ensure_compile_time_eval():
-                out[i] = np.asarray(prim.bind(*[np.asarray(e, d) for e, d in zip(es, dtypes, strict=True)], **params))
-            continue
+            c = _const_elementwise(prim, params, es, dtypes)
+            if c is not None:
+                out[i] = c
+                continue
         if any(ctx.is_b(e) for e in es):
             es = [e if ctx.is_b(e) else ctx.widen(e, d) for e, d in zip(es, dtypes, strict=True)]
         else:
-            es = [jnp.asarray(e, d) for e, d in zip(es, dtypes, strict=True)]
+            es = [_as(e, d) for e, d in zip(es, dtypes, strict=True)]
         out[i] = prim.bind(*es, **params)
     return out
+
+
+def _np_movement(eqn, ins):
+    """Data movement of object arrays by NumPy (no JAX dispatch); None where not covered."""
+    name, p = eqn.primitive.name, eqn.params
+    a = ins[0]
+    if name == "slice":
+        strides = p["strides"] or (1,) * a.ndim
+        return a[tuple(slice(lo, hi, st) for lo, hi, st in zip(p["start_indices"], p["limit_indices"], strides,
+                                                                strict=True))]
+    if name == "squeeze":
+        return a.reshape(tuple(eqn.outvars[0].aval.shape))
+    if name == "reshape" and p.get("dimensions") is None:
+        return a.reshape(tuple(p["new_sizes"]))
+    if name == "expand_dims":
+        return a.reshape(tuple(eqn.outvars[0].aval.shape))
+    if name == "broadcast_in_dim":
+        shape = tuple(p["shape"])
+        view = [1] * len(shape)
+        for src, dst in enumerate(p["broadcast_dimensions"]):
+            view[dst] = a.shape[src]
+        return np.broadcast_to(a.reshape(view), shape)
+    if name == "concatenate":
+        return np.concatenate(ins, axis=p["dimension"])
+    if name == "transpose":
+        return np.transpose(a, p["permutation"])
+    if name == "rev":
+        return np.flip(a, axis=tuple(p["dimensions"])) if p["dimensions"] else a
+    if name == "stack":
+        return np.stack(ins, axis=p["axis"])
+    if name == "unstack":
+        return [np.take(a, i, axis=p["axis"]) for i in range(a.shape[p["axis"]])]
+    if name == "split":
+        cuts = np.cumsum([int(k) for k in p["sizes"]])[:-1]
+        return np.split(a, cuts, axis=p["axis"])
+    if name == "pad" and all(lo >= 0 and hi >= 0 for lo, hi, _ in p["padding_config"]):
+        fill = ins[1].reshape(())[()]
+        shape = tuple(eqn.outvars[0].aval.shape)
+        out = _objects(shape)
+        out[...] = _objects(())
+        for i in np.ndindex(shape):
+            out[i] = fill
+        idx = tuple(slice(lo, lo + (n - 1) * (it + 1) + 1 if n else lo, it + 1)
+                    for (lo, _, it), n in zip(p["padding_config"], a.shape, strict=True))
+        out[idx] = a
+        return out
+    return None
 
 
 def _data_operands(name, n):
