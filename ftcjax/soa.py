@@ -188,8 +188,7 @@ def _eval_jaxpr(ctx, jaxpr, consts, args):
 def _closed(cj):
     """(jaxpr, consts as values) of a ClosedJaxpr or an open Jaxpr."""
     if hasattr(cj, "consts"):
-        return cj.jaxpr, [_lit(c) if np.ndim(c) == 0 or np.size(c) <= SPLIT_MAX else _Dense(jnp.asarray(c), False)
-                          for c in cj.consts]
+        return cj.jaxpr, [_const_value(c) for c in cj.consts]
     return cj, []
 
 
@@ -301,7 +300,9 @@ def _np_movement(eqn, ins):
     if name == "stack":
         return np.stack(ins, axis=p["axis"])
     if name == "unstack":
-        return [np.take(a, i, axis=p["axis"]) for i in range(a.shape[p["axis"]])]
+        ax = p["axis"]
+        return [a[(slice(None),) * ax + (slice(i, i + 1),)].reshape(a.shape[:ax] + a.shape[ax + 1:])
+                for i in range(a.shape[ax])]
     if name == "split":
         cuts = np.cumsum([int(k) for k in p["sizes"]])[:-1]
         return np.split(a, cuts, axis=p["axis"])
@@ -549,38 +550,54 @@ def _cond(ctx, eqn, ins):
 # -- the transformation ----------------------------------------------------------------------------
 
 
-def _per_sample_avals(leaves, batched):
-    return [jax.ShapeDtypeStruct(jnp.shape(x)[1:] if b else jnp.shape(x), jnp.result_type(x))
-            for x, b in zip(leaves, batched, strict=True)]
+def _const_value(c):
+    """A jaxpr constant as a value: split (NumPy scalars, or a traced array's elements) or whole."""
+    if np.size(c) > SPLIT_MAX:
+        return _Dense(jnp.asarray(c), False)
+    if isinstance(c, (jax.core.Tracer, jax.Array)):
+        out = _objects(np.shape(c))
+        for i in np.ndindex(np.shape(c)):
+            out[i] = c[i]
+        return out
+    return _lit(c)
 
 
-def _evaluate(f, B, in_tree, leaves, batched):
-    """Run ``f`` (per sample, over the flat ``leaves``) for B samples; outputs batch-first."""
-    avals = _per_sample_avals(leaves, batched)
-    closed, out_shape = jax.make_jaxpr(lambda *xs: f(*jax.tree_util.tree_unflatten(in_tree, xs)),
-                                       return_shape=True)(*avals)
+def _run(jaxpr, B, leaves, batched, out_avals):
+    """Evaluate ``jaxpr`` (one sample's program; its constants are the first inputs) for B
+    samples: inputs batch-first where ``batched``, outputs batch-first."""
     ctx = _Ctx(B)
     ins = []
-    for x, b, a in zip(leaves, batched, avals, strict=True):
-        x = jnp.asarray(x)
-        d = _Dense(jnp.moveaxis(x, 0, -1) if b else x, b)
-        ins.append(d if _whole(a) else ctx.split(d, a))
-    jaxpr, consts = _closed(closed)
-    outs = _eval_jaxpr(ctx, jaxpr, consts, ins)
-    flat_out, out_tree = jax.tree_util.tree_flatten(out_shape)
+    for x, b, v in zip(leaves, batched, list(jaxpr.constvars) + list(jaxpr.invars), strict=True):
+        if not b:
+            ins.append(_const_value(x))
+            continue
+        d = _Dense(jnp.moveaxis(jnp.asarray(x), 0, -1), True)
+        ins.append(d if _whole(v.aval) else ctx.split(d, v.aval))
+    nc = len(jaxpr.constvars)
+    outs = _eval_jaxpr(ctx, jaxpr, ins[:nc], ins[nc:])
     res = []
-    for o, s in zip(outs, flat_out, strict=True):
+    for o, s in zip(outs, out_avals, strict=True):
         d = ctx.dense(o, s)
         x = d.x if d.batched else jnp.broadcast_to(d.x[..., None], tuple(s.shape) + (B,))
         res.append(jnp.moveaxis(jnp.asarray(x, s.dtype), -1, 0))
-    return jax.tree_util.tree_unflatten(out_tree, res)
+    return res
+
+
+def _trace(f, leaves, batched):
+    """One sample's program of ``f`` over the flat ``leaves``: (jaxpr, its constants, output avals,
+    output tree)."""
+    avals = [jax.ShapeDtypeStruct(jnp.shape(x)[1:] if b else jnp.shape(x), jnp.result_type(x))
+             for x, b in zip(leaves, batched, strict=True)]
+    closed, out_shape = jax.make_jaxpr(f, return_shape=True)(*avals)
+    flat_out, out_tree = jax.tree_util.tree_flatten(out_shape)
+    return closed.jaxpr, list(closed.consts), flat_out, out_tree
 
 
 def soa_vmap(f, in_axes=0):
     """``jax.vmap(f, in_axes)`` for ``in_axes`` made of 0 and None (one per positional argument,
     or one for all), evaluated component by component (this module's docstring). Outputs are
     batched on axis 0. Reverse-mode derivatives through it are the per-sample VJP of ``f``,
-    evaluated the same way."""
+    evaluated the same way (values ``f`` closes over included)."""
 
     @functools.wraps(f)
     def wrapped(*args):
@@ -597,15 +614,25 @@ def soa_vmap(f, in_axes=0):
         if len(sizes) != 1:
             raise ValueError(f"soa_vmap: the batched arguments need one common leading size, got {sorted(sizes)}")
         (B,) = sizes
-        return _differentiable(f, B, in_tree, tuple(batched))(*leaves)
+        jaxpr, consts, out_avals, out_tree = _trace(
+            lambda *xs: f(*jax.tree_util.tree_unflatten(in_tree, xs)), leaves, batched)
+        run = _differentiable(jaxpr, B, (False,) * len(consts) + tuple(batched), out_avals)
+        return jax.tree_util.tree_unflatten(out_tree, run(*consts, *leaves))
 
     return wrapped
 
 
-def _differentiable(f, B, in_tree, batched):
+def _differentiable(jaxpr, B, batched, out_avals):
+    """The batched evaluation of ``jaxpr`` (constants first) as a ``custom_vjp`` whose backward
+    pass is the per-sample VJP of the same program, evaluated component by component."""
+    nc = len(jaxpr.constvars)
+
+    def one(*xs):                            # one sample: constants, then inputs
+        return jax.core.eval_jaxpr(jaxpr, xs[:nc], *xs[nc:])
+
     @jax.custom_vjp
     def run(*leaves):
-        return _evaluate(f, B, in_tree, leaves, batched)
+        return _run(jaxpr, B, leaves, batched, out_avals)
 
     def fwd(*leaves):
         return run(*leaves), leaves
@@ -613,22 +640,21 @@ def _differentiable(f, B, in_tree, batched):
     def bwd(leaves, ct):
         n = len(leaves)
         inexact = [jnp.issubdtype(jnp.result_type(x), jnp.inexact) for x in leaves]
-        ct_leaves, ct_tree = jax.tree_util.tree_flatten(ct)
 
-        def per_sample_vjp(*flat):              # one sample's inputs and output cotangent
+        def per_sample_vjp(*flat):              # one sample's inputs and output cotangents
             xs = flat[:n]
 
             def g(*diff):
                 it = iter(diff)
-                full = [next(it) if m else x for x, m in zip(xs, inexact, strict=True)]
-                return f(*jax.tree_util.tree_unflatten(in_tree, full))
+                return one(*[next(it) if m else x for x, m in zip(xs, inexact, strict=True)])
 
             _, vjp = jax.vjp(g, *[x for x, m in zip(xs, inexact, strict=True) if m])
-            return vjp(jax.tree_util.tree_unflatten(ct_tree, list(flat[n:])))
+            return vjp(list(flat[n:]))
 
-        flat_in = list(leaves) + list(ct_leaves)
-        grads = iter(_evaluate(per_sample_vjp, B, jax.tree_util.tree_structure(tuple(flat_in)), flat_in,
-                               tuple(batched) + (True,) * len(ct_leaves)))
+        flat_in = list(leaves) + list(ct)
+        mask = tuple(batched) + (True,) * len(ct)
+        bj, bconsts, b_avals, _ = _trace(per_sample_vjp, flat_in, mask)
+        grads = iter(_run(bj, B, bconsts + flat_in, (False,) * len(bconsts) + mask, b_avals))
         out = []
         for x, m, b in zip(leaves, inexact, batched, strict=True):
             if not m:
