@@ -19,8 +19,9 @@ Loops (``scan``, ``fori_loop``), ``cond``, ``jit``, ``checkpoint`` and custom de
 are followed inside; larger values (a loop's stacked outputs, a log) are kept whole, batch axis
 last, and any operation this module has no component rule for is applied to them by ``vmap``
 (correct for every primitive, just not split). Where a derivative is taken *through*
-``soa_vmap``, the backward pass is the per-sample VJP of ``f`` evaluated the same way, so the
-library's custom JVP rules (the guarded fractional powers) hold in the fused program too.
+``soa_vmap`` (forward or reverse mode), it is the per-sample JVP of ``f`` evaluated the same way
+(and, in reverse mode, its transpose), so the library's custom JVP rules (the guarded
+fractional powers) hold in the fused program too.
 
 docs/architecture.md ("The fused engine") explains why the readable functions stay the only
 source and this transformation derives the fused program from them.
@@ -596,8 +597,8 @@ def _trace(f, leaves, batched):
 def soa_vmap(f, in_axes=0):
     """``jax.vmap(f, in_axes)`` for ``in_axes`` made of 0 and None (one per positional argument,
     or one for all), evaluated component by component (this module's docstring). Outputs are
-    batched on axis 0. Reverse-mode derivatives through it are the per-sample VJP of ``f``,
-    evaluated the same way (values ``f`` closes over included)."""
+    batched on axis 0. Derivatives through it (forward and reverse mode) are those of the
+    per-sample JVP of ``f``, evaluated the same way (values ``f`` closes over included)."""
 
     @functools.wraps(f)
     def wrapped(*args):
@@ -623,46 +624,43 @@ def soa_vmap(f, in_axes=0):
 
 
 def _differentiable(jaxpr, B, batched, out_avals):
-    """The batched evaluation of ``jaxpr`` (constants first) as a ``custom_vjp`` whose backward
-    pass is the per-sample VJP of the same program, evaluated component by component."""
+    """The batched evaluation of ``jaxpr`` (constants first) as a ``custom_jvp`` whose rule is the
+    per-sample JVP of the same program, evaluated component by component; reverse mode is JAX's
+    transpose of that (linear, elementwise) rule."""
     nc = len(jaxpr.constvars)
+    out_inexact = [jnp.issubdtype(a.dtype, jnp.inexact) for a in out_avals]
 
     def one(*xs):                            # one sample: constants, then inputs
         return jax.core.eval_jaxpr(jaxpr, xs[:nc], *xs[nc:])
 
-    @jax.custom_vjp
+    @jax.custom_jvp
     def run(*leaves):
         return _run(jaxpr, B, leaves, batched, out_avals)
 
-    def fwd(*leaves):
-        return run(*leaves), leaves
+    @run.defjvp
+    def run_jvp(primals, tangents):
+        n = len(primals)
+        inexact = [jnp.issubdtype(jnp.result_type(x), jnp.inexact) for x in primals]
+        diff_t = [jnp.asarray(t, jnp.result_type(x)) for x, t, m in zip(primals, tangents, inexact, strict=True) if m]
 
-    def bwd(leaves, ct):
-        n = len(leaves)
-        inexact = [jnp.issubdtype(jnp.result_type(x), jnp.inexact) for x in leaves]
-
-        def per_sample_vjp(*flat):              # one sample's inputs and output cotangents
-            xs = flat[:n]
+        def per_sample_jvp(*flat):               # one sample's inputs and input tangents
+            xs, ts = flat[:n], flat[n:]
 
             def g(*diff):
                 it = iter(diff)
                 return one(*[next(it) if m else x for x, m in zip(xs, inexact, strict=True)])
 
-            _, vjp = jax.vjp(g, *[x for x, m in zip(xs, inexact, strict=True) if m])
-            return vjp(list(flat[n:]))
+            out, tout = jax.jvp(g, [x for x, m in zip(xs, inexact, strict=True) if m], list(ts))
+            return list(out) + [t for t, m in zip(tout, out_inexact, strict=True) if m]
 
-        flat_in = list(leaves) + list(ct)
-        mask = tuple(batched) + (True,) * len(ct)
-        bj, bconsts, b_avals, _ = _trace(per_sample_vjp, flat_in, mask)
-        grads = iter(_run(bj, B, bconsts + flat_in, (False,) * len(bconsts) + mask, b_avals))
-        out = []
-        for x, m, b in zip(leaves, inexact, batched, strict=True):
-            if not m:
-                out.append(None)
-                continue
-            gx = next(grads)
-            out.append(gx if b else jnp.sum(gx, axis=0).astype(jnp.result_type(x)))
-        return tuple(out)
+        flat_in = list(primals) + diff_t
+        mask = tuple(batched) + tuple(b for b, m in zip(batched, inexact, strict=True) if m)
+        fj, fconsts, f_avals, _ = _trace(per_sample_jvp, flat_in, mask)
+        res = _run(fj, B, fconsts + flat_in, (False,) * len(fconsts) + mask, f_avals)
+        outs, touts = res[:len(out_avals)], iter(res[len(out_avals):])
+        tangents_out = [next(touts) if m else np.zeros(o.shape, jax.dtypes.float0)
+                        for o, m in zip(outs, out_inexact, strict=True)]
+        return outs, tangents_out
 
-    run.defvjp(fwd, bwd)
     return run
+

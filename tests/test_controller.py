@@ -145,11 +145,18 @@ SHORT = ftcjax.SimConfig(dt=1e-3, duration=1.5, log_every=10)
 
 
 def test_bs_is_proposed_with_alpha1_one():
+    # The same arithmetic in two programs (alpha1 static in one, traced in the other). XLA's CPU
+    # multi-output fusion (ftcjax.devices.multi_output_fusion) may group the two differently,
+    # which changes round-off by an ulp (first seen at 48 ms); the observers' sliding-mode sign
+    # terms then amplify it: measured 5e-7 of the largest position and, where a sign term switches
+    # one step apart, 2.5e-4 of the largest command over 1.5 s. Tolerances 1e-5 (positions) and
+    # 2e-3 (commands) of the largest value: above that, below any difference of the law (a wrong
+    # exponent moves the commands by percent over the whole flight).
     sc = ftcjax.Scenario.case1()
     a = ftcjax.rollout(SHORT.replace(controller="bs"), Gains.paper(), sc)
     b = ftcjax.rollout(SHORT, Gains.paper().replace(alpha1=jnp.asarray(1.0)), sc)
-    np.testing.assert_array_equal(a.state.pos_w, b.state.pos_w)
-    np.testing.assert_array_equal(a.u_cmd, b.u_cmd)
+    for x, y, tol in ((a.state.pos_w, b.state.pos_w, 1e-5), (a.u_cmd, b.u_cmd, 2e-3)):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=0, atol=tol * float(np.max(np.abs(y))))
 
 
 def test_variants_leave_their_states_at_zero():

@@ -15,14 +15,28 @@ CFG = ftcjax.SimConfig(dt=2e-3, duration=1.0, log_every=25)
 
 
 def test_zero_sensor_model_is_bitwise_the_true_state():
-    """A sensor model with zero noise, bias and delay (and a longer buffer) changes no bit of any
-    log field."""
+    """A sensor model with zero noise, bias and delay (and a longer buffer) measures the true
+    state bit for bit, and the closed loop then flies the same flight: to round-off, since the two
+    loops are different programs, which XLA's CPU multi-output fusion may group differently (an
+    ulp, amplified by the observers' sliding-mode sign terms: measured 2e-7 of the largest value
+    over 1 s; tolerance 1e-5, far below what a measurement error of the sensor model's size, 5 mm
+    or 0.2 deg, does to the flight)."""
     sc = ftcjax.Scenario.case2()
+    for s in (SensorParams.make(), SensorParams.make(buffer=3)):
+        buf = sensor_init(s, sc.x0)
+        for k in range(3):
+            buf, meas = sensor_update(s, buf, sc.x0, jnp.asarray(k, jnp.int32))
+            for x, y in zip(jax.tree_util.tree_leaves(meas), jax.tree_util.tree_leaves(sc.x0), strict=True):
+                np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     a = ftcjax.rollout(CFG, ftcjax.Gains.paper(), sc)
     for s in (SensorParams.make(), SensorParams.make(buffer=3)):
         b = ftcjax.rollout(CFG, ftcjax.Gains.paper(), sc.replace(sensors=s))
         for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True):
-            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+            x, y = np.asarray(x), np.asarray(y)
+            if np.issubdtype(y.dtype, np.floating):
+                np.testing.assert_allclose(x, y, rtol=0, atol=1e-5 * max(1.0, float(np.max(np.abs(y)))))
+            else:
+                np.testing.assert_array_equal(x, y)
 
 
 def test_noise_and_bias_statistics():

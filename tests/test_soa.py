@@ -78,9 +78,10 @@ def test_one_step_of_every_controller_equals_vmap_on_random_states(name):
 
 
 def test_the_backward_pass_equals_the_vjp_of_the_reference_step():
-    # Reverse mode through soa_vmap is the per-sample VJP of the step evaluated component-wise;
-    # it must equal jax.vjp of the vmapped reference, for the gains (shared: summed over the
-    # samples) and for the carry (per sample).
+    # Reverse mode through soa_vmap is the transpose of the per-sample JVP of the step, evaluated
+    # component-wise; it must equal jax.vjp of the vmapped reference, for the gains (shared:
+    # summed over the samples) and for the carry (per sample). Forward mode likewise equals
+    # jax.jvp of the reference.
     cfg = resolved(ftcjax.SimConfig(dt=1e-3, duration=0.01))
     gains = ftcjax.Gains.paper(jnp.float64)
     scs, _ = sample_scenarios(5, 4)
@@ -105,6 +106,13 @@ def test_the_backward_pass_equals_the_vjp_of_the_reference_step():
     # float0 cotangents of the integer and boolean carry leaves are compared by shape only
     fl = lambda t: [x for x in jax.tree_util.tree_leaves(t) if x.dtype != jax.dtypes.float0]  # noqa: E731
     _close(fl(got), fl(ref), 1e-10)
+
+    tg = jax.tree_util.tree_map(lambda x: 0.1 * jnp.sin(jnp.arange(x.size, dtype=x.dtype).reshape(x.shape)), gains)
+
+    def push(vm):
+        return jax.jvp(lambda g: vm(step, (None, 0, 0))(g, scs, carry), (gains,), (tg,))
+
+    _close(fl(jax.jit(lambda: push(soa_vmap))()), fl(jax.jit(lambda: push(jax.vmap))()), 1e-10)
 
 
 @pytest.mark.parametrize("name", ["proposed", "se3"])
@@ -134,7 +142,7 @@ def test_gradients_through_the_fused_engine_equal_the_vmap_engine():
 
 def test_fractional_powers_keep_finite_exact_derivatives_at_zero():
     # vsig's custom JVP gives 0 (a < 1) and the identity (a = 1) at x = 0; the component-wise
-    # program must keep that rule, in the per-sample gradient and through the custom VJP.
+    # program must keep that rule, in the per-sample gradient and through the custom JVP (reverse mode).
     x = jnp.array([[0.0, 0.0, 0.0], [1e-30, 0.0, -2e-30], [0.3, -0.4, 1.2]])
     a = jnp.array([0.5, 1.0, 0.75])
 
