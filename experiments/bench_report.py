@@ -145,6 +145,8 @@ def report(res, args):
             print(f"{d:>7} {r['B']:>6} {r['steps']:>6} {r['micro_batch']:>5} {r['sample_steps_per_s']:>15.3g} "
                   f"{r['compile_s']:>9.1f}{tail}")
     for mb, c in res["fusion_census"].items():
+        if "kernels_per_step" not in c:          # the vmap engine's and the gradient's counts
+            continue
         print(
             f"step loop, micro_batch {mb}: {c['kernels_per_step']} kernels per step ({c['fusions_per_step']} fusions, "
             f"{c['small_kernels_le3_ops']} of <= 3 ops), {c['bytes_materialised_per_sample_step']:.0f} B "

@@ -61,12 +61,18 @@ def multi_output_fusion() -> bool:
     faster and compiled ~2x faster, the component-major forward pass ~1.5x faster. It is
     ignored on accelerators. Left alone when the backend has already started (the flag can no
     longer act), when ``XLA_FLAGS`` already sets ``xla_backend_extra_options`` (the user
-    chose), or with ``FTCJAX_NO_FUSION_FLAG=1``. Returns whether the flag is now in XLA_FLAGS."""
+    chose), or with ``FTCJAX_NO_FUSION_FLAG=1`` (which also removes the flag from an inherited
+    ``XLA_FLAGS``). Returns whether the flag is now in XLA_FLAGS."""
     flags = os.environ.get("XLA_FLAGS", "")
+    if _backend_started():
+        return MULTI_OUTPUT_FUSION_FLAG in flags
+    if os.environ.get(ENV_NO_FUSION_FLAG, "") not in ("", "0"):
+        # also drop the flag a parent process of this project passed down in XLA_FLAGS
+        os.environ["XLA_FLAGS"] = " ".join(f for f in flags.split() if f != MULTI_OUTPUT_FUSION_FLAG)
+        return False
     if MULTI_OUTPUT_FUSION_FLAG in flags:
         return True
-    if os.environ.get(ENV_NO_FUSION_FLAG, "") not in ("", "0") or "xla_backend_extra_options" in flags \
-            or _backend_started():
+    if "xla_backend_extra_options" in flags:
         return False
     os.environ["XLA_FLAGS"] = f"{flags} {MULTI_OUTPUT_FUSION_FLAG}".strip()
     return True

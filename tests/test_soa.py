@@ -207,3 +207,26 @@ def test_the_fused_engine_keeps_micro_batch_reproducibility():
     for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True):
         np.testing.assert_array_equal(np.asarray(x)[:4], np.asarray(y))
 
+
+
+def test_the_fusion_flag_is_set_at_import_and_can_be_refused():
+    # import ftcjax appends XLA's CPU multi-output fusion to XLA_FLAGS (before the backend
+    # starts); FTCJAX_NO_FUSION_FLAG=1 keeps it off, even when a parent process passed it down;
+    # a user's own xla_backend_extra_options is left as it is.
+    import os
+    import subprocess
+    import sys
+
+    from ftcjax.devices import MULTI_OUTPUT_FUSION_FLAG
+
+    def flags_after_import(**env):
+        e = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "FTCJAX_NO_FUSION_FLAG")}
+        e.update(env)
+        out = subprocess.run([sys.executable, "-c", "import os, ftcjax; print(os.environ.get('XLA_FLAGS', ''))"],
+                             env=e, capture_output=True, text=True, check=True)
+        return out.stdout.strip()
+
+    assert MULTI_OUTPUT_FUSION_FLAG in flags_after_import()
+    assert flags_after_import(FTCJAX_NO_FUSION_FLAG="1", XLA_FLAGS=f"--x=1 {MULTI_OUTPUT_FUSION_FLAG}") == "--x=1"
+    own = "--xla_backend_extra_options=xla_cpu_flatten_after_fusion"
+    assert flags_after_import(XLA_FLAGS=own) == own
