@@ -53,11 +53,11 @@ _ELEMENTWISE = frozenset({
 })
 _MOVEMENT = frozenset({"slice", "squeeze", "reshape", "broadcast_in_dim", "concatenate", "transpose",
                        "stack", "split", "unstack", "rev", "pad", "gather", "scatter", "dynamic_slice",
-                       "dynamic_update_slice", "expand_dims", "select_and_gather_add"})
+                       "dynamic_update_slice", "expand_dims"})
 _REDUCE = {"reduce_sum": lax.add_p, "reduce_max": lax.max_p, "reduce_min": lax.min_p,
            "reduce_and": lax.and_p, "reduce_or": lax.or_p, "reduce_prod": lax.mul_p}
 _INLINE = frozenset({"jit", "pjit", "closed_call", "core_call", "remat2", "checkpoint", "custom_jvp_call",
-                     "custom_vjp_call", "custom_lin"})
+                     "custom_vjp_call"})
 
 
 class _Dense:
