@@ -20,25 +20,37 @@ intervals (``--boot`` resamples of the samples); a ranking is claimed only where
 excludes 0. RMSE differences use the samples neither entry diverged on (the count is reported).
 
 Writes DIR/comparison.json, DIR/comparison.md (the tables) and DIR/comparison.png (RMSE
-distributions per scenario and entry).
+distributions per scenario and entry). Durable as the sweep: each entry's scores are kept as they
+finish (DIR/scores/, the sweep's checked chunks), one writer per folder (DIR/.lock), a fresh run
+into a folder holding another comparison is refused unless ``--overwrite``; Ctrl-C and SIGTERM
+write comparison.json of the finished scenarios (``"complete": false``) and exit 130 / 143, and
+``--resume DIR`` continues with the saved settings, reusing every finished score.
 """
 
 from __future__ import annotations
 
 import argparse
 import itertools
+import json
 import os
+import re
 import sys
 import time
 
 from ftcjax.cli import (
     Progress,
+    Terminated,
     add_micro_batch_arg,
     add_plugin_arg,
     add_precision_arg,
     atomic_path,
+    describe_kind,
     file_system_errors,
+    handle_sigterm,
+    hold_folder,
+    import_plugins,
     prepare_out,
+    refuse_other_run,
     save_figure,
     scenario_help,
     setup_precision,
@@ -51,6 +63,8 @@ from tuning import TRAIN_SIM
 # horizon (tuning.TRAIN_SIM, 20 s) on which the gains were tuned.
 DURATION = {**DURATIONS, "case2": TRAIN_SIM.duration}
 STATS = ("mean", "p50", "p95", "p99", "cvar95")
+OUTPUTS = ("comparison.json", "comparison.md", "comparison.png")
+KIND = "experiments.compare"
 
 
 def parse_entries(p, entries, gains, defaults):
@@ -220,7 +234,13 @@ def parse(argv=None):
     p.add_argument("--tol", type=float, default=0.5, help="success: final error below this, m (default 0.5)")
     p.add_argument("--boot", type=int, default=2000, help="bootstrap resamples (default 2000)")
     add_precision_arg(p, "float64")
+    p.add_argument("--resume", default=None, metavar="DIR",
+                   help="continue the comparison saved in DIR with its settings (no other flag)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="a fresh run into a folder holding another comparison replaces it (otherwise refused)")
     args = p.parse_args(argv)
+    if args.resume:
+        args = _resumed(p, args, argv)
     entries = parse_entries(p, args.entries, args.gains, args.with_defaults)
     for name in ("samples", "chunk", "log_every", "boot"):
         if getattr(args, name) < 1:
@@ -232,8 +252,51 @@ def parse(argv=None):
     scen = [s for s in args.scenarios.split(",") if s]
     if not scen:
         p.error("--scenarios: give at least one")
-    prepare_out(p, args.out, files=("comparison.json", "comparison.md", "comparison.png"))
     return p, args, entries, scen
+
+
+def _resumed(p, args, argv):
+    """The saved settings of the comparison in ``args.resume`` (refused in one line if it holds
+    none, or if another flag is given)."""
+    folder = args.resume
+    given = [a for a in (argv if argv is not None else sys.argv[1:]) if a.startswith("--") and a != "--resume"]
+    if given:
+        p.error(f"--resume takes the saved settings; remove {', '.join(given)}")
+    path = os.path.join(folder, "settings.json")
+    if not os.path.isdir(folder):
+        p.error(f"--resume {folder}: " + ("is a file, not a comparison's folder" if os.path.exists(folder)
+                                          else "no such folder"))
+    if not os.path.isfile(path):
+        p.error(f"--resume {folder}: no settings.json there, so it holds no comparison")
+    try:
+        with open(path) as fh:
+            saved = json.load(fh)
+    except (ValueError, UnicodeDecodeError) as e:
+        p.error(f"--resume {path} is damaged (not valid JSON: {e}); start afresh with --overwrite")
+    if not isinstance(saved, dict) or saved.get("kind") != KIND or not isinstance(saved.get("settings"), dict):
+        kind = saved.get("kind") if isinstance(saved, dict) else None
+        if kind is None and os.path.isdir(os.path.join(folder, "chunks")):
+            kind = "experiments.monte_carlo"
+        p.error(f"--resume {folder}: holds {describe_kind(kind)}, not a comparison (experiments.compare)")
+    known = set(vars(args))
+    unknown = sorted(set(saved["settings"]) - known)
+    if unknown:
+        p.error(f"--resume {folder}: settings of another version (unknown {', '.join(unknown)}); start afresh")
+    args = argparse.Namespace(**{**vars(args), **saved["settings"]})
+    args.out, args.resume, args.overwrite = folder, folder, False
+    import_plugins(p, args.plugin)
+    return args
+
+
+def _saved_settings(args):
+    return {k: v for k, v in vars(args).items() if k not in ("resume", "overwrite")}
+
+
+def scores_dir(out, i, scenario, label):
+    """Where one entry's scores on one scenario are kept (the sweep's chunks)."""
+    name = scenario if re.fullmatch(r"[A-Za-z0-9_.-]+", scenario) else "scenario"
+    safe = lambda x: re.sub(r"[^A-Za-z0-9_.()-]", "_", x)  # noqa: E731
+    return os.path.join(out, "scores", f"{i}_{safe(os.path.basename(name))}", safe(label))
 
 
 def load_gains(p, entries, dtype):
@@ -267,17 +330,19 @@ def configs(p, args, scen, entries, durations):
     return out
 
 
-def score(args, s, n, entries, cfgs, gains, base, duration):
-    """One scenario: every entry's sweep on the same draws, summaries, pairs and verdicts."""
+def score(args, s, n, entries, cfgs, gains, base, duration, i=0):
+    """One scenario: every entry's sweep on the same draws (each kept under DIR/scores/ as it
+    finishes, reused on --resume), summaries, pairs and verdicts."""
     from ftcjax import sweep
     from ftcjax.sampling import ScenarioRanges
     res = {}
-    prog = Progress(n * len(entries), f"{s:>8}")
+    prog = Progress(n * len(entries), f"{os.path.basename(s):>8}")
     for label, _ctrl, _ in entries:
         done0 = prog.n
         res[label] = sweep.run_sweep(cfgs[s, label], gains[label], n, args.seed, base, ScenarioRanges.paper(),
                                      chunk=args.chunk, success_tol=args.tol, micro_batch=args.micro_batch,
-                                     progress=lambda d, tot, note, d0=done0: prog.update(d0 + d - prog.n, note))
+                                     progress=lambda d, tot, note, d0=done0: prog.update(d0 + d - prog.n, note),
+                                     out_dir=scores_dir(args.out, i, s, label), resume=bool(args.resume))
     block = dict(n=n, duration=duration, micro_batch=next(iter(res.values())).info["micro_batch"],
                  entries={l: summarise(r) for l, r in res.items()}, pairs={}, verdicts=[])
     for (la, ra), (lb, rb) in itertools.combinations(res.items(), 2):
@@ -289,6 +354,7 @@ def score(args, s, n, entries, cfgs, gains, base, duration):
 
 @file_system_errors("experiments.compare")
 def main(argv=None):
+    """The command; returns its exit status (0 done, 130 Ctrl-C, 143 SIGTERM: resumable)."""
     p, args, entries, scen = parse(argv)
     dtype = setup_precision(args)
     import jax
@@ -297,20 +363,41 @@ def main(argv=None):
     from ftcjax.devices import device_summary
 
     gains = load_gains(p, entries, dtype)
-    bases = {s: scenario_from_arg(p, s, dtype) for s in scen}
+    bases = {s: scenario_from_arg(p, s, dtype, "--scenarios") for s in scen}
     durations = {s: args.duration or DURATION.get(s, 20.0) for s in scen}
     cfgs = configs(p, args, scen, entries, durations)
-    comp = dict(settings=dict(vars(args), precision="float32" if args.float32 else "float64",
+    # every input is read and checked: now the folder
+    prepare_out(p, args.out, files=OUTPUTS)
+    hold_folder(p, args.out, "comparison")
+    if not args.resume:
+        refuse_other_run(p, args.out, args.overwrite, files=OUTPUTS + ("settings.json",), folders=("scores",))
+        write_json(os.path.join(args.out, "settings.json"), dict(kind=KIND, settings=_saved_settings(args)))
+    comp = dict(complete=False,
+                settings=dict(_saved_settings(args), precision="float32" if args.float32 else "float64",
                               entries=[dict(label=l, controller=c, gains_file=f) for l, c, f in entries],
                               ranges_note="ScenarioRanges.paper() around each base scenario", **device_summary()),
                 scenarios={})
     results = {}
     t0 = time.time()
-    for i, s in enumerate(scen):
-        n = args.samples if i == 0 or args.samples_other is None else args.samples_other
-        results[s], comp["scenarios"][s] = score(args, s, n, entries, cfgs, gains, bases[s], durations[s])
-        for v in comp["scenarios"][s]["verdicts"]:
-            print(f"  {s}: {v}")
+    restore_sigterm = handle_sigterm()
+    try:
+        for i, s in enumerate(scen):
+            n = args.samples if i == 0 or args.samples_other is None else args.samples_other
+            results[s], comp["scenarios"][s] = score(args, s, n, entries, cfgs, gains, bases[s], durations[s], i)
+            for v in comp["scenarios"][s]["verdicts"]:
+                print(f"  {s}: {v}")
+    except KeyboardInterrupt as e:
+        terminated = isinstance(e, Terminated)
+        comp["wall_s"] = time.time() - t0
+        write_json(os.path.join(args.out, "comparison.json"), comp)
+        sys.stderr.write(f"\n{'terminated (SIGTERM)' if terminated else 'interrupted'}: wrote "
+                         f"{args.out}/comparison.json with the {len(comp['scenarios'])} finished scenario(s) "
+                         f"(complete: false); the finished scores are kept; continue with "
+                         f"python -m experiments.compare --resume {args.out}\n")
+        return 143 if terminated else 130
+    finally:
+        restore_sigterm()
+    comp["complete"] = True
     comp["wall_s"] = time.time() - t0
     write_json(os.path.join(args.out, "comparison.json"), comp)
     with atomic_path(os.path.join(args.out, "comparison.md")) as tmp, open(tmp, "w") as fh:
@@ -323,4 +410,5 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from ftcjax.cli import exit_now
+    exit_now(main())

@@ -219,7 +219,7 @@ def _run(p, args, names, writer):
     cfgs = {c: sim_config(p, args, controller=c) for c in names}
     settings = {k: v for k, v in vars(args).items() if k not in ("resume", "coordinator", "process_id", "overwrite")}
     if not args.resume and writer:
-        write_json(os.path.join(args.out, "settings.json"), dict(settings=settings))
+        write_json(os.path.join(args.out, "settings.json"), dict(kind="experiments.monte_carlo", settings=settings))
     summary = {"complete": False, "settings": dict(settings, precision="float32" if args.float32 else "float64",
                                                    ranges=dataclasses.asdict(ranges), **device_summary()),
                "controllers": {}}

@@ -149,47 +149,14 @@ def scenario_help():
             "the case2 plant and disturbances)")
 
 
-def scenario_from_arg(p: argparse.ArgumentParser, name: str, dtype):
-    """The scenario a --scenario value names (``Scenario.named``, or a waypoint JSON file)."""
+def scenario_from_arg(p: argparse.ArgumentParser, name: str, dtype, flag: str = "--scenario"):
+    """The scenario a --scenario value names (``Scenario.from_spec``: a built-in name or a
+    waypoint JSON file); a bad value ends the command in one line naming the flag."""
     import ftcjax
-    if name in ftcjax.scenarios.SCENARIO_NAMES:
-        return ftcjax.Scenario.named(name, dtype)
-    if name.endswith(".json"):
-        try:
-            with open(name) as fh:
-                d = json.load(fh)
-        except OSError as e:
-            p.error(f"--scenario {name}: cannot read it ({e.strerror or e})")
-        except ValueError as e:
-            p.error(f"--scenario {name}: not valid JSON ({e})")
-        form = 'an object {"times": [t0, t1, ...], "points": [[x, y, z], ...]}'
-        if not isinstance(d, dict):
-            p.error(f"--scenario {name}: must hold {form}, got a JSON {type(d).__name__}")
-        missing = [k for k in ("times", "points") if k not in d]
-        unknown = sorted(set(d) - {"times", "points"})
-        if missing or unknown:
-            p.error(
-                f"--scenario {name}: must hold {form}; "
-                + "; ".join(
-                    ([f"missing {', '.join(missing)}"] if missing else [])
-                    + ([f"unknown {', '.join(unknown)}"] if unknown else [])
-                )
-            )
-        for k in ("times", "points"):
-            flat = d[k] if k == "times" else [c for row in (d[k] if isinstance(d[k], list) else [None]) for c in
-                                                (row if isinstance(row, list) else [row])]
-            if not isinstance(d[k], list) or not all(
-                isinstance(x, (int, float)) and not isinstance(x, bool) for x in flat
-            ):
-                p.error(
-                    f"--scenario {name}: {k} must be a list of numbers" + (" (rows [x, y, z])" if k == "points" else "")
-                )
-        try:
-            ref = ftcjax.Reference.waypoints(d["times"], d["points"], dtype=dtype)
-        except (ValueError, TypeError) as e:
-            p.error(f"--scenario {name}: {e}")
-        return ftcjax.Scenario.case2(dtype).replace(ref=ref)
-    p.error(f"--scenario must be one of {', '.join(ftcjax.scenarios.SCENARIO_NAMES)} or a FILE.json, got {name!r}")
+    try:
+        return ftcjax.Scenario.from_spec(name, dtype)
+    except ValueError as e:
+        p.error(f"{flag} {e}" if name.endswith(".json") else f"{flag}: {e}")
 
 
 def setup_precision(args):
@@ -286,6 +253,37 @@ def refuse_other_run(p: argparse.ArgumentParser, out: str, overwrite: bool, file
             shutil.rmtree(path) if os.path.isdir(path) else os.remove(path)
         except OSError as e:
             p.error(f"--overwrite: cannot remove {path} ({e.strerror or e})")
+
+
+def exit_now(code) -> None:
+    """End a command's process with ``code`` (an int; None is 0): flush stdout and stderr, run
+    the exit handlers (the folder locks' release), then ``os._exit``. An interrupt can land while
+    XLA compiles on its own threads; normal interpreter shutdown would then tear the runtime down
+    under them (a segmentation fault after the command had already written its results), which
+    ``os._exit`` skips."""
+    import atexit
+    code = 0 if code is None else code
+    if not isinstance(code, int):              # a SystemExit message
+        sys.stderr.write(f"{code}\n")
+        code = 1
+    try:
+        atexit._run_exitfuncs()
+    finally:
+        for stream in (sys.stdout, sys.stderr):
+            try:
+                stream.flush()
+            except (OSError, ValueError):
+                pass
+        os._exit(code)
+
+
+# What each command's settings.json says it is (its "kind"), for refusing a folder by what it holds.
+KINDS = {"tuning.tune": "a tuning run (tuning.tune)", "experiments.compare": "a comparison (experiments.compare)",
+         "experiments.monte_carlo": "a Monte Carlo sweep (experiments.monte_carlo)"}
+
+
+def describe_kind(kind) -> str:
+    return KINDS.get(kind, f"the results of {kind}" if kind else "another command's results")
 
 
 class Terminated(KeyboardInterrupt):

@@ -20,7 +20,7 @@ from .types import PlantState, is_concrete, pytree
 
 QUAT_NORM_TOL = 1e-6   # |norm - 1| accepted for x0.quat (from_euler gives ~1e-16)
 
-__all__ = ["Scenario", "stack", "batch_size", "index", "SCENARIO_NAMES", "DURATIONS"]
+__all__ = ["Scenario", "stack", "batch_size", "index", "read_waypoints", "SCENARIO_NAMES", "DURATIONS"]
 
 SCENARIO_NAMES = ("case1", "case2", "circle", "slalom")
 # How long each named scenario is flown to reproduce it (s; docs/readings.md, Durations): Case 2
@@ -93,6 +93,27 @@ class Scenario:
             raise ValueError(f"scenario must be one of {SCENARIO_NAMES}, got {name!r}")
         return getattr(cls, name)(dtype)
 
+    @classmethod
+    def from_spec(cls, spec: str, dtype=None):
+        """The scenario one ``--scenario`` value names, the one grammar of every command: a
+        built-in name (``named``) or a waypoint file ``FILE.json`` holding
+        ``{"times": [t0, t1, ...], "points": [[x, y, z], ...]}``, the minimum-snap trajectory
+        through them (``Reference.waypoints``) flown on the Case 2 plant and disturbances. A
+        malformed file is refused with a ValueError naming the file and the key or row that is
+        wrong."""
+        if not isinstance(spec, str):
+            raise ValueError(f"scenario must be a name or a FILE.json, got {spec!r}")
+        if spec in SCENARIO_NAMES:
+            return cls.named(spec, dtype)
+        if not spec.endswith(".json"):
+            raise ValueError(f"scenario must be one of {', '.join(SCENARIO_NAMES)} or a FILE.json, got {spec!r}")
+        times, points = read_waypoints(spec)
+        try:
+            ref = Reference.waypoints(times, points, dtype=dtype)
+        except (ValueError, TypeError) as e:
+            raise ValueError(f"{spec}: {e}") from None
+        return cls.case2(dtype).replace(ref=ref)
+
     def validate(self, nb: int = 0):
         """Check shapes and (concrete) values; ``nb`` leading axes are sample axes."""
         if nb:
@@ -126,6 +147,45 @@ class Scenario:
     @property
     def dtype(self):
         return jnp.asarray(self.x0.pos_w).dtype
+
+
+def _is_number(x):
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
+def read_waypoints(path: str):
+    """(times, points) lists from a waypoint JSON file, checked: a ValueError names the file and
+    the key or the row that is wrong."""
+    import json
+    try:
+        with open(path) as fh:
+            d = json.load(fh)
+    except OSError as e:
+        raise ValueError(f"{path}: cannot read it ({e.strerror or e})") from None
+    except ValueError as e:
+        raise ValueError(f"{path}: not valid JSON ({e})") from None
+    form = 'an object {"times": [t0, t1, ...], "points": [[x, y, z], ...]}'
+    if not isinstance(d, dict):
+        raise ValueError(f"{path}: must hold {form}, got a JSON {type(d).__name__}")
+    missing = [k for k in ("times", "points") if k not in d]
+    unknown = sorted(set(d) - {"times", "points"})
+    if missing or unknown:
+        raise ValueError(f"{path}: must hold {form}; " + "; ".join(
+            ([f"missing {', '.join(missing)}"] if missing else []) + ([f"unknown {', '.join(unknown)}"] if unknown
+                                                                      else [])))
+    times, points = d["times"], d["points"]
+    if not isinstance(times, list) or not all(_is_number(t) for t in times):
+        bad = next((i for i, t in enumerate(times) if not _is_number(t)), None) if isinstance(times, list) else None
+        raise ValueError(f"{path}: times must be a list of numbers"
+                         + (f"; times[{bad}] is {times[bad]!r}" if bad is not None else ""))
+    if not isinstance(points, list):
+        raise ValueError(f"{path}: points must be a list of rows [x, y, z], got a JSON {type(points).__name__}")
+    for i, row in enumerate(points):
+        if not (isinstance(row, list) and len(row) == 3 and all(_is_number(c) for c in row)):
+            raise ValueError(f"{path}: points[{i}] must be a row of 3 numbers [x, y, z], got {row!r}")
+    if len(points) != len(times):
+        raise ValueError(f"{path}: {len(times)} times but {len(points)} points; give one point per time")
+    return times, points
 
 
 def stack(items):

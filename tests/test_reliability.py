@@ -229,8 +229,9 @@ def test_log_memory_estimate_is_exact_and_a_log_too_large_is_refused(monkeypatch
 
 
 def test_waypoint_files_and_sensor_delays_refused_by_name(tmp_path, capsys):
-    """Waypoint files: string times, unknown keys, missing points and a top-level list are each
-    refused in one line saying what the file must hold; SensorParams refuses a fractional or
+    """Waypoint files: string times, unknown keys, missing points, a top-level list, a ragged row
+    and a point count unlike the time count are each refused in one line saying what the file
+    must hold (the row named); SensorParams refuses a fractional or
     negative delay by name instead of truncating it."""
     import argparse
 
@@ -239,7 +240,9 @@ def test_waypoint_files_and_sensor_delays_refused_by_name(tmp_path, capsys):
     cases = [({"times": ["0", 1], "points": [[0, 0, 0], [1, 0, 0]]}, "times must be a list of numbers"),
              ({"times": [0, 1], "points": [[0, 0, 0], [1, 0, 0]], "speed": 2}, "unknown speed"),
              ({"times": [0, 1]}, "missing points"),
-             ([[0, 0, 0]], "got a JSON list")]
+             ([[0, 0, 0]], "got a JSON list"),
+             ({"times": [0, 1, 2], "points": [[0, 0, 0], [1, 0], [2, 0, 0]]}, "points[1] must be a row of 3 numbers"),
+             ({"times": [0, 1, 2], "points": [[0, 0, 0], [1, 0, 0]]}, "3 times but 2 points")]
     for i, (content, want) in enumerate(cases):
         f = tmp_path / f"w{i}.json"
         f.write_text(json.dumps(content))

@@ -17,6 +17,7 @@ from ftcjax.params import GainsJSON
 from ftcjax.sampling import sample_scenarios
 from ftcjax.types import pytree
 from tuning import core
+from tuning.checkpoint import write_settings
 from tuning.parametrize import GROUPS, PAPER_TUNED, Parametrization
 from tuning.settings import TuneSettings
 from tuning.tune import Run, main, summary_line
@@ -218,7 +219,7 @@ def test_cli_refusals(tmp_path, capsys):
     assert "--resume" in capsys.readouterr().err
     d = tmp_path / "run"
     d.mkdir()
-    (d / "settings.json").write_text(json.dumps(dict(settings=TINY.to_dict())))
+    write_settings(str(d), TINY.to_dict())
     (d / "checkpoint.npz").write_bytes(b"")
     with pytest.raises(SystemExit):
         main(["--resume", str(d), "--lr", "0.5"])

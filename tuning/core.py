@@ -240,6 +240,15 @@ def _check_gains(tuner, gains0):
     return parametrization(tuner, gains0)           # the checks of the tuned values, eagerly
 
 
+def _check_batch(batch):
+    """The batch's checks of ``rollout_batch`` (shapes, finite plant parameters named by field),
+    eagerly, before anything is traced."""
+    if not isinstance(batch, ftcjax.Scenario):
+        raise TypeError(f"batch must be a Scenario batch (ftcjax.sampling.sample_scenarios), "
+                        f"got {type(batch).__name__}")
+    batch.validate(1)
+
+
 def _placed_like(x, batch):
     """x (a pytree) replicated over the mesh the batch is sharded on (as every later theta is, being an output
     of programs that read the state), so that ``train_loss`` compiles once, not once for the
@@ -261,6 +270,7 @@ def init(tuner: Tuner, gains0, batch, seed: int = 0) -> TuneState:
     if not (isinstance(seed, int) and 0 <= seed < 2 ** 31 - 8):
         raise ValueError(f"seed must be an int in [0, 2**31 - 8), got {seed!r}")
     par = _check_gains(tuner, gains0)
+    _check_batch(batch)
     theta = par.to_theta(gains0)
     bound = _bound(tuner, gains0)
     smallest = float("inf")

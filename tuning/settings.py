@@ -20,6 +20,7 @@ from ftcjax.scenarios import SCENARIO_NAMES as SCENARIOS  # noqa: E402
 # Settings that may differ when a run is resumed (they change the budget and the reporting, not
 # the optimisation already done); every other setting must be the saved one.
 RESUMABLE = ("iters", "val_every", "ckpt_every")
+MAX_DT = 0.01    # s: the largest step any command takes (``--dt`` of experiments.monte_carlo and compare)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -28,7 +29,8 @@ class TuneSettings:
 
     controller: registered controller name; its ``tunable`` gains are tuned and its
       ``constraint`` (the stability margins for the paper's law) is kept above ``margin_floor``.
-    scenario: base scenario of the sampler (``case2``, ``case1``, ``circle``); samples: training
+    scenario: base scenario of the sampler (``case2``, ``case1``, ``circle``, ``slalom`` or a
+      waypoint ``FILE.json``: ``ftcjax.Scenario.from_spec``, the grammar of every command); samples: training
       scenarios (seed ``seed``); val_samples: held-out scenarios (seed ``seed + 1``).
     iters: budget in gradient evaluations (``adam``) or batch rollouts (``es``: a population of
       ``population`` costs ``population``).
@@ -114,7 +116,13 @@ class TuneSettings:
              and self.crash_weight >= 1, "crash_weight", "a finite number >= 1")
         need(0 <= self.margin_floor < 1, "margin_floor", "in [0, 1)")
         need(self.cvar is None or 0 < self.cvar < 1, "cvar", "None or in (0, 1)")
-        need(self.scenario in SCENARIOS, "scenario", f"one of {SCENARIOS}")
+        need(isinstance(self.scenario, str) and (self.scenario in SCENARIOS or self.scenario.endswith(".json")),
+             "scenario", f"one of {SCENARIOS} or a waypoint FILE.json")
+        if self.scenario.endswith(".json"):
+            from ftcjax.scenarios import read_waypoints
+            read_waypoints(self.scenario)               # the file's form, named by key or row
+        for name in ("dt", "val_dt"):                   # the range the sweep and compare take
+            need(getattr(self, name) <= MAX_DT, name, f"in (0, {MAX_DT}] s")
         need(self.bounds in BOUND_SETS, "bounds", f"one of {BOUND_SETS}")
         need(self.state in STATES, "state", f"one of {STATES}")
         need(self.method in ("adam", "es"), "method", "'adam' or 'es'")

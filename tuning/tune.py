@@ -38,18 +38,35 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import os
 import sys
 import time
 
-from ftcjax.cli import add_cache_arg, add_plugin_arg, apply_cache_arg, file_system_errors
-from ftcjax.files import save_npz, write_json
+from ftcjax.cli import (
+    Terminated,
+    add_cache_arg,
+    add_plugin_arg,
+    apply_cache_arg,
+    file_system_errors,
+    handle_sigterm,
+    hold_folder,
+    prepare_out,
+    refuse_other_run,
+    scenario_help,
+)
+from tuning.checkpoint import (
+    RUN_FILES,
+    CheckpointError,
+    read_checkpoint,
+    read_settings,
+    write_checkpoint,
+    write_settings,
+)
 from tuning.report import figures, fmt, summary_line
-from tuning.settings import RESUMABLE, SCENARIOS, TuneSettings
+from tuning.settings import RESUMABLE, TuneSettings
 
 _HELP = dict(
-    controller="controller name (default proposed)", scenario="base scenario of the sampler (default case2)",
+    controller="controller name (default proposed)", scenario=scenario_help() + " (default case2)",
     samples="training scenarios (default 64)", val_samples="held-out scenarios (default 1024)",
     iters="budget: gradient evaluations (adam) or batch rollouts (es) (default 50)",
     lr="Adam step size in log-gain (default 0.08)", clip="global-norm gradient clip (default 1)",
@@ -75,8 +92,7 @@ _HELP = dict(
     val_every="iterations between validations (default 10)", ckpt_every="iterations between checkpoints (default 5)")
 def _choices():
     from ftcjax.stability import BOUND_SETS, STATES
-    return dict(method=("adam", "es"), grad_mode=("reverse", "forward"), state=STATES, bounds=BOUND_SETS,
-                scenario=SCENARIOS)
+    return dict(method=("adam", "es"), grad_mode=("reverse", "forward"), state=STATES, bounds=BOUND_SETS)
 
 
 def _parser():
@@ -91,6 +107,8 @@ def _parser():
     p.add_argument("--resume", help="continue the run saved in this folder (its settings are reused; "
                                     f"only {', '.join('--' + r.replace('_', '-') for r in RESUMABLE)} may change)")
     p.add_argument("--no-progress", action="store_true", help="no progress line on stderr")
+    p.add_argument("--overwrite", action="store_true",
+                   help="a fresh run into a folder that holds another tuning run replaces it (otherwise refused)")
     add_cache_arg(p)
     for f in dataclasses.fields(TuneSettings):
         flag = "--" + f.name.replace("_", "-")
@@ -120,7 +138,7 @@ class Run:
         spec = ftcjax.get_controller(settings.controller)
         self.defaults = spec.default_gains(self.dtype)
         self.g0 = spec.gains_cls.from_json(settings.gains, self.dtype) if settings.gains else self.defaults
-        base = ftcjax.Scenario.named(settings.scenario, self.dtype)
+        base = ftcjax.Scenario.from_spec(settings.scenario, self.dtype)
         self.train, _ = sample_scenarios(settings.seed, settings.samples, base)
         self.val, _ = sample_scenarios(settings.seed + 1, settings.val_samples, base)
         if jax.device_count() > 1 and settings.samples % jax.device_count() == 0:
@@ -146,29 +164,24 @@ class Run:
             return dict(out, val_rmse=None, val_cvar95=None)
         return dict(out, val_rmse=float(rmse[ok].mean()), val_cvar95=float(ftcjax.metrics.cvar(rmse[ok], 0.95)))
 
-    # -- checkpoints
+    # -- checkpoints (tuning.checkpoint: the state and its history in one verified file)
     def save(self, state, history):
         import jax
-        import numpy as np
-        leaves = jax.tree_util.tree_leaves(state)
-        save_npz(os.path.join(self.out, "checkpoint.npz"), **{f"leaf_{i}": np.asarray(l) for i, l in enumerate(leaves)})
-        write_json(os.path.join(self.out, "history.json"), history)
+        write_checkpoint(self.out, jax.tree_util.tree_leaves(state), history)
 
     def load(self):
         import jax
         import jax.numpy as jnp
-        import numpy as np
 
         from tuning import core
         template = core.state_template(self.tuner, self.g0, self.train)
         leaves, tdef = jax.tree_util.tree_flatten(template)
-        d = np.load(os.path.join(self.out, "checkpoint.npz"))
-        if len(d.files) != len(leaves):
-            raise ValueError(f"{self.out}/checkpoint.npz does not match these settings "
-                             f"({len(d.files)} arrays, expected {len(leaves)})")
-        new = [jnp.asarray(d[f"leaf_{i}"], dtype=l.dtype) for i, l in enumerate(leaves)]
-        with open(os.path.join(self.out, "history.json")) as fh:
-            history = json.load(fh)
+        saved, history, name = read_checkpoint(self.out, warn=lambda m: sys.stderr.write(f"warning: {m}\n"))
+        shapes = [tuple(l.shape) for l in leaves]
+        if len(saved) != len(leaves) or [tuple(a.shape) for a in saved] != shapes:
+            raise CheckpointError(f"{self.out}/{name} does not match these settings ({len(saved)} arrays, expected "
+                                  f"{len(leaves)}); start afresh in another folder")
+        new = [jnp.asarray(a, dtype=l.dtype) for a, l in zip(saved, leaves, strict=True)]
         return jax.tree_util.tree_unflatten(tdef, new), history
 
     def _record(self, state, info, t0):
@@ -217,12 +230,14 @@ class Run:
         s = self.s
         if resume:
             state, history = self.load()
-            history = [h for h in history if h["phase"] != "chosen"]     # recomputed at the end
+            history = [h for h in history if h["phase"] not in ("chosen", "interrupted")]   # recomputed
             t0 = time.time() - (history[-1]["elapsed"] if history else 0.0)
         else:
             t0 = time.time()
             state, history = self._start(t0)
+            self._all_crashed(history[0], "held-out", s.val_samples, "val_diverged")
             self.save(state, history)
+        self.state, self.history = state, history
         step_times = []
         val_times = [self.t_val0] if hasattr(self, "t_val0") else []     # the first includes compilation
         run_nonfinite = 0
@@ -231,6 +246,8 @@ class Run:
             t_it = time.time()
             state, info = core.step(state, self.train)
             rec = self._record(state, info, t0)
+            if rec["step"] == 1:
+                self._all_crashed(rec, "training", s.samples, "n_diverged")
             step_times.append(time.time() - t_it)
             if not rec["finite"]:
                 run_nonfinite += 1
@@ -260,6 +277,7 @@ class Run:
                     rec["best"] = True
                 rec.update(v)
             history.append(rec)
+            self.state, self.history = state, history            # the last completed step
             self._progress(state, rec, history, step_times, val_times, per_step)
             if rec["step"] % s.ckpt_every == 0 or last:
                 self.save(state, history)
@@ -270,6 +288,23 @@ class Run:
         history = [h for h in history if h["phase"] != "chosen"] + [self.chosen(history)]
         self.save(state, history)
         return gains, history, state
+
+    def _all_crashed(self, rec, which, n, key):
+        if rec.get(key) == n:
+            raise RunStopped(f"every one of the {n} {which} flights crashed with the starting gains (dt "
+                             f"{self.s.dt if which == 'training' else self.s.val_dt} s, {self.s.duration} s): "
+                             "nothing to tune from; use a smaller --dt or --val-dt, or other --gains")
+
+    def interrupted(self, terminated: bool):
+        """After Ctrl-C or SIGTERM: the last completed step's checkpoint and the history (its last
+        record marks it incomplete), so that --resume continues; best_gains.json is already the
+        best validated iterate so far."""
+        if getattr(self, "state", None) is None:
+            return False
+        rec = dict(phase="interrupted", complete=False, signal="SIGTERM" if terminated else "SIGINT",
+                   step=int(self.state.steps), iter=int(self.state.evals))
+        self.save(self.state, self.history + [rec])
+        return True
 
     def chosen(self, history):
         """The record of the chosen (best) gains: its held-out validation (from the history)."""
@@ -303,21 +338,32 @@ class Run:
         sys.stderr.flush()
 
 
+class RunStopped(RuntimeError):
+    """A run that cannot go on (one line: why and what to change)."""
+
+
 def settings_from_args(p, args):
     """TuneSettings from parsed arguments (fresh run) or from DIR/settings.json (``--resume``)."""
     given = {k: v for k, v in vars(args).items() if k not in ("out", "resume", "no_progress", "plugin",
-                                                              "no_compile_cache")}
+                                                              "no_compile_cache", "overwrite")}
     if getattr(args, "resume", None):
-        path = os.path.join(args.resume, "settings.json")
-        if not os.path.isfile(path) or not os.path.isfile(os.path.join(args.resume, "checkpoint.npz")):
-            p.error(f"--resume {args.resume}: no settings.json and checkpoint.npz there")
-        with open(path) as fh:
-            saved = TuneSettings.from_dict(json.load(fh)["settings"])
+        if getattr(args, "overwrite", False):
+            p.error("--resume continues a run; --overwrite starts one afresh: give one of them")
+        try:
+            saved = TuneSettings.from_dict(read_settings(args.resume))
+        except (CheckpointError, TypeError) as e:
+            p.exit(2, f"{p.prog}: error: --resume {e}\n")
+        except ValueError as e:
+            p.exit(2, f"{p.prog}: error: --resume {args.resume}: its settings.json holds {e}\n")
         fixed = [k for k in given if k not in RESUMABLE and given[k] != getattr(saved, k)]
         if fixed:
             p.error("--resume keeps the saved settings; these may not change: "
                     + ", ".join(f"--{k.replace('_', '-')} (saved {getattr(saved, k)!r})" for k in fixed)
                     + f". Only {', '.join('--' + r.replace('_', '-') for r in RESUMABLE)} may be given again")
+        try:
+            read_checkpoint(args.resume)            # a damaged checkpoint is named now, before anything runs
+        except CheckpointError as e:
+            p.exit(2, f"{p.prog}: error: --resume {e}\n")
         s = saved.replace(**{k: v for k, v in given.items() if k in RESUMABLE})
     else:
         s = TuneSettings(**given)
@@ -326,51 +372,78 @@ def settings_from_args(p, args):
     except ValueError as e:
         p.error(str(e))
     if s.gains:
+        if os.path.isdir(s.gains):
+            p.error(f"--gains {s.gains}: is a folder, not a gains JSON file")
         if not os.path.isfile(s.gains):
             p.error(f"--gains {s.gains}: no such file")
     return s
 
 
+def _check_inputs(p, s):
+    """Every input read and checked before anything is written: the gains file, the scenario."""
+    import jax.numpy as jnp
+
+    import ftcjax
+    dtype = jnp.float32 if s.float32 else jnp.float64
+    if s.gains:
+        try:
+            ftcjax.get_controller(s.controller).gains_cls.from_json(s.gains, dtype)
+        except (ValueError, OSError, TypeError) as e:
+            p.error(f"--gains {s.gains}: {e}")
+    try:
+        ftcjax.Scenario.from_spec(s.scenario, dtype).validate()
+    except ValueError as e:
+        p.error(f"--scenario {e}")
+
+
 @file_system_errors("tuning.tune")
 def main(argv=None):
+    """The command; returns its exit status (0 done, 130 Ctrl-C, 143 SIGTERM: resumable)."""
     p = _parser()
     args = p.parse_args(argv)
     s = settings_from_args(p, args)
+    resume = bool(getattr(args, "resume", None))
     out = getattr(args, "resume", None) or getattr(args, "out", "results/tune")
     if os.path.exists(out) and not os.path.isdir(out):
         p.error(f"--out {out}: exists and is not a folder")
-    try:
-        os.makedirs(out, exist_ok=True)
-        probe = os.path.join(out, ".write_test")
-        open(probe, "w").close()
-        os.remove(probe)
-    except OSError as e:
-        p.error(f"--out {out}: not writable ({e.strerror})")
     from ftcjax.devices import device_summary, use_all_cores
     apply_cache_arg(args)
     use_all_cores()
     import jax
     jax.config.update("jax_enable_x64", not s.float32)
-    if s.gains:
-        import ftcjax
-        try:
-            ftcjax.get_controller(s.controller).gains_cls.from_json(s.gains)
-        except (ValueError, OSError, TypeError) as e:
-            p.error(f"--gains {s.gains}: {e}")
-    write_json(
-        os.path.join(out, "settings.json"),
-        dict(settings=s.to_dict(), precision="float32" if s.float32 else "float64", **device_summary()),
-    )
+    _check_inputs(p, s)                       # nothing is created on disk before this
+    prepare_out(p, out, files=RUN_FILES)
+    hold_folder(p, out, "tuning run")         # one writer per folder (as sweeps)
+    if not resume:
+        refuse_other_run(p, out, getattr(args, "overwrite", False), files=RUN_FILES)
+        write_settings(out, s.to_dict(), precision="float32" if s.float32 else "float64", **device_summary())
     from tuning.projection import RestoreError
     run = Run(s, out, progress=not getattr(args, "no_progress", False))
+    restore_sigterm = handle_sigterm()
     try:
-        gains, history, state = run.run(resume=bool(getattr(args, "resume", None)))
-    except RestoreError as e:
-        p.exit(2, f"{p.prog}: error: {e}\n")
+        gains, history, state = run.run(resume=resume)
+    except (RestoreError, RunStopped, CheckpointError) as e:
+        p.exit(2, f"\n{p.prog}: error: {e}\n")
+    except KeyboardInterrupt as e:
+        terminated = isinstance(e, Terminated)
+        saved = run.interrupted(terminated)
+        if not saved and not resume:          # nothing finished: leave the folder as it was found
+            for f in RUN_FILES:
+                if os.path.exists(os.path.join(out, f)):
+                    os.remove(os.path.join(out, f))
+        sys.stderr.write(f"\n{'terminated (SIGTERM)' if terminated else 'interrupted'}: "
+                         + (f"checkpoint and history written at step {int(run.state.steps)} (incomplete); the best "
+                            f"gains so far are {out}/best_gains.json; continue with python -m tuning.tune --resume "
+                            f"{out}\n" if saved else "before the start was checkpointed: nothing kept, start again\n"))
+        return 143 if terminated else 130
+    finally:
+        restore_sigterm()
     figures(run, history, out)
     print(f"wrote {out}/tuned_gains.json, best_gains.json, history.json, checkpoint.npz, tune_*.png")
     print(summary_line(history, s, state))     # its last line: the chosen gains' held-out crashes
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    from ftcjax.cli import exit_now
+    exit_now(main())
