@@ -150,6 +150,9 @@ def main(argv=None):
             comparison = json.load(fh)
     except (OSError, ValueError) as e:
         p.error(f"--compare {args.compare}: {e}")
+    if comparison.get("complete") is False:
+        p.error(f"--compare {args.compare}: an interrupted comparison (complete: false); finish it with "
+                f"python -m experiments.compare --resume {os.path.dirname(args.compare) or '.'}")
     if "case2" not in comparison.get("scenarios", {}):
         p.error(f"--compare {args.compare}: no case2 scenario in it")
     prepare_out(p, args.out, files=("summary.json", "summary.md"))

@@ -41,9 +41,12 @@ def _popen(module, args, devices=1):
     ignores it), ``devices`` host devices, float64."""
     flags = os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={devices}"
     env = dict(os.environ, XLA_FLAGS=flags.strip(), JAX_ENABLE_X64="1")
-    return subprocess.Popen([sys.executable, "-m", module, *args], cwd=ROOT, env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True,
-                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    boot = ("import runpy, signal, sys\n"
+            "signal.signal(signal.SIGINT, signal.default_int_handler)\n"
+            f"sys.argv = [{module!r}] + sys.argv[1:]\n"
+            f"runpy.run_module({module!r}, run_name='__main__', alter_sys=True)\n")
+    return subprocess.Popen([sys.executable, "-c", boot, *args], cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
 
 
 def _checkpoint_step(folder):
@@ -209,7 +212,7 @@ def test_a_second_writer_and_a_fresh_run_over_another_are_refused(tmp_path, caps
 
 @pytest.fixture(scope="module")
 def tuned(tmp_path_factory):
-    """A 4-step run, and a 2-step run (its checkpoint after step 2, the one before it after step 1)."""
+    """A 4-step run, and a 2-step run (checkpoints after each step and a closing one)."""
     full = Run(TINY, str(tmp_path_factory.mktemp("full")), progress=False)
     full.run()
     part = Run(TINY.replace(iters=2), str(tmp_path_factory.mktemp("part")), progress=False)
@@ -220,7 +223,8 @@ def tuned(tmp_path_factory):
 @pytest.mark.xdist_group("adam_runs")
 def test_a_flipped_checkpoint_resumes_from_the_previous_one_bitwise(tuned, tmp_path, capsys):
     """The 2-step run's checkpoint with one flipped bit: --resume names it in one line, goes on
-    from the checkpoint before (step 1), and ends bitwise where the uninterrupted run ends. The
+    from the checkpoint before (step 2's, before the run's closing save), and ends bitwise where
+    the uninterrupted run ends. The
     same with no earlier checkpoint kept: exit status 2 and one line."""
     full, part = tuned
     d = tmp_path / "flipped"
@@ -228,7 +232,7 @@ def test_a_flipped_checkpoint_resumes_from_the_previous_one_bitwise(tuned, tmp_p
     (d / "checkpoint.npz").write_bytes(_flip_in((d / "checkpoint.npz").read_bytes(), "history"))
     _, hist, _ = Run(TINY, str(d), progress=False).run(resume=True)
     err = capsys.readouterr().err
-    assert "resuming from the earlier checkpoint.prev.npz (step 1)" in err, err
+    assert "resuming from the earlier checkpoint.prev.npz (step 2)" in err, err    # the save before the last
     _, fhist, _ = read_checkpoint(full.out)
     strip = lambda hs: [{k: v for k, v in h.items() if k != "elapsed"} for h in hs]  # noqa: E731
     assert strip(hist) == strip(fhist)
@@ -237,6 +241,7 @@ def test_a_flipped_checkpoint_resumes_from_the_previous_one_bitwise(tuned, tmp_p
     e = tmp_path / "lost"
     shutil.copytree(part.out, e)
     os.remove(e / "checkpoint.prev.npz")
+    write_settings(str(e), TINY.replace(iters=2).to_dict())        # what the command writes beside it
     (e / "checkpoint.npz").write_bytes((e / "checkpoint.npz").read_bytes()[:100])
     with pytest.raises(SystemExit) as ex:
         main(["--resume", str(e)])

@@ -25,11 +25,14 @@ validated too, and the summary states the change against them as well as against
 
 Resume: ``--resume DIR`` continues from DIR/checkpoint.npz with DIR/settings.json; only
 ``--iters``, ``--val-every`` and ``--ckpt-every`` may be given again (a new budget and reporting);
-any other flag is refused.
+any other flag is refused. A damaged checkpoint is named and the one before it
+(checkpoint.prev.npz) used (``tuning.checkpoint``). One run writes a folder at a time (DIR/.lock);
+a fresh run into a folder holding another is refused unless ``--overwrite``. Ctrl-C and SIGTERM
+write the last finished step's checkpoint and the history (marked incomplete) and exit 130 / 143.
 
 Writes DIR/tuned_gains.json (the last iterate), DIR/best_gains.json (lowest held-out objective so
 far, marked ``best`` in the history; its validation in ``history.json``'s last record as ``chosen``),
-DIR/history.json, DIR/settings.json, DIR/checkpoint.npz,
+DIR/history.json, DIR/settings.json, DIR/checkpoint.npz (and checkpoint.prev.npz),
 DIR/tune_loss.png, DIR/tune_gains.png, DIR/tune_tracking.png. Before starting it uses one XLA
 device per CPU core (``ftcjax.devices.use_all_cores``) unless XLA_FLAGS already sets a count.
 """
