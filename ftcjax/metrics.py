@@ -28,6 +28,7 @@ __all__ = [
     "effort",
     "desaturation_time",
     "settling_time",
+    "near_crash",
     "summary",
     "CHANNELS",
     "tail_count",
@@ -179,6 +180,36 @@ def cvar(x, level: float = 0.95):
     x = jnp.asarray(x)
     k = tail_count(x.shape[-1], level)
     return jnp.mean(jax.lax.top_k(x, k)[0], -1)
+
+
+def _bounded_excess(x):
+    """r^2 / (1 + r^2) with r = max(x - 1, 0): 0 up to x = 1, C^1, rising to 1."""
+    r = jnp.maximum(x - 1.0, 0.0)
+    return r * r / (1.0 + r * r)
+
+
+def near_crash(log: Log, error: float = 2.0, tilt_deg: float = 60.0, rate: float = 10.0,
+               sharpness: float = 10.0):
+    """(...) how close the flight came to crashing: a soft maximum over the logged rows of
+
+        d = b(||P - P_d||^2 / error^2) + b((1 - cos tilt) / (1 - cos tilt_deg)) + b(||omega||^2 / rate^2)
+
+    with b(x) = r^2 / (1 + r^2), r = max(x - 1, 0): each part 0 while its quantity stays below its
+    threshold (position error ``error`` m, tilt of the body z axis from the vertical ``tilt_deg``,
+    body rate ``rate`` rad/s), C^1, and bounded by 1, so d is in [0, 3]. The tilt is read from the
+    quaternion as 1 - cos tilt = 2 (x^2 + y^2), the norms squared: no square root or arccos, so the
+    value is smooth everywhere, zero error included. The soft maximum is
+    log(mean_rows exp(sharpness d)) / sharpness, between the rows' mean and their maximum
+    (sharpness -> inf: the maximum), exactly 0 when every row is below every threshold."""
+    import jax
+    e2 = jnp.sum(log.pos_error ** 2, -1)
+    q = log.state.quat
+    one_minus_cos = 2.0 * (q[..., 1] ** 2 + q[..., 2] ** 2)
+    c0 = 1.0 - jnp.cos(jnp.deg2rad(jnp.asarray(tilt_deg, one_minus_cos.dtype)))
+    w2 = jnp.sum(log.state.omega_b ** 2, -1)
+    d = _bounded_excess(e2 / error ** 2) + _bounded_excess(one_minus_cos / c0) + _bounded_excess(w2 / rate ** 2)
+    n = d.shape[-1]
+    return (jax.nn.logsumexp(sharpness * d, -1) - jnp.log(jnp.asarray(n, d.dtype))) / sharpness
 
 
 def summary(log: Log, steady_window: float = 5.0) -> dict:

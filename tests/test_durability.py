@@ -222,7 +222,8 @@ def tuned(tmp_path_factory):
 
 @pytest.mark.xdist_group("adam_runs")
 def test_a_flipped_checkpoint_resumes_from_the_previous_one_bitwise(tuned, tmp_path, capsys):
-    """The 2-step run's checkpoint with one flipped bit: --resume names it in one line, goes on
+    """The 2-step run's checkpoint with one flipped bit, and its history.json truncated: --resume
+    names the checkpoint in one line, goes on
     from the checkpoint before (step 2's, before the run's closing save), and ends bitwise where
     the uninterrupted run ends. The
     same with no earlier checkpoint kept: exit status 2 and one line."""
@@ -230,6 +231,7 @@ def test_a_flipped_checkpoint_resumes_from_the_previous_one_bitwise(tuned, tmp_p
     d = tmp_path / "flipped"
     shutil.copytree(part.out, d)
     (d / "checkpoint.npz").write_bytes(_flip_in((d / "checkpoint.npz").read_bytes(), "history"))
+    (d / "history.json").write_text('[{"phase": "init')          # truncated: the checkpoint holds the history
     _, hist, _ = Run(TINY, str(d), progress=False).run(resume=True)
     err = capsys.readouterr().err
     assert "resuming from the earlier checkpoint.prev.npz (step 2)" in err, err    # the save before the last
@@ -267,6 +269,23 @@ def test_a_full_disk_while_tuning_is_one_line_and_leaves_no_temporary(tmp_path, 
     assert msg.startswith("tuning.tune: error: ") and "No space left on device" in msg and "\n" not in msg, msg
     left = [f for _, _, fs in os.walk(out) for f in fs if "tmp" in f]
     assert not left, left
+
+
+@pytest.mark.xdist_group("adam_runs")
+def test_a_start_where_every_flight_crashes_stops_in_one_line(tmp_path, monkeypatch, capsys):
+    """Starting gains with which every held-out flight crashes: the command stops with exit
+    status 2 and one line saying so, before any step, reports no tuned result and leaves the
+    folder as it found it."""
+    def crashed(self, gains):
+        return dict(val_loss=1e9, val_diverged=self.s.val_samples, val_rmse=None, val_cvar95=None)
+
+    monkeypatch.setattr(Run, "validate", crashed)
+    out = tmp_path / "o"
+    with pytest.raises(SystemExit) as e:
+        main(TINY_ARGS + ["--iters", "4", "--no-progress", "--out", str(out)])
+    line = _last_line(capsys)
+    assert e.value.code == 2 and "every one of the 2 held-out flights crashed" in line, line
+    assert not [f for f in os.listdir(out) if not f.startswith(".")]     # nothing to resume, nothing left
 
 
 @pytest.mark.xdist_group("tuner_signals")

@@ -54,3 +54,50 @@ def test_steady_error_std_is_numpys_over_the_window():
     assert float(metrics.steady_abs_error_std(log, 5.0)[2]) < 1e-15
     b = _log(np.stack([err, 2 * err]), np.ones((2, 11, 4)), np.ones((2, 11, 4)), np.stack([t, t]))
     np.testing.assert_allclose(metrics.steady_abs_error_std(b, 5.0)[1], 2 * want, rtol=1e-12)
+
+
+def _flight(err, quat, omega):
+    n = len(err)
+    z3 = jnp.zeros((n, 3))
+    st = PlantState(pos_w=jnp.asarray(err), vel_w=z3, quat=jnp.asarray(quat), omega_b=jnp.asarray(omega),
+                    u_a=jnp.zeros((n, 4)))
+    return Log(t=jnp.linspace(0.0, 1.0, n), state=st, ref_pos=z3, ref_vel=z3, u_cmd=jnp.zeros((n, 4)),
+               u_sat=jnp.zeros((n, 4)), ctrl={}, diverged=jnp.asarray(False), diverged_t=jnp.zeros(n, bool))
+
+
+def test_near_crash_against_a_direct_computation_zero_below_and_smooth_at_its_thresholds():
+    """near_crash against NumPy from the definition (tilt by arccos of the body z axis, norms by
+    sqrt: an independent route to the same numbers); exactly 0 for a flight that stays below every
+    threshold; bounded by 3; finite gradients at zero error and exactly at each threshold, where
+    the bounded excess r^2 / (1 + r^2) has zero slope. Tolerance 1e-12: float64 round-off of a few
+    dozen operations."""
+    import jax
+    from scipy.spatial.transform import Rotation
+    rng = np.random.default_rng(3)
+    n = 40
+    err = rng.normal(0, 2.0, (n, 3))
+    rot = Rotation.from_rotvec(rng.normal(0, 0.8, (n, 3)))
+    quat = np.roll(rot.as_quat(), 1, axis=-1)                     # scipy (x, y, z, w) -> (w, x, y, z)
+    omega = rng.normal(0, 8.0, (n, 3))
+    got = float(metrics.near_crash(_flight(err, quat, omega), error=2.0, tilt_deg=40.0, rate=10.0, sharpness=5.0))
+    tilt = np.degrees(np.arccos(np.clip(rot.as_matrix()[:, 2, 2], -1, 1)))   # body z against earth z
+
+    def b(x):
+        r = np.maximum(x - 1, 0)
+        return r ** 2 / (1 + r ** 2)
+    d = (b(np.linalg.norm(err, axis=1) ** 2 / 4.0) + b((1 - np.cos(np.radians(tilt))) / (1 - np.cos(np.radians(40))))
+         + b(np.linalg.norm(omega, axis=1) ** 2 / 100.0))
+    want = np.log(np.mean(np.exp(5.0 * d))) / 5.0
+    np.testing.assert_allclose(got, want, rtol=1e-12)
+    assert d.mean() <= got <= d.max() <= 3.0
+    calm = _flight(0.1 * err / np.abs(err).max(), np.tile([1.0, 0, 0, 0], (n, 1)), 0.01 * omega)
+    assert float(metrics.near_crash(calm)) == 0.0
+    # gradients: at zero error, and exactly at each threshold
+    grad = jax.grad(lambda p, q, w: metrics.near_crash(_flight(p, q, w)), argnums=(0, 1, 2))
+    level = np.tile([1.0, 0, 0, 0], (n, 1))
+    g = grad(jnp.zeros((n, 3)), jnp.asarray(level), jnp.zeros((n, 3)))
+    assert all(np.all(np.asarray(x) == 0) for x in g)
+    c = np.cos(np.radians(30.0))                                    # a 60-degree tilt about x
+    g = grad(jnp.tile(jnp.asarray([2.0, 0, 0]), (n, 1)), jnp.tile(jnp.asarray([c, np.sqrt(1 - c * c), 0, 0]), (n, 1)),
+             jnp.tile(jnp.asarray([0, 10.0, 0]), (n, 1)))
+    assert all(np.all(np.isfinite(np.asarray(x))) and np.all(np.abs(np.asarray(x)) < 1e-12) for x in g)

@@ -59,6 +59,37 @@ def test_a_crash_raises_the_objective_above_any_flight():
         tuning.Objective(crash_weight=0.5)
 
 
+def test_the_near_crash_term_adds_its_bounded_soft_maximum_and_a_gradient():
+    """Objective(w_near > 0): J grows by exactly w_near x T x near_crash (ftcjax.metrics) of each
+    flight: 0 for the flight that starts on its reference, positive but at most 3 T for the one
+    that starts 2.5 m off with the term starting at 1 m (it stays below the 3 m crash threshold);
+    with the term off the parts hold no "near" and J is unchanged. Its gradient moves the gains:
+    the per-sample gradient of the off-reference flight differs from the one without the term."""
+    g = PDGains.default(jnp.float64)
+    sc = _pd_batch()
+    one = ftcjax.scenarios.index(sc, 0)
+    batch = ftcjax.stack([one, one.replace(x0=one.x0.replace(pos_w=jnp.asarray([2.5, 0.0, -1.0])))])
+    on = tuning.Objective(w_near=2.0, near_error=1.0)
+    log = ftcjax.rollout_batch(PD_SIM.replace(controller="pd_example"), g, batch)
+    off_sc, off_parts = tuning.per_sample_cost(log, batch, PD_SIM, tuning.Objective())
+    on_sc, on_parts = tuning.per_sample_cost(log, batch, PD_SIM, on)
+    span = log.t.shape[-1] * PD_SIM.dt * PD_SIM.log_every
+    near = np.asarray(ftcjax.metrics.near_crash(log, 1.0)) * span
+    assert "near" not in off_parts and not np.asarray(on_sc.crashed).any()
+    np.testing.assert_allclose(np.asarray(on_parts["near"]), near, rtol=1e-14)
+    np.testing.assert_allclose(np.asarray(on_sc.J) - np.asarray(off_sc.J), 2.0 * near, rtol=1e-12, atol=1e-15)
+    assert near[0] == 0.0 and 0.0 < near[1] <= 3 * span
+    grads = []
+    for obj in (tuning.Objective(), on):
+        tuner = tuning.Tuner(controller="pd_example", sim=PD_SIM, constraint=None, objective=obj)
+        theta = tuning.parametrization(tuner, g).to_theta(g)
+        grads.append(np.asarray(jax.jit(lambda th, t=tuner: tuning.sample_costs(t, g, th, batch, "reverse"))(theta)[1]))
+    assert np.all(np.isfinite(grads[1])) and not np.allclose(grads[0][1], grads[1][1])
+    np.testing.assert_array_equal(grads[0][0], grads[1][0])          # on its reference: the term is 0
+    with pytest.raises(ValueError, match="near_tilt"):
+        tuning.Objective(near_tilt=180)
+
+
 def _disk(theta):
     """1 - ||theta - c||^2 / r^2 >= 0: a disk of radius 1 around c = (2, 0) (relative margin)."""
     return jnp.stack([1.0 - jnp.sum((theta - jnp.asarray([2.0, 0.0])) ** 2)])

@@ -6,8 +6,18 @@ Per sample, from the logged rows (time step dt * log_every, span T = rows x dt_l
       + w_sat * int sum_i relu(|u_c,i - mid_i| - half_i)^2 dt      (command beyond the limits)
       + w_effort * int ||u_c - u_hover||^2 dt                      (control effort)
 
+      + w_near * T * near_crash                                     (how close it came to crashing)
+
 where mid/half are the centre and half-width of each channel's limits (Eq. 10) and u_hover is the
 plant's hover command. Every term comes from ``ftcjax.metrics``.
+
+**Near crashes.** ``near_crash`` (``ftcjax.metrics.near_crash``) is a soft maximum over the logged
+rows of how far the flight went past a position error (``near_error``, m), a tilt
+(``near_tilt``, degrees) and a body rate (``near_rate``, rad/s): 0 while it stays below all three,
+smooth, and bounded by 3, so the term is at most 3 w_near T, far below a crash's D^2 T: nearly
+crashing never costs more than crashing. A crash rate of a few percent is rarely seen by a
+training batch of 64 flights, but the flights that come close are, and this term gives the
+gradient a way to push them back before any of them crashes. Off by default (``w_near = 0``).
 
 **Crashes count.** A sample that diverged (``Log.diverged``: it left the valid region of
 ``SimConfig.diverge_*`` and was frozen) costs
@@ -51,12 +61,20 @@ class Objective:
     """What the tuner minimises (static, hashable): ``w_sat``, ``w_effort`` (weights of the
     saturation and effort terms, >= 0), ``cvar`` (None: the mean; a in (0, 1): CVaR_a over the
     samples), ``crash_weight`` (>= 1: a crashed sample costs crash_weight x D^2 T + its own frozen
-    cost; 1 is the bound argued in the module docstring)."""
+    cost; 1 is the bound argued in the module docstring), ``w_near`` (>= 0, weight of the
+    near-crash term; 0: off) with its thresholds ``near_error`` (m), ``near_tilt`` (degrees, in
+    (0, 180)), ``near_rate`` (rad/s) and the soft maximum's ``near_sharpness``
+    (``ftcjax.metrics.near_crash``)."""
 
     w_sat: float = 0.01
     w_effort: float = 1e-3
     cvar: Optional[float] = None
     crash_weight: float = 1.0
+    w_near: float = 0.0
+    near_error: float = 2.0
+    near_tilt: float = 60.0
+    near_rate: float = 10.0
+    near_sharpness: float = 10.0
 
     def __post_init__(self):
         for name in ("w_sat", "w_effort"):
@@ -68,6 +86,14 @@ class Objective:
         if not (isinstance(self.crash_weight, (int, float)) and math.isfinite(self.crash_weight)
                 and self.crash_weight >= 1.0):
             raise ValueError(f"Objective.crash_weight must be a finite number >= 1, got {self.crash_weight!r}")
+        if not (isinstance(self.w_near, (int, float)) and math.isfinite(self.w_near) and self.w_near >= 0):
+            raise ValueError(f"Objective.w_near must be a finite number >= 0, got {self.w_near!r}")
+        for name in ("near_error", "near_rate", "near_sharpness"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"Objective.{name} must be a finite number > 0, got {v!r}")
+        if not (isinstance(self.near_tilt, (int, float)) and 0 < self.near_tilt < 180):
+            raise ValueError(f"Objective.near_tilt must be in (0, 180) degrees, got {self.near_tilt!r}")
 
     def weights(self, J):
         """(B,) weights w with loss = w . J: 1/B each (mean) or 1/k on the k largest (CVaR)."""
@@ -94,7 +120,13 @@ class Objective:
         sat = ftcjax.metrics.sat_excess(log, scenarios.plant.u_min, scenarios.plant.u_max) * span
         effort = ftcjax.metrics.effort(log, hover, commanded=True) * span
         raw = track + self.w_sat * sat + self.w_effort * effort
-        return crash_penalized(raw, log, cfg, self.crash_weight), dict(track=track, sat=sat, effort=effort)
+        parts = dict(track=track, sat=sat, effort=effort)
+        if self.w_near > 0:             # static: with the term off the program is the one without it
+            near = ftcjax.metrics.near_crash(log, self.near_error, self.near_tilt, self.near_rate,
+                                             self.near_sharpness) * span
+            raw = raw + self.w_near * near
+            parts["near"] = near
+        return crash_penalized(raw, log, cfg, self.crash_weight), parts
 
 
 @runtime_checkable

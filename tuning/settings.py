@@ -41,7 +41,9 @@ class TuneSettings:
       anti-windup cube root (``ftcjax.PaperVariant``, the paper's law only);
       aux_grad_clip: opt-in cotangent clip (0: off).
     cvar: optimise CVaR at this level (e.g. 0.9) instead of the mean; w_sat, w_effort: loss weights;
-      crash_weight: a crashed flight costs crash_weight x D^2 T (``tuning.objective``).
+      crash_weight: a crashed flight costs crash_weight x D^2 T (``tuning.objective``);
+      w_near: weight of the near-crash term (0: off), near_error (m), near_tilt (degrees),
+      near_rate (rad/s): where it starts (``ftcjax.metrics.near_crash``).
     bounds, state: bound set (``near_hover``, ``band20``, ``full_envelope``) and anti-windup state
       of the constraint. margin_floor: every iterate keeps every constraint >= this.
     projection_iters: Gauss-Newton steps of the projection onto {constraints >= floor}.
@@ -74,6 +76,10 @@ class TuneSettings:
     w_sat: float = 0.01
     w_effort: float = 1e-3
     crash_weight: float = 1.0
+    w_near: float = 0.0
+    near_error: float = 2.0
+    near_tilt: float = 60.0
+    near_rate: float = 10.0
     bounds: str = "near_hover"
     state: str = "unsaturated"
     margin_floor: float = 0.01
@@ -109,11 +115,16 @@ class TuneSettings:
         for name in ("lr", "clip", "duration", "dt", "val_dt", "es_sigma"):
             v = getattr(self, name)
             need(isinstance(v, (int, float)) and math.isfinite(v) and v > 0, name, "a finite number > 0")
-        for name in ("sign_eps", "aux_eps", "aux_grad_clip", "w_sat", "w_effort", "descent_tol", "sample_clip"):
+        for name in ("sign_eps", "aux_eps", "aux_grad_clip", "w_sat", "w_effort", "descent_tol", "sample_clip",
+                     "w_near"):
             v = getattr(self, name)
             need(isinstance(v, (int, float)) and math.isfinite(v) and v >= 0, name, "a finite number >= 0")
         need(isinstance(self.crash_weight, (int, float)) and math.isfinite(self.crash_weight)
              and self.crash_weight >= 1, "crash_weight", "a finite number >= 1")
+        for name in ("near_error", "near_rate"):
+            v = getattr(self, name)
+            need(isinstance(v, (int, float)) and math.isfinite(v) and v > 0, name, "a finite number > 0")
+        need(isinstance(self.near_tilt, (int, float)) and 0 < self.near_tilt < 180, "near_tilt", "in (0, 180) degrees")
         need(0 <= self.margin_floor < 1, "margin_floor", "in [0, 1)")
         need(self.cvar is None or 0 < self.cvar < 1, "cvar", "None or in (0, 1)")
         need(isinstance(self.scenario, str) and (self.scenario in SCENARIOS or self.scenario.endswith(".json")),
@@ -144,19 +155,20 @@ class TuneSettings:
 
         from .core import Constraint, Descent, Tuner, adam
         from .estimators import Antithetic, PerSample
-        from .objective import Objective
         sim = ftcjax.SimConfig(dt=self.dt, duration=self.duration, log_every=self.log_every)
         surrogate = (("sign_eps", self.sign_eps), ("aux_eps", self.aux_eps), ("aux_grad_clip", self.aux_grad_clip))
         est = (Antithetic(self.population, self.es_sigma) if self.method == "es"
                else PerSample(self.grad_mode, self.sample_clip))
         return Tuner(controller=self.controller, sim=sim, surrogate=surrogate,
-                     objective=Objective(self.w_sat, self.w_effort, self.cvar, self.crash_weight), estimator=est,
+                     objective=self.objective(), estimator=est,
                      optimizer=adam(self.lr, self.clip),
                      constraint=Constraint(self.bounds, self.state, self.margin_floor, self.projection_iters),
                      descent=Descent(self.descent_steps, self.descent_tol))
 
     def objective(self):
-        return self.tuner().objective
+        from .objective import Objective
+        return Objective(self.w_sat, self.w_effort, self.cvar, self.crash_weight, self.w_near, self.near_error,
+                         self.near_tilt, self.near_rate)
 
     def replace(self, **changes):
         return dataclasses.replace(self, **changes)

@@ -81,6 +81,11 @@ _HELP = dict(
     cvar="optimise CVaR at this level (e.g. 0.9) instead of the mean", w_sat="saturation penalty weight (default 0.01)",
     w_effort="effort penalty weight (default 1e-3)",
     crash_weight="a crashed flight costs this x D^2 T, D the divergence threshold, T the horizon (>= 1; default 1)",
+    w_near="weight of the near-crash term: a soft maximum of how far a flight goes past --near-error, --near-tilt "
+           "and --near-rate (0: off, the default)",
+    near_error="position error where the near-crash term starts, m (default 2)",
+    near_tilt="tilt where the near-crash term starts, degrees (default 60)",
+    near_rate="body rate where the near-crash term starts, rad/s (default 10)",
     bounds="bound set of the stability constraint (default near_hover)",
     state="anti-windup state of the constraint (default unsaturated)",
     margin_floor="every iterate keeps every constraint >= this relative margin (default 0.01)",
@@ -399,6 +404,13 @@ def _check_inputs(p, s):
         p.error(f"--scenario {e}")
 
 
+def _clear(out):
+    """Remove the files a fresh run had written before it stopped with nothing to resume."""
+    for f in RUN_FILES:
+        if os.path.exists(os.path.join(out, f)):
+            os.remove(os.path.join(out, f))
+
+
 @file_system_errors("tuning.tune")
 def main(argv=None):
     """The command; returns its exit status (0 done, 130 Ctrl-C, 143 SIGTERM: resumable)."""
@@ -426,14 +438,14 @@ def main(argv=None):
     try:
         gains, history, state = run.run(resume=resume)
     except (RestoreError, RunStopped, CheckpointError) as e:
+        if not resume and not os.path.exists(os.path.join(out, "checkpoint.npz")):
+            _clear(out)                         # nothing to resume: leave the folder as it was found
         p.exit(2, f"\n{p.prog}: error: {e}\n")
     except KeyboardInterrupt as e:
         terminated = isinstance(e, Terminated)
         saved = run.interrupted(terminated)
-        if not saved and not resume:          # nothing finished: leave the folder as it was found
-            for f in RUN_FILES:
-                if os.path.exists(os.path.join(out, f)):
-                    os.remove(os.path.join(out, f))
+        if not saved and not resume:
+            _clear(out)
         sys.stderr.write(f"\n{'terminated (SIGTERM)' if terminated else 'interrupted'}: "
                          + (f"checkpoint and history written at step {int(run.state.steps)} (incomplete); the best "
                             f"gains so far are {out}/best_gains.json; continue with python -m tuning.tune --resume "
