@@ -248,3 +248,29 @@ def test_tuner_takes_a_baseline_by_name():
     np.testing.assert_allclose(np.asarray(par.to_theta(g)), np.asarray(th), rtol=1e-12)
     assert tuning.stability_constraint(s, g0) is None
     assert tuning.stability_constraint(s.replace(controller="bs"), ftcjax.Gains.paper()) is not None
+
+
+def test_a_mixture_of_flight_families_from_the_command_line(tmp_path, capsys):
+    """--scenario case2,circle --weights 1,3: the run trains on both families and validates on
+    each; every validation record holds both families' held-out objective and crash count, and
+    its objective is their weighted sum (weights normalised to 1/4, 3/4); the summary reports each
+    family. The example PD controller keeps it cheap. Bad weights are refused in one line."""
+    out = tmp_path / "mix"
+    args = ["--plugin", "examples.pd_controller", "--controller", "pd_example", "--samples", "2", "--val-samples",
+            "2", "--iters", "2", "--duration", "0.5", "--dt", "2.5e-3", "--val-dt", "2.5e-3", "--log-every", "10",
+            "--val-every", "1", "--ckpt-every", "1", "--no-progress"]
+    assert main(args + ["--scenario", "case2,circle", "--weights", "1,3", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    hist = json.loads((out / "history.json").read_text())
+    vals = [h for h in hist if h.get("val_loss") is not None and h["phase"] != "chosen"]
+    assert len(vals) >= 3
+    for h in vals:
+        f = h["families"]
+        assert set(f) == {"case2", "circle"}
+        assert h["val_loss"] == pytest.approx(0.25 * f["case2"]["val_loss"] + 0.75 * f["circle"]["val_loss"], rel=1e-12)
+        assert h["val_diverged"] == f["case2"]["val_diverged"] + f["circle"]["val_diverged"]
+    assert "per family" in printed and "case2" in printed and "circle" in printed
+    for w in ("1", "1,-2", "1,x"):
+        with pytest.raises(SystemExit):
+            main(args + ["--scenario", "case2,circle", "--weights", w, "--out", str(tmp_path / "bad")])
+        assert "weights must be 2 numbers > 0" in capsys.readouterr().err

@@ -269,3 +269,32 @@ def test_a_user_objective_and_a_user_estimator_run_through_the_tuner():
         tuning.Tuner(controller="pd_example", sim=PD_SIM, constraint=None, objective=object())
     with pytest.raises(TypeError, match="EstimatorLike"):
         tuning.Tuner(controller="pd_example", sim=PD_SIM, constraint=None, estimator=lambda *a: None)
+
+
+def test_a_mixture_is_the_weighted_sum_of_its_families():
+    """tuning.Mixture of two families of different sizes (2 and 3 flights, different references)
+    with weights 1 and 3: the training loss is 1/4 of the first family's plus 3/4 of the second's,
+    and the per-sample gradients, weighted as the objective weights them, give the same mixture
+    of the families' gradients (float64: 1e-12, the round-off of the sums). Bad weights and names
+    are refused by name."""
+    g = PDGains.default(jnp.float64)
+    a = _pd_batch()
+    one = ftcjax.scenarios.index(a, 0)
+    b = ftcjax.stack([one.replace(ref=ftcjax.Reference.step((0.5 * k, 0.0, -1.0))) for k in range(3)])
+    tuner = tuning.Tuner(controller="pd_example", sim=PD_SIM, constraint=None)
+    theta = tuning.parametrization(tuner, g).to_theta(g)
+    mix = tuning.Mixture([a, b], weights=(1.0, 3.0), names=("hover", "steps"))
+    assert mix.weights == (0.25, 0.75) and mix.scales() == (0.25 * 5 / 2, 0.75 * 5 / 3)
+    loss = jax.jit(lambda th, bt: tuning.train_loss(tuner, g, th, bt))
+    la, lb, lm = float(loss(theta, a)), float(loss(theta, b)), float(loss(theta, mix))
+    np.testing.assert_allclose(lm, 0.25 * la + 0.75 * lb, rtol=1e-12)
+    grad = jax.jit(lambda th, bt: tuning.sample_costs(tuner, g, th, bt, "reverse"))
+    (sa, Ga), (sb, Gb), (sm, Gm) = grad(theta, a), grad(theta, b), grad(theta, mix)
+    w = np.asarray(tuner.objective.weights(sm.J))
+    np.testing.assert_allclose(w @ np.asarray(Gm), 0.25 * np.asarray(Ga).mean(0) + 0.75 * np.asarray(Gb).mean(0),
+                               rtol=1e-12, atol=1e-14)
+    assert np.asarray(sm.crashed).tolist() == np.asarray(sa.crashed).tolist() + np.asarray(sb.crashed).tolist()
+    for kw, match in ((dict(weights=(1.0,)), "one weight and one name"), (dict(weights=(1.0, -1.0)), "> 0"),
+                      (dict(names=("x", "x")), "distinct")):
+        with pytest.raises(ValueError, match=match):
+            tuning.Mixture([a, b], **kw)

@@ -34,6 +34,7 @@ from .core import (
     train_loss,
 )
 from .estimators import Antithetic, Estimate, EstimatorLike, PerSample
+from .mixture import Mixture
 from .objective import (
     Objective,
     ObjectiveLike,
@@ -74,6 +75,7 @@ __all__ = [
     "batch_loss",
     "crash_cost",
     "per_sample_cost",
+    "Mixture",
     "Parametrization",
     "ProjectedState",
     "RestoreError",

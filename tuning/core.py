@@ -49,7 +49,8 @@ from ftcjax.stability import StabilityBounds
 from ftcjax.types import pytree, static_field
 
 from .estimators import Estimate, _mean_ok
-from .objective import sample_cost
+from .mixture import Mixture
+from .objective import SampleCosts, sample_cost
 from .parametrize import Parametrization
 from .projection import accept, initial_state, project, restore, unprojected
 from .tuner import TRAIN_SIM, TRAIN_SURROGATE, Constraint, Descent, Tuner, adam  # noqa: F401  (the static description)
@@ -113,6 +114,8 @@ def sample_costs(tuner: Tuner, base, theta, batch, mode: Optional[str] = None):
     """Per-sample costs (``SampleCosts``) at theta, and with ``mode`` "reverse"/"forward" their
     gradients G (B, n): ``vmap`` of one sample's rollout, split over the devices by ``shard_map``
     when the batch divides evenly."""
+    if isinstance(batch, Mixture):
+        return _mixture_costs(tuner, base, theta, batch, mode)
     par = parametrization(tuner, base)
     cfg = tuner.train_config
 
@@ -138,6 +141,19 @@ def sample_costs(tuner: Tuner, base, theta, batch, mode: Optional[str] = None):
         local = jax.shard_map(local, mesh=ftcjax.sample_mesh(), in_specs=(PartitionSpec(), spec), out_specs=spec,
                               check_vma=False)
     return local(theta, batch)
+
+
+def _mixture_costs(tuner, base, theta, mix: Mixture, mode):
+    """Each family's per-sample costs (and gradients), concatenated, each scaled by w_f B / B_f
+    (``tuning.mixture``): the objective's mean over them is the weighted mixture of the families'."""
+    outs = [sample_costs(tuner, base, theta, b, mode) for b in mix.batches]
+    costs = [o if mode is None else o[0] for o in outs]
+    sc = SampleCosts(J=jnp.concatenate([c.J * s for c, s in zip(costs, mix.scales(), strict=True)]),
+                     crashed=jnp.concatenate([c.crashed for c in costs]),
+                     rmse=jnp.concatenate([c.rmse for c in costs]))
+    if mode is None:
+        return sc
+    return sc, jnp.concatenate([o[1] * s for o, s in zip(outs, mix.scales(), strict=True)])
 
 
 def loss_fn(tuner: Tuner, base):
@@ -243,8 +259,8 @@ def _check_gains(tuner, gains0):
 def _check_batch(batch):
     """The batch's checks of ``rollout_batch`` (shapes, finite plant parameters named by field),
     eagerly, before anything is traced."""
-    if not isinstance(batch, ftcjax.Scenario):
-        raise TypeError(f"batch must be a Scenario batch (ftcjax.sampling.sample_scenarios), "
+    if not isinstance(batch, (ftcjax.Scenario, Mixture)):
+        raise TypeError(f"batch must be a Scenario batch (ftcjax.sampling.sample_scenarios) or a tuning.Mixture, "
                         f"got {type(batch).__name__}")
     batch.validate(1)
 

@@ -39,7 +39,9 @@ def summary_line(history, s: TuneSettings, state):
     parts = []
     if end and first.get("val_rmse"):
         what = "--gains" if s.gains else "the controller's defaults"
-        txt = (f"held-out mean RMSE (exact controller, {s.val_samples} samples) of the chosen gains: "
+        txt = (f"held-out mean RMSE (exact controller, {s.val_samples} samples"
+               + (f" of each of {len(s.families())} families, weighted" if len(s.families()) > 1 else "")
+               + f") of the chosen gains: "
                f"{_change(first['val_rmse'], end['val_rmse'])} against the starting gains ({what})")
         if start.get("restored") and start.get("val_rmse"):
             txt += f", {_change(start['val_rmse'], end['val_rmse'])} against the restored start"
@@ -53,13 +55,18 @@ def summary_line(history, s: TuneSettings, state):
     if margins:
         parts.append(f"smallest margin at every iterate >= {min(margins):.4f} (floor {s.margin_floor}); "
                      f"final {margins[-1]:.4f}")
+    fams = (end or {}).get("families")
+    if fams:
+        parts.append("per family (held-out objective, mean RMSE, crashed of " + f"{s.val_samples}): " + ", ".join(
+            f"{name} {f['val_loss']:.4g}, {fmt(f.get('val_rmse'))} m, {f['val_diverged']}" for name, f in fams.items()))
     line = "; ".join(parts)
     n_div = end.get("val_diverged") if end else None
+    n_val = s.val_samples * len(s.families())
     if n_div:
-        line += (f"\nWARNING: the chosen gains crash {n_div} of {s.val_samples} held-out flights "
+        line += (f"\nWARNING: the chosen gains crash {n_div} of {n_val} held-out flights "
                  f"(the starting gains: {first.get('val_diverged')})")
     elif n_div == 0:
-        line += f"\nthe chosen gains crash 0 of {s.val_samples} held-out flights"
+        line += f"\nthe chosen gains crash 0 of {n_val} held-out flights"
     return line
 
 

@@ -30,7 +30,10 @@ class TuneSettings:
     controller: registered controller name; its ``tunable`` gains are tuned and its
       ``constraint`` (the stability margins for the paper's law) is kept above ``margin_floor``.
     scenario: base scenario of the sampler (``case2``, ``case1``, ``circle``, ``slalom`` or a
-      waypoint ``FILE.json``: ``ftcjax.Scenario.from_spec``, the grammar of every command); samples: training
+      waypoint ``FILE.json``: ``ftcjax.Scenario.from_spec``, the grammar of every command), or
+      several separated by commas: a mixture of flight families (``tuning.Mixture``), each with
+      ``samples`` training and ``val_samples`` held-out flights, weighted by ``weights`` ("1,2,1";
+      default equal); samples: training
       scenarios (seed ``seed``); val_samples: held-out scenarios (seed ``seed + 1``).
     iters: budget in gradient evaluations (``adam``) or batch rollouts (``es``: a population of
       ``population`` costs ``population``).
@@ -93,6 +96,7 @@ class TuneSettings:
     es_sigma: float = 0.1
     float32: bool = False
     gains: Optional[str] = None
+    weights: Optional[str] = None
     val_every: int = 10
     ckpt_every: int = 5
 
@@ -127,11 +131,21 @@ class TuneSettings:
         need(isinstance(self.near_tilt, (int, float)) and 0 < self.near_tilt < 180, "near_tilt", "in (0, 180) degrees")
         need(0 <= self.margin_floor < 1, "margin_floor", "in [0, 1)")
         need(self.cvar is None or 0 < self.cvar < 1, "cvar", "None or in (0, 1)")
-        need(isinstance(self.scenario, str) and (self.scenario in SCENARIOS or self.scenario.endswith(".json")),
-             "scenario", f"one of {SCENARIOS} or a waypoint FILE.json")
-        if self.scenario.endswith(".json"):
-            from ftcjax.scenarios import read_waypoints
-            read_waypoints(self.scenario)               # the file's form, named by key or row
+        need(isinstance(self.scenario, str) and self.families() and all(
+            f in SCENARIOS or f.endswith(".json") for f in self.families()),
+             "scenario", f"one of {SCENARIOS} or a waypoint FILE.json, or several of them separated by commas")
+        need(len(set(self.families())) == len(self.families()), "scenario", "a list without repeats")
+        for f in self.families():
+            if f.endswith(".json"):
+                from ftcjax.scenarios import read_waypoints
+                read_waypoints(f)                       # the file's form, named by key or row
+        if self.weights is not None:
+            try:
+                w = self.family_weights()
+            except ValueError:
+                w = None
+            need(w is not None and len(w) == len(self.families()) and all(math.isfinite(x) and x > 0 for x in w),
+                 "weights", f"{len(self.families())} numbers > 0 separated by commas, one per --scenario family")
         for name in ("dt", "val_dt"):                   # the range the sweep and compare take
             need(getattr(self, name) <= MAX_DT, name, f"in (0, {MAX_DT}] s")
         need(self.bounds in BOUND_SETS, "bounds", f"one of {BOUND_SETS}")
@@ -169,6 +183,16 @@ class TuneSettings:
         from .objective import Objective
         return Objective(self.w_sat, self.w_effort, self.cvar, self.crash_weight, self.w_near, self.near_error,
                          self.near_tilt, self.near_rate)
+
+    def families(self):
+        """The flight families ``scenario`` names (one, or several separated by commas)."""
+        return [f.strip() for f in self.scenario.split(",") if f.strip()] if isinstance(self.scenario, str) else []
+
+    def family_weights(self):
+        """One weight per family (``weights``, default equal), not yet normalised."""
+        if self.weights is None:
+            return (1.0,) * len(self.families())
+        return tuple(float(x) for x in str(self.weights).split(",") if x.strip())
 
     def replace(self, **changes):
         return dataclasses.replace(self, **changes)

@@ -69,7 +69,10 @@ from tuning.report import figures, fmt, summary_line
 from tuning.settings import RESUMABLE, TuneSettings
 
 _HELP = dict(
-    controller="controller name (default proposed)", scenario=scenario_help() + " (default case2)",
+    controller="controller name (default proposed)",
+    scenario=scenario_help() + "; or several separated by commas, a mixture of flight families trained and "
+             "validated together, each with --samples and --val-samples flights (default case2)",
+    weights="with several --scenario families: their weights in the objective, e.g. 2,1,1 (default equal)",
     samples="training scenarios (default 64)", val_samples="held-out scenarios (default 1024)",
     iters="budget: gradient evaluations (adam) or batch rollouts (es) (default 50)",
     lr="Adam step size in log-gain (default 0.08)", clip="global-norm gradient clip (default 1)",
@@ -146,11 +149,20 @@ class Run:
         spec = ftcjax.get_controller(settings.controller)
         self.defaults = spec.default_gains(self.dtype)
         self.g0 = spec.gains_cls.from_json(settings.gains, self.dtype) if settings.gains else self.defaults
-        base = ftcjax.Scenario.from_spec(settings.scenario, self.dtype)
-        self.train, _ = sample_scenarios(settings.seed, settings.samples, base)
-        self.val, _ = sample_scenarios(settings.seed + 1, settings.val_samples, base)
-        if jax.device_count() > 1 and settings.samples % jax.device_count() == 0:
-            self.train = ftcjax.shard_samples(self.train)
+        from tuning.mixture import Mixture
+        self.families = settings.families()
+        trains, self.vals = [], []
+        for fam in self.families:
+            base = ftcjax.Scenario.from_spec(fam, self.dtype)
+            train, _ = sample_scenarios(settings.seed, settings.samples, base)
+            if jax.device_count() > 1 and settings.samples % jax.device_count() == 0:
+                train = ftcjax.shard_samples(train)
+            trains.append(train)
+            self.vals.append(sample_scenarios(settings.seed + 1, settings.val_samples, base)[0])
+        # one family: its batch itself (the program of a single-family run); several: a Mixture
+        self.train = trains[0] if len(trains) == 1 else Mixture(trains, settings.family_weights(), self.families)
+        self.val = self.vals[0]
+        self.weights = Mixture(self.vals, settings.family_weights(), self.families).weights
         self.val_cfg = ftcjax.SimConfig(dt=settings.val_dt, duration=settings.duration, log_every=settings.log_every,
                                         controller=settings.controller)
         self.has_constraint = self.tuner.active_constraint is not None
@@ -158,13 +170,26 @@ class Run:
     # -- validation on the exact controller
     def validate(self, gains):
         """Held-out objective (crashes counted), mean RMSE and CVaR95 over the flights that did not
-        crash, and the crashed count."""
+        crash, and the crashed count. With several families: each family's (``families``), and
+        their weighted sums (objective, RMSE, CVaR95; crashes: the total)."""
+        fam = [self._validate_one(gains, v) for v in self.vals]
+        if len(fam) == 1:
+            return fam[0]
+        w = self.weights
+        out = dict(val_loss=sum(wi * f["val_loss"] for wi, f in zip(w, fam, strict=True)),
+                   val_diverged=sum(f["val_diverged"] for f in fam))
+        for k in ("val_rmse", "val_cvar95"):
+            out[k] = None if any(f[k] is None for f in fam) else sum(wi * f[k] for wi, f in zip(w, fam, strict=True))
+        out["families"] = dict(zip(self.families, fam, strict=True))
+        return out
+
+    def _validate_one(self, gains, val):
         import numpy as np
 
         import ftcjax
         from tuning.objective import per_sample_cost
-        log = ftcjax.rollout_batch(self.val_cfg, gains, self.val)
-        sc, _ = per_sample_cost(log, self.val, self.val_cfg, self.tuner.objective)
+        log = ftcjax.rollout_batch(self.val_cfg, gains, val)
+        sc, _ = per_sample_cost(log, val, self.val_cfg, self.tuner.objective)
         J, crashed, rmse = (np.asarray(x) for x in sc)
         ok = ~crashed
         out = dict(val_loss=float(np.asarray(self.tuner.objective.aggregate(sc.J))), val_diverged=int(crashed.sum()))
@@ -227,7 +252,7 @@ class Run:
                      restored=moved > 0, restore_distance=moved, smallest=sm if np.isfinite(sm) else None)
         # the start competes for the best iterate (unmoved: its validation is the initial one)
         start.update(self.validate(core.gains_of(state)) if moved > 0 else
-                     {k: v for k, v in history[0].items() if k.startswith("val_")})
+                     {k: v for k, v in history[0].items() if k.startswith("val_") or k == "families"})
         start["best"] = True
         core.gains_of(state).to_json(os.path.join(self.out, "best_gains.json"))
         history.append(start)
@@ -243,7 +268,7 @@ class Run:
         else:
             t0 = time.time()
             state, history = self._start(t0)
-            self._all_crashed(history[0], "held-out", s.val_samples, "val_diverged")
+            self._all_crashed(history[0], "held-out", s.val_samples * len(self.families), "val_diverged")
             self.save(state, history)
         self.state, self.history = state, history
         step_times = []
@@ -255,7 +280,7 @@ class Run:
             state, info = core.step(state, self.train)
             rec = self._record(state, info, t0)
             if rec["step"] == 1:
-                self._all_crashed(rec, "training", s.samples, "n_diverged")
+                self._all_crashed(rec, "training", s.samples * len(self.families), "n_diverged")
             step_times.append(time.time() - t_it)
             if not rec["finite"]:
                 run_nonfinite += 1
@@ -317,7 +342,8 @@ class Run:
     def chosen(self, history):
         """The record of the chosen (best) gains: its held-out validation (from the history)."""
         src = [h for h in history if h.get("best")][-1]
-        keys = ("val_loss", "val_rmse", "val_cvar95", "val_diverged", "smallest")
+        keys = ("val_loss", "val_rmse", "val_cvar95", "val_diverged", "smallest") + (
+            ("families",) if "families" in src else ())
         return dict(phase="chosen", iter=src["iter"], step=src.get("step", 0), **{k: src.get(k) for k in keys})
 
     def _progress(self, state, rec, history, step_times, val_times, per_step):
@@ -398,10 +424,11 @@ def _check_inputs(p, s):
             ftcjax.get_controller(s.controller).gains_cls.from_json(s.gains, dtype)
         except (ValueError, OSError, TypeError) as e:
             p.error(f"--gains {s.gains}: {e}")
-    try:
-        ftcjax.Scenario.from_spec(s.scenario, dtype).validate()
-    except ValueError as e:
-        p.error(f"--scenario {e}")
+    for fam in s.families():
+        try:
+            ftcjax.Scenario.from_spec(fam, dtype).validate()
+        except ValueError as e:
+            p.error(f"--scenario {e}")
 
 
 def _clear(out):
