@@ -66,14 +66,15 @@ class StabilityBounds:
 
     @classmethod
     def named(cls, name, gains=None, g=9.81):
-        """The bound sets by name: ``full_envelope``, ``near_hover``, ``band20`` (+-20 % around
-        hover)."""
+        """The bound sets by name, from the narrowest to the widest: ``near_hover``, ``band10``,
+        ``band20``, ``band40`` (the commanded thrust within +-10, 20, 40 % of hover) and
+        ``full_envelope``."""
         if name == "full_envelope":
             return cls.full_envelope(gains)
         if name == "near_hover":
             return cls.near_hover(g)
-        if name == "band20":
-            return cls.band(0.8 * g, 1.2 * g)
+        if name in BANDS:
+            return cls.band((1 - BANDS[name]) * g, (1 + BANDS[name]) * g)
         raise ValueError(f"bound set must be one of {BOUND_SETS}, got {name!r}")
 
     def validate(self):
@@ -90,4 +91,6 @@ class StabilityBounds:
         return {f.name: float(np.asarray(getattr(self, f.name))) for f in dataclasses.fields(self)}
 
 
-BOUND_SETS = ("full_envelope", "near_hover", "band20")
+# The named thrust bands around hover: +-10, 20, 40 %.
+BANDS = {"band10": 0.1, "band20": 0.2, "band40": 0.4}
+BOUND_SETS = ("full_envelope", "near_hover", "band10", "band20", "band40")
