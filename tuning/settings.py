@@ -47,8 +47,8 @@ class TuneSettings:
       crash_weight: a crashed flight costs crash_weight x D^2 T (``tuning.objective``);
       w_near: weight of the near-crash term (0: off), near_error (m), near_tilt (degrees),
       near_rate (rad/s): where it starts (``ftcjax.metrics.near_crash``).
-    bounds, state: bound set (``near_hover``, ``band10``, ``band20``, ``band40``, ``full_envelope``) and anti-windup state
-      of the constraint. margin_floor: every iterate keeps every constraint >= this.
+    bounds, state: bound set (``near_hover``, ``band10``, ``band20``, ``band40``, ``full_envelope``)
+      and anti-windup state of the constraint. margin_floor: every iterate keeps every constraint >= this.
     projection_iters: Gauss-Newton steps of the projection onto {constraints >= floor}.
     descent_steps, descent_tol: monotone descent: a step is halved up to ``descent_steps - 1`` times
       until the training loss rises by at most ``descent_tol`` (relative), else rejected (0: off).
