@@ -21,6 +21,7 @@ import zipfile
 
 import numpy as np
 
+from ftcjax.cli import describe_kind
 from ftcjax.files import save_npz, write_json
 
 __all__ = ["KIND", "FORMAT", "RUN_FILES", "CheckpointError", "read_settings", "write_settings", "write_checkpoint",
@@ -75,7 +76,6 @@ def read_settings(folder: str) -> dict:
         raise CheckpointError(f"{path} holds no tuning settings" + (f" ({folder} holds {other})" if other else ""))
     kind = d.get("kind")
     if kind is not None and kind != KIND:
-        from ftcjax.cli import describe_kind
         raise CheckpointError(f"{folder} holds {describe_kind(kind)}, not a tuning run")
     if kind is None and other:
         raise CheckpointError(f"{folder} holds {other}, not a tuning run")

@@ -21,6 +21,8 @@ import math
 
 import jax
 
+import ftcjax
+
 __all__ = ["Mixture"]
 
 
@@ -56,7 +58,6 @@ class Mixture:
         return out
 
     def sizes(self):
-        import ftcjax
         return tuple(ftcjax.batch_size(b) for b in self.batches)
 
     def scales(self):
@@ -67,7 +68,6 @@ class Mixture:
 
     def validate(self, nb: int = 1):
         """Each family's checks (``Scenario.validate``), named by family."""
-        import ftcjax
         for name, b in zip(self.names, self.batches, strict=True):
             if not isinstance(b, ftcjax.Scenario):
                 raise TypeError(f"Mixture family {name}: a Scenario batch is needed, got {type(b).__name__}")
