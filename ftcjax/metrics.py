@@ -25,6 +25,7 @@ __all__ = [
     "sat_fraction",
     "sat_any_fraction",
     "sat_excess",
+    "thrust_headroom",
     "effort",
     "desaturation_time",
     "settling_time",
@@ -137,6 +138,19 @@ def sat_excess(log: Log, u_min, u_max):
     mid, half = 0.5 * (hi + lo), 0.5 * (hi - lo)
     ex = jnp.maximum(jnp.abs(log.u_cmd - mid) - half, 0.0)
     return jnp.mean(jnp.sum(ex * ex, -1), -1)
+
+
+def thrust_headroom(log: Log, u_min, u_max, start: float = 0.9):
+    """(...) time-mean over rows of relu((u_t - s) / (u_max,t - s))^2 with s = u_min,t + start
+    (u_max,t - u_min,t): how deep the applied collective thrust (``u_sat``'s first channel) went
+    into the top ``1 - start`` of its range, 1 at the limit. A smooth, graded stand-in for the
+    time spent without thrust headroom, which a controller that clips its own command at the limit
+    (so that ``sat_excess`` stays 0) still shows: a vehicle flown with the thrust pinned at its
+    limit has no authority left for attitude."""
+    lo, hi = jnp.asarray(u_min)[..., None, 0], jnp.asarray(u_max)[..., None, 0]
+    s = lo + start * (hi - lo)
+    r = jnp.maximum(log.u_sat[..., 0] - s, 0.0) / (hi - s)
+    return jnp.mean(r * r, -1)
 
 
 def effort(log: Log, u_hover, commanded: bool = False):

@@ -7,6 +7,7 @@ Per sample, from the logged rows (time step dt * log_every, span T = rows x dt_l
       + w_effort * int ||u_c - u_hover||^2 dt                      (control effort)
 
       + w_near * T * near_crash                                     (how close it came to crashing)
+      + w_headroom * int relu((u_t - s) / (u_t,max - s))^2 dt       (thrust without headroom)
 
 where mid/half are the centre and half-width of each channel's limits (Eq. 10) and u_hover is the
 plant's hover command. Every term comes from ``ftcjax.metrics``.
@@ -18,6 +19,10 @@ smooth, and bounded by 3, so the term is at most 3 w_near T, far below a crash's
 crashing never costs more than crashing. A crash rate of a few percent is rarely seen by a
 training batch of 64 flights, but the flights that come close are, and this term gives the
 gradient a way to push them back before any of them crashes. Off by default (``w_near = 0``).
+The headroom term (``w_headroom``, ``ftcjax.metrics.thrust_headroom``, s = u_min + ``headroom``
+(u_max - u_min)) is its integrated companion for the way the cascaded baselines crash: a heavy,
+weak-thrust vehicle flown with its collective pinned at the limit has no authority left for
+attitude and tumbles (docs/tuning.md §6). Off by default too.
 
 **Crashes count.** A sample that diverged (``Log.diverged``: it left the valid region of
 ``SimConfig.diverge_*`` and was frozen) costs
@@ -64,7 +69,8 @@ class Objective:
     cost; 1 is the bound argued in the module docstring), ``w_near`` (>= 0, weight of the
     near-crash term; 0: off) with its thresholds ``near_error`` (m), ``near_tilt`` (degrees, in
     (0, 180)), ``near_rate`` (rad/s) and the soft maximum's ``near_sharpness``
-    (``ftcjax.metrics.near_crash``)."""
+    (``ftcjax.metrics.near_crash``); ``w_headroom`` (>= 0; 0: off) and ``headroom`` (in (0, 1)):
+    the thrust-headroom term (``ftcjax.metrics.thrust_headroom``)."""
 
     w_sat: float = 0.01
     w_effort: float = 1e-3
@@ -75,6 +81,8 @@ class Objective:
     near_tilt: float = 60.0
     near_rate: float = 10.0
     near_sharpness: float = 10.0
+    w_headroom: float = 0.0
+    headroom: float = 0.9
 
     def __post_init__(self):
         for name in ("w_sat", "w_effort"):
@@ -92,6 +100,10 @@ class Objective:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"Objective.{name} must be a finite number > 0, got {v!r}")
+        if not (isinstance(self.w_headroom, (int, float)) and math.isfinite(self.w_headroom) and self.w_headroom >= 0):
+            raise ValueError(f"Objective.w_headroom must be a finite number >= 0, got {self.w_headroom!r}")
+        if not (isinstance(self.headroom, (int, float)) and 0 < self.headroom < 1):
+            raise ValueError(f"Objective.headroom must be in (0, 1), got {self.headroom!r}")
         if not (isinstance(self.near_tilt, (int, float)) and 0 < self.near_tilt < 180):
             raise ValueError(f"Objective.near_tilt must be in (0, 180) degrees, got {self.near_tilt!r}")
 
@@ -126,6 +138,11 @@ class Objective:
                                              self.near_sharpness) * span
             raw = raw + self.w_near * near
             parts["near"] = near
+        if self.w_headroom > 0:
+            head = ftcjax.metrics.thrust_headroom(log, scenarios.plant.u_min, scenarios.plant.u_max,
+                                                  self.headroom) * span
+            raw = raw + self.w_headroom * head
+            parts["headroom"] = head
         return crash_penalized(raw, log, cfg, self.crash_weight), parts
 
 

@@ -46,7 +46,8 @@ class TuneSettings:
     cvar: optimise CVaR at this level (e.g. 0.9) instead of the mean; w_sat, w_effort: loss weights;
       crash_weight: a crashed flight costs crash_weight x D^2 T (``tuning.objective``);
       w_near: weight of the near-crash term (0: off), near_error (m), near_tilt (degrees),
-      near_rate (rad/s): where it starts (``ftcjax.metrics.near_crash``).
+      near_rate (rad/s): where it starts (``ftcjax.metrics.near_crash``); w_headroom, headroom: the
+      thrust-headroom term (``ftcjax.metrics.thrust_headroom``; 0: off).
     bounds, state: bound set (``near_hover``, ``band10``, ``band20``, ``band40``, ``full_envelope``)
       and anti-windup state of the constraint. margin_floor: every iterate keeps every constraint >= this.
     projection_iters: Gauss-Newton steps of the projection onto {constraints >= floor}.
@@ -83,6 +84,8 @@ class TuneSettings:
     near_error: float = 2.0
     near_tilt: float = 60.0
     near_rate: float = 10.0
+    w_headroom: float = 0.0
+    headroom: float = 0.9
     bounds: str = "near_hover"
     state: str = "unsaturated"
     margin_floor: float = 0.01
@@ -120,7 +123,7 @@ class TuneSettings:
             v = getattr(self, name)
             need(isinstance(v, (int, float)) and math.isfinite(v) and v > 0, name, "a finite number > 0")
         for name in ("sign_eps", "aux_eps", "aux_grad_clip", "w_sat", "w_effort", "descent_tol", "sample_clip",
-                     "w_near"):
+                     "w_near", "w_headroom"):
             v = getattr(self, name)
             need(isinstance(v, (int, float)) and math.isfinite(v) and v >= 0, name, "a finite number >= 0")
         need(isinstance(self.crash_weight, (int, float)) and math.isfinite(self.crash_weight)
@@ -129,6 +132,7 @@ class TuneSettings:
             v = getattr(self, name)
             need(isinstance(v, (int, float)) and math.isfinite(v) and v > 0, name, "a finite number > 0")
         need(isinstance(self.near_tilt, (int, float)) and 0 < self.near_tilt < 180, "near_tilt", "in (0, 180) degrees")
+        need(isinstance(self.headroom, (int, float)) and 0 < self.headroom < 1, "headroom", "in (0, 1)")
         need(0 <= self.margin_floor < 1, "margin_floor", "in [0, 1)")
         need(self.cvar is None or 0 < self.cvar < 1, "cvar", "None or in (0, 1)")
         need(isinstance(self.scenario, str) and self.families() and all(
@@ -182,7 +186,7 @@ class TuneSettings:
     def objective(self):
         from .objective import Objective
         return Objective(self.w_sat, self.w_effort, self.cvar, self.crash_weight, self.w_near, self.near_error,
-                         self.near_tilt, self.near_rate)
+                         self.near_tilt, self.near_rate, w_headroom=self.w_headroom, headroom=self.headroom)
 
     def families(self):
         """The flight families ``scenario`` names (one, or several separated by commas)."""

@@ -89,6 +89,9 @@ _HELP = dict(
     near_error="position error where the near-crash term starts, m (default 2)",
     near_tilt="tilt where the near-crash term starts, degrees (default 60)",
     near_rate="body rate where the near-crash term starts, rad/s (default 10)",
+    w_headroom="weight of the thrust-headroom term: the time the applied thrust spends in the top of its range "
+               "(0: off, the default)",
+    headroom="the fraction of the thrust range above which the headroom term counts (default 0.9)",
     bounds="bound set of the stability constraint (default near_hover)",
     state="anti-windup state of the constraint (default unsaturated)",
     margin_floor="every iterate keeps every constraint >= this relative margin (default 0.01)",
