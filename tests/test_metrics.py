@@ -101,3 +101,16 @@ def test_near_crash_against_a_direct_computation_zero_below_and_smooth_at_its_th
     g = grad(jnp.tile(jnp.asarray([2.0, 0, 0]), (n, 1)), jnp.tile(jnp.asarray([c, np.sqrt(1 - c * c), 0, 0]), (n, 1)),
              jnp.tile(jnp.asarray([0, 10.0, 0]), (n, 1)))
     assert all(np.all(np.isfinite(np.asarray(x))) and np.all(np.abs(np.asarray(x)) < 1e-12) for x in g)
+
+
+def test_thrust_headroom_closed_form():
+    """thrust_headroom on a thrust ramp: with u in [0.1, 2] and start 0.9, s = 1.81; rows at
+    u = 2 (the limit) count 1, at 1.905 count 0.25, below s count 0: the time mean is
+    (1 + 0.25) / 5 for the five rows below, exactly (1e-12: round-off)."""
+    t = np.linspace(0, 4, 5)
+    u = np.zeros((5, 4))
+    u[:, 0] = [1.0, 1.8, 1.905, 2.0, 0.5]
+    log = _log(np.zeros((5, 3)), u, u, t)
+    got = float(metrics.thrust_headroom(log, [0.1, -1, -1, -1], [2.0, 1, 1, 1], 0.9))
+    np.testing.assert_allclose(got, 1.25 / 5, rtol=1e-12)
+    assert float(metrics.thrust_headroom(log, [0.1, -1, -1, -1], [2.0, 1, 1, 1], 0.99)) < got
