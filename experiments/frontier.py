@@ -121,15 +121,17 @@ def figure(fr, path):
     ax.plot(x, [r["rmse_cvar95"] for r in rows], "s--", color="C1", label="tuned and certified: CVaR95")
     ax.axhline(paper["rmse_mean"], color="C0", lw=0.8, ls=":", label="paper's gains (uncertified): mean")
     ax.axhline(paper["rmse_cvar95"], color="C1", lw=0.8, ls=":", label="paper's gains: CVaR95")
-    for xi, r in zip(x, rows, strict=True):
-        lo, hi = r["diff_ci95"]
-        ax.errorbar(xi, r["rmse_mean"], yerr=[[-hi], [lo]] if hi < 0 else None, color="C0", capsize=3, lw=0)
+    for xi, r in zip(x, rows, strict=True):       # the mean's 95 % interval, from the paired difference's
+        lo, hi = (paper["rmse_mean"] + d for d in r["diff_ci95"])
+        ax.errorbar(xi, r["rmse_mean"], yerr=[[max(r["rmse_mean"] - lo, 0.0)], [max(hi - r["rmse_mean"], 0.0)]],
+                    color="C0", capsize=3, lw=0, elinewidth=1)
     ax.set_xticks(x, [r["label"] for r in rows])
     ax.set_xlabel("thrust band the stability conditions (Eq. 17/52/62) are certified on")
     ax.set_ylabel("position RMSE on fresh Case 2 draws (m)")
     ax.set_title(f"The price of certification ({fr['n']} draws, seed {fr['seed']}, {fr['precision']}, dt {fr['dt']} s)",
                  fontsize=10)
-    ax.legend(fontsize=8)
+    ax.set_ylim(top=1.12 * max(paper["rmse_cvar95"], max(r["rmse_cvar95"] for r in rows)))
+    ax.legend(fontsize=8, loc="upper center", ncol=2)
     ax.grid(alpha=0.3)
     fig.tight_layout()
     save_figure(fig, path, dpi=130)
