@@ -41,3 +41,17 @@ def test_summarise_pairs_each_entry_with_its_defaults():
     assert s["certification"][0]["label"] == "paper's gains" and s["certification"][0]["margins"]["near_hover"] > 0
     assert "| `docs/tuned/se3.json` | 0.1500 | 0.3000 | 0 | 0.2000, 0.4000, 1 | -25.0 % |" in render(s)
     assert "| circle (4) | 0.060 (0.100), 1 diverged |" in render(s)
+
+
+def test_the_near_crash_runs_table_is_the_json():
+    """docs/tuning.md's table of the near-crash runs holds, row by row, the crash counts and the
+    chosen iterates of the committed docs/near_crash_runs.json."""
+    d = json.load(open(os.path.join(ROOT, "docs", "near_crash_runs.json")))
+    doc = open(os.path.join(ROOT, "docs", "tuning.md")).read()
+    for r in d["runs"]:
+        cr = {v["step"]: v["val_diverged"] for v in r["validations"]}
+        steps = "/".join(str(cr.get(k, "-")) for k in (20, 30, 40, 50))
+        ch = r["chosen"]
+        chosen = f"step {ch['step']}, {ch['val_rmse']:.4f} m, {ch['val_diverged']} crashed" if ch else \
+            "(stopped at step 29)"
+        assert f"| {r['controller']} | {r['terms']} | {steps} | {chosen} |" in doc, r["terms"]
