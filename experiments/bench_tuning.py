@@ -167,10 +167,19 @@ def profile_table(profiles) -> str:
     return "\n".join([head] + rows)
 
 
-def targets_table(profiles) -> str:
-    """Markdown: each target of the tuner's step, its figure from ``profiles`` and met / missed."""
+QUICK_TUNE_TARGETS = {"cold": 90.0, "warm": 40.0}    # s: the README's quick tune, cold / warm compilation cache
+
+
+def targets_table(profiles, quick_tune=None) -> str:
+    """Markdown: each target of the tuner's step, its figure from ``profiles`` and met / missed;
+    with ``quick_tune`` ({"cold_s", "warm_s"}, the README's quick tune timed end to end) its two
+    targets as well."""
     rows = ["| target | measured | verdict |", "|---|---|---|"]
-    for name, v in targets(profiles).items():
+    items = list(targets(profiles).items())
+    if quick_tune:
+        items += [(f"README quick tune, {c} compilation cache (s) <= {lim:g}", quick_tune.get(f"{c}_s"))
+                  for c, lim in QUICK_TUNE_TARGETS.items()]
+    for name, v in items:
         limit = float(name.rsplit("<=", 1)[1])
         verdict = "not measured" if v is None else ("met" if v <= limit else "missed")
         rows.append(f"| {name} | {'-' if v is None else f'{v:.1f} s'} | {verdict} |")

@@ -33,7 +33,9 @@ def test_readme_tuner_profile_is_the_committed_run():
         readme = f.read()
     prof = res["tuning_profile"]
     assert bench_tuning.profile_table(prof) in readme
-    assert bench_tuning.targets_table(prof) in readme
+    assert bench_tuning.targets_table(prof, res.get("quick_tune")) in readme
+    with open(os.path.join(ROOT, "README.md")) as f:
+        assert bench_tuning.targets_table(prof, res.get("quick_tune")) in f.read()
     for p in prof:
         # the pieces a step was split into add up to its wall time: within 5 %, since each figure is
         # a median over the timed steps on its own (the medians of parts need not sum to the
