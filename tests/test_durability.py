@@ -3,6 +3,7 @@ resume, SIGTERM and Ctrl-C, a truncated and a bit-flipped checkpoint, a concurre
 full disk, foreign folders and bad inputs refused before anything is written. Each ends in one
 line or in a resume whose result equals an uninterrupted run's, bit for bit on the same devices."""
 
+import contextlib
 import errno
 import json
 import os
@@ -47,6 +48,21 @@ def _popen(module, args, devices=1):
             f"runpy.run_module({module!r}, run_name='__main__', alter_sys=True)\n")
     return subprocess.Popen([sys.executable, "-c", boot, *args], cwd=ROOT, env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
+
+
+@contextlib.contextmanager
+def _lock_held_by_another_process(folder):
+    """folder/.lock held by a live process that says it is "pid 4242 on testhost"."""
+    holder = subprocess.Popen([sys.executable, "-c", "import fcntl, os, time\n"
+                               f"fd = os.open({str(folder / '.lock')!r}, os.O_RDWR | os.O_CREAT)\n"
+                               "fcntl.flock(fd, fcntl.LOCK_EX); os.write(fd, b'pid 4242 on testhost')\n"
+                               "print('held', flush=True); time.sleep(60)"], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        yield
+    finally:
+        holder.kill()
+        holder.wait()
 
 
 def _checkpoint_step(folder):
@@ -180,20 +196,12 @@ def test_a_second_writer_and_a_fresh_run_over_another_are_refused(tmp_path, caps
     written (settings.json byte for byte unchanged); --resume with --overwrite is refused."""
     held = tmp_path / "held"
     held.mkdir()
-    holder = subprocess.Popen([sys.executable, "-c", "import fcntl, os, time\n"
-                               f"fd = os.open({str(held / '.lock')!r}, os.O_RDWR | os.O_CREAT)\n"
-                               "fcntl.flock(fd, fcntl.LOCK_EX); os.write(fd, b'pid 4242 on testhost')\n"
-                               "print('held', flush=True); time.sleep(60)"], stdout=subprocess.PIPE, text=True)
-    try:
-        assert holder.stdout.readline().strip() == "held"
+    with _lock_held_by_another_process(held):
         with pytest.raises(SystemExit):
             main(TINY_ARGS + ["--out", str(held)])
         line = _last_line(capsys)
         assert "another tuning run is writing there (pid 4242 on testhost)" in line, line
         assert not (held / "settings.json").exists()
-    finally:
-        holder.kill()
-        holder.wait()
     other = tmp_path / "other"
     other.mkdir()
     write_settings(str(other), TINY.replace(seed=1).to_dict())
@@ -329,18 +337,10 @@ def test_sigterm_then_sigkill_then_resume_equals_an_uninterrupted_run(tmp_path):
 def test_compare_refuses_a_second_writer_another_run_and_foreign_folders(tmp_path, capsys):
     held = tmp_path / "held"
     held.mkdir()
-    holder = subprocess.Popen([sys.executable, "-c", "import fcntl, os, time\n"
-                               f"fd = os.open({str(held / '.lock')!r}, os.O_RDWR | os.O_CREAT)\n"
-                               "fcntl.flock(fd, fcntl.LOCK_EX); os.write(fd, b'pid 4242 on testhost')\n"
-                               "print('held', flush=True); time.sleep(60)"], stdout=subprocess.PIPE, text=True)
-    try:
-        assert holder.stdout.readline().strip() == "held"
+    with _lock_held_by_another_process(held):
         with pytest.raises(SystemExit):
             compare.main(CMP + ["--scenarios", "case2", "--out", str(held)])
         assert "another comparison is writing there (pid 4242 on testhost)" in _last_line(capsys)
-    finally:
-        holder.kill()
-        holder.wait()
     other = tmp_path / "other"
     other.mkdir()
     (other / "settings.json").write_text(json.dumps(dict(kind=compare.KIND, settings={})))
