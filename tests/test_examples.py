@@ -76,3 +76,20 @@ def test_command_line_tools_take_a_plugin_controller(tmp_path, capsys):
     with pytest.raises(SystemExit):
         monte_carlo.main(["--plugin", "no_such_module_xyz", "--out", str(tmp_path / "x")])
     assert "--plugin no_such_module_xyz: could not import it" in capsys.readouterr().err
+
+
+def test_every_input_file_the_readme_commands_name_is_in_the_tree():
+    """A command copied from the README must not fail for want of a file: every .json or .py
+    argument of a command in its code blocks that is not an output (results/...) exists."""
+    import re
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    readme = open(os.path.join(root, "README.md")).read()
+    blocks = re.findall(r"```bash\n(.*?)```", readme, re.S)
+    named = set()
+    for line in "\n".join(blocks).splitlines():
+        cmd = line.split("#", 1)[0]
+        for tok in re.split(r"[\s,=:]+", cmd):
+            if tok.endswith((".json", ".py")) and not tok.startswith("results/"):
+                named.add(tok)
+    missing = sorted(t for t in named if not os.path.isfile(os.path.join(root, t)))
+    assert named and not missing, missing
