@@ -55,3 +55,16 @@ def test_the_near_crash_runs_table_is_the_json():
         chosen = f"step {ch['step']}, {ch['val_rmse']:.4f} m, {ch['val_diverged']} crashed" if ch else \
             "(stopped at step 29)"
         assert f"| {r['controller']} | {r['terms']} | {steps} | {chosen} |" in doc, r["terms"]
+
+
+def test_the_mixture_table_is_the_comparison():
+    """docs/tuning.md's table of the mixture-tuned apm set holds the committed comparison's
+    numbers (docs/compare/apm_mixture.json), and the gains file it scores is committed."""
+    c = json.load(open(os.path.join(ROOT, "docs", "compare", "apm_mixture.json")))
+    doc = open(os.path.join(ROOT, "docs", "tuning.md")).read()
+    for s, blk in c["scenarios"].items():
+        for lb in ("apm_mix", "apm"):
+            e = blk["entries"][lb]
+            assert f"| {e['rmse_mean']:.4f} | {e['rmse_cvar95']:.4f} | {e['n_diverged']} |" in doc, (s, lb)
+    assert c["scenarios"]["circle"]["entries"]["apm_mix"]["n_diverged"] == 0
+    assert os.path.isfile(os.path.join(ROOT, "docs", "tuned", "apm_mix.json"))
