@@ -122,19 +122,14 @@ class TuneSettings:
         for name in ("lr", "clip", "duration", "dt", "val_dt", "es_sigma"):
             v = getattr(self, name)
             need(isinstance(v, (int, float)) and math.isfinite(v) and v > 0, name, "a finite number > 0")
-        for name in ("sign_eps", "aux_eps", "aux_grad_clip", "w_sat", "w_effort", "descent_tol", "sample_clip",
-                     "w_near", "w_headroom"):
+        for name in ("sign_eps", "aux_eps", "aux_grad_clip", "descent_tol", "sample_clip"):
             v = getattr(self, name)
             need(isinstance(v, (int, float)) and math.isfinite(v) and v >= 0, name, "a finite number >= 0")
-        need(isinstance(self.crash_weight, (int, float)) and math.isfinite(self.crash_weight)
-             and self.crash_weight >= 1, "crash_weight", "a finite number >= 1")
-        for name in ("near_error", "near_rate"):
-            v = getattr(self, name)
-            need(isinstance(v, (int, float)) and math.isfinite(v) and v > 0, name, "a finite number > 0")
-        need(isinstance(self.near_tilt, (int, float)) and 0 < self.near_tilt < 180, "near_tilt", "in (0, 180) degrees")
-        need(isinstance(self.headroom, (int, float)) and 0 < self.headroom < 1, "headroom", "in (0, 1)")
+        try:                # the objective's fields: checked where they are defined (tuning.Objective)
+            self.objective()
+        except ValueError as e:
+            raise ValueError(str(e).removeprefix("Objective.")) from None
         need(0 <= self.margin_floor < 1, "margin_floor", "in [0, 1)")
-        need(self.cvar is None or 0 < self.cvar < 1, "cvar", "None or in (0, 1)")
         need(isinstance(self.scenario, str) and self.families() and all(
             f in SCENARIOS or f.endswith(".json") for f in self.families()),
              "scenario", f"one of {SCENARIOS} or a waypoint FILE.json, or several of them separated by commas")

@@ -165,7 +165,7 @@ class Run:
         # one family: its batch itself (the program of a single-family run); several: a Mixture
         self.train = trains[0] if len(trains) == 1 else Mixture(trains, settings.family_weights(), self.families)
         self.val = self.vals[0]
-        self.weights = Mixture(self.vals, settings.family_weights(), self.families).weights
+        self.weights = self.train.weights if isinstance(self.train, Mixture) else (1.0,)    # normalised
         self.val_cfg = ftcjax.SimConfig(dt=settings.val_dt, duration=settings.duration, log_every=settings.log_every,
                                         controller=settings.controller)
         self.has_constraint = self.tuner.active_constraint is not None
