@@ -3,15 +3,16 @@ by ``python -m experiments.benchmark`` and the user guide's table (``table``, do
 
 from __future__ import annotations
 
+import matplotlib
+import matplotlib.pyplot as plt
+
 from ftcjax.cli import save_figure
 
 
 def plot(res, path):
     """Forward throughput against B from a ``bench.json`` dict: each device count with the default
     micro-batch (solid) and the fixed baseline micro-batch (dashed), and the NumPy reference."""
-    import matplotlib
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     fig, ax = plt.subplots(figsize=(6, 4))
     for d, rows in res["forward"].items():
         line, = ax.loglog([r["B"] for r in rows], [r["sample_steps_per_s"] for r in rows], "o-",

@@ -22,18 +22,26 @@ from __future__ import annotations
 
 import json
 import os
+import resource
 import shutil
+import sys
 import tempfile
 import time
 
+import numpy as np
+
+from experiments import benchmark  # imports this module too: its names are read at call time
 from ftcjax.cli import save_npz, write_json
+from ftcjax.compile_cache import enable
+from tuning import core
+from tuning.objective import per_sample_cost
+from tuning.settings import TuneSettings
 
 TUNE_BATCHES = (64, 1024)
 VAL_EVERY = 10
 
 
 def _median(xs):
-    import numpy as np
     return float(np.median(xs)) if xs else 0.0
 
 
@@ -41,22 +49,15 @@ def worker_tuning(args):
     """One profile (module docstring) for ``--grad-batch`` x ``--grad-steps`` in this process's
     precision; prints one JSON line."""
     t_start = time.perf_counter()
-    from experiments.benchmark import _scenarios, _setup
-    from ftcjax.compile_cache import enable
     cache = enable()          # FTCJAX_CACHE_DIR (the profile's own folder), or off by FTCJAX_NO_CACHE
-    jax, jnp, ftcjax, dtype = _setup(args.float64)
-    import resource
+    jax, jnp, ftcjax, dtype = benchmark._setup(args.float64)
 
-    import numpy as np
 
-    from tuning import core
-    from tuning.objective import per_sample_cost
-    from tuning.settings import TuneSettings
     B, steps = args.grad_batch, args.grad_steps
     settings = TuneSettings(dt=1e-3, duration=steps * 1e-3, log_every=min(steps, 100), float32=not args.float64,
                             samples=B)
     tuner = settings.tuner()
-    scs = _scenarios(ftcjax, jnp, jax, dtype, B)
+    scs = benchmark._scenarios(ftcjax, jnp, jax, dtype, B)
     if jax.device_count() > 1 and B % jax.device_count() == 0:
         scs = ftcjax.shard_samples(scs)
     g = ftcjax.Gains.paper(dtype)
@@ -84,7 +85,7 @@ def worker_tuning(args):
             write_json(os.path.join(tmp, "history.json"), [rec] * (len(walls) + 1))
             host.append(time.perf_counter() - t0)
     val_cfg = ftcjax.SimConfig(dt=1e-3, duration=steps * 1e-3, log_every=min(steps, 100), controller="proposed")
-    val = _scenarios(ftcjax, jnp, jax, dtype, args.tune_val_samples)
+    val = benchmark._scenarios(ftcjax, jnp, jax, dtype, args.tune_val_samples)
     val_s = []
     for _ in range(2):                        # the first compiles (tuning.tune's first validation does too)
         t0 = time.perf_counter()
@@ -111,7 +112,6 @@ def worker_tuning(args):
 def measure(args, spawn):
     """Every profile of the module docstring, each in its own process and cache folder; returns
     the list bench.json keeps under ``tuning_profile``."""
-    import sys
     out = []
     batches = [int(b) for b in str(args.tune_batches).split(",") if b]
     precisions = [q for q in str(args.tune_precisions).split(",") if q]

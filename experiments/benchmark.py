@@ -29,13 +29,24 @@ import argparse
 import functools
 import json
 import os
+import resource
 import subprocess
 import sys
 import time
 
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import ftcjax
 from experiments import bench_tuning, peer_crazyflow
 from experiments.bench_report import plot, report, table  # noqa: F401  (table: the user guide's, re-exported)
+from experiments.fusion_census import census, forward_hlo, gradient_hlo, loops
+from experiments.reference_numpy import NumpyClosedLoop, x0_from_ftcjax
 from ftcjax.cli import add_precision_arg, micro_batch_arg, write_json
+from ftcjax.simulate import LoopCarry, closed_loop_step
+from tuning import core
+from tuning.settings import TuneSettings
 
 BATCHES = (1, 64, 1024, 4096, 16384)
 
@@ -45,17 +56,13 @@ def _steps_for(B, budget):
 
 
 def _setup(float64):
-    import jax
     jax.config.update("jax_enable_x64", bool(float64))
-    import jax.numpy as jnp
 
-    import ftcjax
     dtype = jnp.float64 if float64 else jnp.float32
     return jax, jnp, ftcjax, dtype
 
 
 def _scenarios(ftcjax, jnp, jax, dtype, B):
-    import numpy as np
     sc = ftcjax.Scenario.case2(dtype)
     rng = np.random.default_rng(0)
     scs = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (B,) + x.shape), sc)
@@ -64,7 +71,6 @@ def _scenarios(ftcjax, jnp, jax, dtype, B):
 
 
 def _time_forward(ftcjax, cfg, g, scs, mb, repeats, engine="fused"):
-    import numpy as np
     t0 = time.perf_counter()
     ftcjax.rollout_batch(cfg, g, scs, micro_batch=mb, engine=engine).t.block_until_ready()
     first = time.perf_counter() - t0
@@ -108,7 +114,6 @@ def worker_forward(args):
 def worker_census(args):
     """Kernels per step: the forward loop by each engine (groups of 64 and 512), and each loop of
     the tuner's gradient (64 samples, 2 blocks of 100 steps)."""
-    from experiments.fusion_census import census, forward_hlo, gradient_hlo, loops
     out = {"vmap": {}}
     for mb in (64, 512):
         for engine in ("fused", "vmap"):
@@ -125,12 +130,8 @@ def worker_grad(args):
     """Reverse-mode gradient throughput of the tuning loss, on the tuner's own path
     (``tuning.core.sample_costs``: per-sample gradients, vmapped and split over the devices)."""
     jax, jnp, ftcjax, dtype = _setup(args.float64)
-    import resource
 
-    import numpy as np
 
-    from tuning import core
-    from tuning.settings import TuneSettings
     B, steps = args.grad_batch, args.grad_steps
     s = TuneSettings(dt=1e-3, duration=steps * 1e-3, log_every=min(steps, 100), float32=not args.float64,
                      samples=B).tuner()
@@ -160,9 +161,7 @@ def worker_grad(args):
 
 def worker_flops(args):
     jax, jnp, ftcjax, dtype = _setup(args.float64)
-    import numpy as np
 
-    from ftcjax.simulate import LoopCarry, closed_loop_step
     B = 1024
     scs = _scenarios(ftcjax, jnp, jax, dtype, B)
     g = ftcjax.Gains.paper(dtype)
@@ -196,7 +195,6 @@ def worker_flops(args):
 
 def worker_numpy(args):
     jax, jnp, ftcjax, dtype = _setup(True)
-    from experiments.reference_numpy import NumpyClosedLoop, x0_from_ftcjax
     out = []
     for B in (64, 4096):
         scs = _scenarios(ftcjax, jnp, jax, jnp.float64, B)

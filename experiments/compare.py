@@ -31,12 +31,19 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import json
 import os
 import re
 import sys
 import time
 
+import jax
+import matplotlib
+import matplotlib.pyplot as plt
+import numpy as np
+
+import ftcjax
+from ftcjax import metrics as M
+from ftcjax import sweep
 from ftcjax.cli import (
     Progress,
     Terminated,
@@ -44,18 +51,20 @@ from ftcjax.cli import (
     add_plugin_arg,
     add_precision_arg,
     atomic_path,
-    describe_kind,
     file_system_errors,
     handle_sigterm,
     hold_folder,
-    import_plugins,
     prepare_out,
     refuse_other_run,
+    resumed_args,
     save_figure,
+    scenario_from_arg,
     scenario_help,
     setup_precision,
     write_json,
 )
+from ftcjax.devices import device_summary
+from ftcjax.sampling import ScenarioRanges
 from ftcjax.scenarios import DURATIONS
 from tuning import TRAIN_SIM
 
@@ -95,7 +104,6 @@ def parse_entries(p, entries, gains, defaults):
 def bootstrap_paired(a, b, stat, n_boot=2000, seed=0, level=0.95):
     """Paired percentile bootstrap of stat(a) - stat(b) (a, b: per-sample values of the same
     samples): (estimate, low, high). The same resampled indices are used for a and b."""
-    import numpy as np
     a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
     if a.shape != b.shape or a.ndim != 1 or a.size == 0:
         raise ValueError(f"paired samples must be equal-length 1-D arrays, got {a.shape} and {b.shape}")
@@ -107,16 +115,12 @@ def bootstrap_paired(a, b, stat, n_boot=2000, seed=0, level=0.95):
 
 
 def _stat_fns():
-    import numpy as np
-
-    from ftcjax import metrics as M
     return {"mean": np.mean, "p50": lambda v: np.percentile(v, 50), "p95": lambda v: np.percentile(v, 95),
             "p99": lambda v: np.percentile(v, 99), "cvar95": lambda v: float(M.cvar(np.asarray(v), 0.95))}
 
 
 def summarise(res):
     """Per-entry statistics of one sweep (numpy per-sample arrays)."""
-    import numpy as np
     f = _stat_fns()
     ok = ~res.metrics["diverged"]
     r = res.metrics["rmse"][ok]
@@ -129,7 +133,6 @@ def summarise(res):
 
 def paired(ra, rb, n_boot, seed):
     """Paired differences a - b of one scenario: mean / p95 / CVaR95 RMSE and success rate."""
-    import numpy as np
     f = _stat_fns()
     both = ~(ra.metrics["diverged"] | rb.metrics["diverged"])
     out = dict(n_paired=int(both.sum()), n_excluded=int((~both).sum()))
@@ -188,10 +191,7 @@ def tables(comp):
 
 
 def figure(results, comp, path):
-    import matplotlib
-    import numpy as np
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     scs = list(results)
     fig, axs = plt.subplots(1, len(scs), figsize=(4.8 * len(scs), 4.4), squeeze=False)
     for ax, sc in zip(axs[0], scs, strict=True):
@@ -256,35 +256,10 @@ def parse(argv=None):
 
 
 def _resumed(p, args, argv):
-    """The saved settings of the comparison in ``args.resume`` (refused in one line if it holds
-    none, or if another flag is given)."""
+    """The saved settings of the comparison in ``args.resume`` (``ftcjax.cli.resumed_args``)."""
     folder = args.resume
-    given = [a for a in (argv if argv is not None else sys.argv[1:]) if a.startswith("--") and a != "--resume"]
-    if given:
-        p.error(f"--resume takes the saved settings; remove {', '.join(given)}")
-    path = os.path.join(folder, "settings.json")
-    if not os.path.isdir(folder):
-        p.error(f"--resume {folder}: " + ("is a file, not a comparison's folder" if os.path.exists(folder)
-                                          else "no such folder"))
-    if not os.path.isfile(path):
-        p.error(f"--resume {folder}: no settings.json there, so it holds no comparison")
-    try:
-        with open(path) as fh:
-            saved = json.load(fh)
-    except (ValueError, UnicodeDecodeError) as e:
-        p.error(f"--resume {path} is damaged (not valid JSON: {e}); start afresh with --overwrite")
-    if not isinstance(saved, dict) or saved.get("kind") != KIND or not isinstance(saved.get("settings"), dict):
-        kind = saved.get("kind") if isinstance(saved, dict) else None
-        if kind is None and os.path.isdir(os.path.join(folder, "chunks")):
-            kind = "experiments.monte_carlo"
-        p.error(f"--resume {folder}: holds {describe_kind(kind)}, not a comparison (experiments.compare)")
-    known = set(vars(args))
-    unknown = sorted(set(saved["settings"]) - known)
-    if unknown:
-        p.error(f"--resume {folder}: settings of another version (unknown {', '.join(unknown)}); start afresh")
-    args = argparse.Namespace(**{**vars(args), **saved["settings"]})
+    args = resumed_args(p, args, argv, KIND)
     args.out, args.resume, args.overwrite = folder, folder, False
-    import_plugins(p, args.plugin)
     return args
 
 
@@ -301,7 +276,6 @@ def scores_dir(out, i, scenario, label):
 
 def load_gains(p, entries, dtype):
     """{label: gains}: every gains file read and checked before anything is computed."""
-    import ftcjax
     gains = {}
     for label, ctrl, path in entries:
         if ctrl not in ftcjax.CONTROLLERS:
@@ -318,7 +292,6 @@ def load_gains(p, entries, dtype):
 
 def configs(p, args, scen, entries, durations):
     """{(scenario, label): SimConfig}, each checked (an error names the flag)."""
-    import ftcjax
     out = {}
     for s in scen:
         for label, ctrl, _ in entries:
@@ -333,8 +306,6 @@ def configs(p, args, scen, entries, durations):
 def score(args, s, n, entries, cfgs, gains, base, duration, i=0):
     """One scenario: every entry's sweep on the same draws (each kept under DIR/scores/ as it
     finishes, reused on --resume), summaries, pairs and verdicts."""
-    from ftcjax import sweep
-    from ftcjax.sampling import ScenarioRanges
     res = {}
     prog = Progress(n * len(entries), f"{os.path.basename(s):>8}")
     for label, _ctrl, _ in entries:
@@ -357,10 +328,7 @@ def main(argv=None):
     """The command; returns its exit status (0 done, 130 Ctrl-C, 143 SIGTERM: resumable)."""
     p, args, entries, scen = parse(argv)
     dtype = setup_precision(args)
-    import jax
 
-    from ftcjax.cli import scenario_from_arg
-    from ftcjax.devices import device_summary
 
     gains = load_gains(p, entries, dtype)
     bases = {s: scenario_from_arg(p, s, dtype, "--scenarios") for s in scen}

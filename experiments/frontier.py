@@ -23,7 +23,16 @@ import argparse
 import os
 import sys
 
+import matplotlib
+import matplotlib.pyplot as plt
+import numpy as np
+
+import ftcjax
+from experiments.compare import paired, summarise
+from ftcjax import sweep
 from ftcjax.cli import add_precision_arg, file_system_errors, prepare_out, save_figure, setup_precision, write_json
+from ftcjax.sampling import ScenarioRanges
+from ftcjax.stability import StabilityBounds
 
 # jax, ftcjax's simulation and matplotlib are imported inside the functions: nothing may start
 # JAX's backend before ``setup_precision`` has set the device count and the precision.
@@ -39,27 +48,19 @@ LABEL = {"near_hover": "near hover", "band10": "±10 %", "band20": "±20 %", "ba
 
 def margin_on(gains, bounds: str) -> float:
     """The smallest relative margin of Eq. 17/52/62 (unsaturated state) of ``gains`` under ``bounds``."""
-    import ftcjax
-    from ftcjax.stability import StabilityBounds
     b = None if bounds == "full_envelope" else StabilityBounds.named(bounds, gains)
     return float(ftcjax.stability.smallest_margin(gains, b))
 
 
 def _score(cfg, gains, n, seed, chunk):
     """One gain set's sweep on the fresh draws (``ftcjax.sweep``)."""
-    import ftcjax
-    from ftcjax import sweep
-    from ftcjax.sampling import ScenarioRanges
     return sweep.run_sweep(cfg, gains, n, seed, ftcjax.Scenario.case2(), ScenarioRanges.paper(), chunk=chunk)
 
 
 def frontier(sets, n, seed, dt, chunk=2048, n_boot=2000, progress=True):
     """frontier.json's content: each set verified on its band and scored with the paper's gains
     on the same draws."""
-    import numpy as np
 
-    import ftcjax
-    from experiments.compare import paired, summarise
     cfg = ftcjax.SimConfig(dt=dt, duration=20.0, log_every=100, controller="proposed")
     paper = ftcjax.Gains.paper()
     loaded = []
@@ -110,9 +111,7 @@ def render(fr):
 
 
 def figure(fr, path):
-    import matplotlib
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     rows = [r for r in fr["rows"] if r["bounds"] is not None]
     paper = fr["rows"][0]
     x = list(range(len(rows)))

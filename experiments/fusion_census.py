@@ -17,7 +17,14 @@ import argparse
 import json
 import re
 
+import jax
+import jax.numpy as jnp
+
+import ftcjax
+from ftcjax import batching
 from ftcjax.cli import add_precision_arg, write_json
+from tuning import core
+from tuning.settings import TuneSettings
 
 _BYTES = {"f16": 2, "bf16": 2, "f32": 4, "f64": 8, "s32": 4, "u32": 4, "s64": 8, "u64": 8, "pred": 1,
           "s8": 1, "u8": 1}
@@ -126,13 +133,8 @@ def loops(txt: str, per_step_samples: int) -> list:
 def gradient_hlo(float64=False, batch=64, steps=200):
     """The optimised HLO of the tuner's per-sample gradient (``tuning.core.sample_costs(...,
     "reverse")``) on one device, the benchmark's case, ``steps`` steps in blocks of 100."""
-    import jax
     jax.config.update("jax_enable_x64", bool(float64))
-    import jax.numpy as jnp
 
-    import ftcjax
-    from tuning import core
-    from tuning.settings import TuneSettings
     dtype = jnp.float64 if float64 else jnp.float32
     tuner = TuneSettings(dt=1e-3, duration=steps * 1e-3, log_every=min(steps, 100), float32=not float64,
                          samples=batch).tuner()
@@ -145,12 +147,8 @@ def gradient_hlo(float64=False, batch=64, steps=200):
 
 
 def forward_hlo(float64=False, micro_batch=64, engine="fused"):
-    import jax
     jax.config.update("jax_enable_x64", bool(float64))
-    import jax.numpy as jnp
 
-    import ftcjax
-    from ftcjax import batching
     dtype = jnp.float64 if float64 else jnp.float32
     B = max(micro_batch, 1)
     sc = ftcjax.Scenario.case2(dtype)

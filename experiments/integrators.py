@@ -19,6 +19,10 @@ import os
 import sys
 import time
 
+import jax
+import numpy as np
+
+import ftcjax
 from ftcjax.cli import atomic_path, prepare_out, setup_precision, write_json
 from ftcjax.integrators import INTEGRATORS
 from ftcjax.scenarios import DURATIONS
@@ -47,7 +51,6 @@ def parse(argv=None):
 
 
 def _run(case, ctrl, scheme, dt, log_every):
-    import ftcjax
     cfg = ftcjax.SimConfig(dt=dt, duration=DURATION[case], controller=ctrl, integrator=scheme, log_every=log_every)
     return ftcjax.rollout(cfg, ftcjax.Gains.paper(), ftcjax.Scenario.named(case))
 
@@ -55,9 +58,7 @@ def _run(case, ctrl, scheme, dt, log_every):
 def scheme_row(scheme, dt, refs, same, bench_batch):
     """One scheme at one dt: differences against RK4 at dt/4 and at the same dt (``same``, filled
     by the RK4 row), the claims, the forward throughput."""
-    import numpy as np
 
-    import ftcjax
     M = ftcjax.metrics
     row, rmse = dict(scheme=scheme, dt=dt), {}
     for (case, ctrl), ref in refs.items():
@@ -102,7 +103,6 @@ def table_of(rows, bench_batch):
 def main(argv=None):
     args = parse(argv)
     setup_precision(args)
-    import jax
     rows, t0 = [], time.time()
     for dt in args.dt_list:
         ref_log_every = 40                       # the reference at dt/4 logs at the same times as dt, 10 steps

@@ -17,11 +17,17 @@ samples), and PNGs: the error envelope over time, metric histograms, and a robus
 from __future__ import annotations
 
 import argparse
-import json
+import dataclasses
 import os
 import sys
 import time
 
+import matplotlib
+import matplotlib.pyplot as plt
+import numpy as np
+
+import ftcjax
+from ftcjax import sweep
 from ftcjax.cli import (
     Progress,
     Terminated,
@@ -31,10 +37,10 @@ from ftcjax.cli import (
     file_system_errors,
     handle_sigterm,
     hold_folder,
-    import_plugins,
     prepare_out,
     refuse_other_run,
     resolve_gains,
+    resumed_args,
     save_figure,
     save_npz,
     scenario_from_arg,
@@ -43,6 +49,9 @@ from ftcjax.cli import (
     sim_config,
     write_json,
 )
+from ftcjax.devices import device_summary, init_multihost
+from ftcjax.sampling import PARAM_NAMES, ScenarioRanges
+from ftcjax.sweep import SweepSpec
 
 
 def parse(argv=None):
@@ -86,17 +95,8 @@ def parse(argv=None):
     args = p.parse_args(argv)
     if args.resume:
         folder = args.resume
-        given = [a for a in (argv if argv is not None else sys.argv[1:]) if a.startswith("--") and a != "--resume"]
-        if given:
-            p.error(f"--resume takes the saved settings; remove {', '.join(given)}")
-        path = os.path.join(folder, "settings.json")
-        if not os.path.isfile(path):
-            p.error(f"--resume {folder}: no settings.json there")
-        with open(path) as fh:
-            saved = json.load(fh)["settings"]
-        args = argparse.Namespace(**{**vars(args), **saved})
+        args = resumed_args(p, args, argv, "experiments.monte_carlo")   # its --plugin modules imported again
         args.out, args.resume = folder, True
-        import_plugins(p, args.plugin)                     # the sweep's own --plugin modules
     else:
         args.resume = False
     for name in ("samples", "chunk", "log_every", "keep_worst"):
@@ -146,9 +146,7 @@ def main(argv=None):
 
 def ranges_of(args):
     """The ScenarioRanges the flags describe."""
-    import dataclasses
 
-    from ftcjax.sampling import ScenarioRanges
     ranges = ScenarioRanges.sensing(args.sensor_noise, delay=(0, args.delay)) \
         if (args.sensor_noise > 0 or args.delay > 0) else ScenarioRanges.paper()
     if args.faults > 0:
@@ -163,7 +161,6 @@ def ranges_of(args):
 def sweep_one(args, name, cfg, gains, spec, writer):
     """One controller's sweep (``spec``: the ``SweepSpec``), its statistics (printed), its worst
     samples' trajectories saved."""
-    from ftcjax import sweep
     prog = Progress(args.samples, f"{name:>10}")
     t0 = time.time()
     res = sweep.run_sweep(cfg, gains, spec, progress=lambda d, n, note: prog.update(d - prog.n, note),
@@ -179,7 +176,6 @@ def sweep_one(args, name, cfg, gains, spec, writer):
 
 def partial_stats(args, name, cfg, gains, spec):
     """What an interrupted controller's finished chunks say (None if none finished)."""
-    from ftcjax import sweep
     part = sweep.load_partial(os.path.join(args.out, "chunks", name), cfg, gains, spec)
     if part is None:
         return None
@@ -198,22 +194,15 @@ def write_summary(args, summary, interrupted):
 def _run(p, args, names, writer):
     dtype = setup_precision(args)
     if args.coordinator:
-        from ftcjax.devices import init_multihost
         init_multihost(args.coordinator, args.num_processes, args.process_id)
-    import dataclasses
 
-    import numpy as np
 
-    import ftcjax
-    from ftcjax.devices import device_summary
-    from ftcjax.sampling import PARAM_NAMES
 
     bad = [c for c in names if c not in ftcjax.CONTROLLERS]
     if bad:
         p.error(f"--controllers: unknown {bad}; valid: {', '.join(sorted(ftcjax.CONTROLLERS))}")
     gains_of = resolve_gains(p, args.gains, names, dtype)          # every input read before computing
     ranges = ranges_of(args)
-    from ftcjax.sweep import SweepSpec
     spec = SweepSpec(n=args.samples, seed=args.seed, base=scenario_from_arg(p, args.scenario, dtype), ranges=ranges,
                      chunk=args.chunk, success_tol=args.tol, micro_batch=args.micro_batch)
     cfgs = {c: sim_config(p, args, controller=c) for c in names}
@@ -257,9 +246,6 @@ def _run(p, args, names, writer):
 
 
 def _save_worst(args, name, res, cfg, gains, writer=True):
-    import numpy as np
-
-    from ftcjax import sweep
     worst, quant = list(res.worst(args.keep_worst)), res.quantile_samples()
     idx = worst + list(quant.values())
     if not idx:
@@ -275,12 +261,8 @@ def _save_worst(args, name, res, cfg, gains, writer=True):
 
 
 def figures(results, args):
-    import matplotlib
-    import numpy as np
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
-    from ftcjax.sampling import PARAM_NAMES
 
     # error envelope
     fig, ax = plt.subplots(figsize=(8, 4))

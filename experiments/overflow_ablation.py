@@ -20,7 +20,16 @@ import os
 import sys
 import time
 
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import ftcjax
 from ftcjax.cli import prepare_out, setup_precision, write_json
+from ftcjax.controllers import paper
+from ftcjax.sampling import sample_scenarios
+from tuning.objective import batch_loss
+from tuning.parametrize import Parametrization
 
 GROUPS = {
     "none (exact)": [],
@@ -85,15 +94,7 @@ def main(argv=None):
     prepare_out(p, args.out, files=("overflow_ablation.json",))
     args.float32 = False
     setup_precision(args)
-    import jax
-    import jax.numpy as jnp
-    import numpy as np
 
-    import ftcjax
-    from ftcjax.controllers import paper
-    from ftcjax.sampling import sample_scenarios
-    from tuning.objective import batch_loss
-    from tuning.parametrize import Parametrization
 
     g0 = ftcjax.Gains.paper()
     par = Parametrization(g0, ftcjax.get_controller("proposed").tunable)

@@ -22,8 +22,10 @@ import time
 
 import numpy as np
 
+import ftcjax
 from experiments.claims import PAPER, claims
 from experiments.paper_figures import figures
+from ftcjax import metrics
 from ftcjax.cli import (
     Progress,
     add_common_args,
@@ -34,6 +36,7 @@ from ftcjax.cli import (
     setup_precision,
     write_json,
 )
+from ftcjax.devices import device_summary
 from ftcjax.scenarios import DURATIONS
 
 CASES = {
@@ -45,7 +48,6 @@ CASES = {
 
 def run_case(case, controllers, dt, dtype, gains, log_every, progress=None):
     """Roll out ``controllers`` on ``case``; ``gains``: {controller: gains}."""
-    import ftcjax
     sc = ftcjax.Scenario.named(case, dtype)
     out = {}
     for c in controllers:
@@ -58,7 +60,6 @@ def run_case(case, controllers, dt, dtype, gains, log_every, progress=None):
 
 
 def summarise(logs):
-    from ftcjax import metrics
     res = {}
     for c, log in logs.items():
         s = metrics.summary(log)
@@ -108,7 +109,6 @@ def judge(results, half, t_log, dt_half):
 
 
 def settings_of(args, gains):
-    from ftcjax.devices import device_summary
     return {"dt": args.dt, "dtype": "float32" if args.float32 else "float64", "integrator": "rk4",
             "log_every": args.log_every, "gains": gains["proposed"].to_dict(), "gains_file": args.gains,
             "baseline_gains": {c: gains[c].to_dict() for case in CASES.values() for c in case["controllers"]
@@ -140,7 +140,6 @@ def report(results, out, dt):
 def main(argv=None):
     p, args = parse(argv)
     dtype = setup_precision(args)
-    import ftcjax
     every = sorted({c for case in CASES.values() for c in case["controllers"]})
     gains = resolve_gains(p, args.gains, every, dtype)                  # every input read before computing
     t0 = time.time()

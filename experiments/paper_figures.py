@@ -5,9 +5,12 @@ from __future__ import annotations
 
 import os
 
+import matplotlib
+import matplotlib.pyplot as plt
 import numpy as np
 
 from experiments.claims import PAPER
+from ftcjax import quaternion as Q
 from ftcjax.cli import save_figure
 
 NAMES = {"proposed": "Proposed", "no_do": "Without DO", "bs": "BS", "no_aux": "Without AU",
@@ -19,9 +22,7 @@ class Figures:
     """Each method draws one figure from ``logs`` ({case: {controller: Log}}) into ``out_dir``."""
 
     def __init__(self, logs, out_dir, plant_limits):
-        import matplotlib
         matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
         self.plt, self.logs, self.out_dir, self.limits, self.files = plt, logs, out_dir, plant_limits, []
 
     def save(self, fig, name):
@@ -111,7 +112,6 @@ class Figures:
     def case2_attitude(self):
         """Fig. 5: Case 2's attitude."""
         plt = self.plt
-        from ftcjax import quaternion as Q
         L = self.logs["case2"]
         fig, ax = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
         for v in ("proposed", "bs", "no_do"):
@@ -165,7 +165,6 @@ class Figures:
     def circle_attitude(self):
         """Fig. 10: the circle's attitude and its target."""
         plt = self.plt
-        from ftcjax import quaternion as Q
         L = self.logs["circle"]
         fig, ax = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
         for v in ("proposed", "bs"):

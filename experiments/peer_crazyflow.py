@@ -27,6 +27,9 @@ import subprocess
 import sys
 import time
 
+import jax
+import numpy as np
+
 STEP = ("Mellinger state controller (position/velocity PID to thrust and attitude, attitude PID to "
         "torques, motor mixing) at every step + first-principles rigid body with rotor-speed dynamics, "
         "RK4; no observers, filters, anti-windup, wind, drag or CoM offset")
@@ -64,7 +67,6 @@ def measure(args, res, ours_forward, steps_for):
                            "ratio": ours["sample_steps_per_s"] / theirs["world_steps_per_s"]})
             sys.stderr.write(f"  round {r} B={B}: ftcjax {ours['sample_steps_per_s']:.3g}, {args.peer} "
                              f"{theirs['world_steps_per_s']:.3g} ({rounds[-1]['ratio']:.2f}x)\n")
-    import numpy as np
     res["peer"] = {"name": args.peer, "python": args.peer_python, "devices": args.devices,
                    "peer_step": STEP, "ftcjax_step": OURS_STEP, "rounds": rounds,
                    "ratio_median": {str(B): float(np.median([x["ratio"] for x in rounds if x["B"] == B]))
@@ -79,13 +81,11 @@ def main(argv=None):
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--float64", action="store_true")
     args = p.parse_args(argv)
-    import jax
     jax.config.update("jax_enable_x64", bool(args.float64))
-    import numpy as np
     try:
-        import crazyflow
-        from crazyflow.sim import Sim
-        from crazyflow.sim.sharding import world_mesh
+        import crazyflow  # noqa: PLC0415  (an optional peer, in its own interpreter: refused in one line if absent)
+        from crazyflow.sim import Sim  # noqa: PLC0415
+        from crazyflow.sim.sharding import world_mesh  # noqa: PLC0415
     except ImportError as e:
         sys.exit(f"crazyflow is not importable by {sys.executable} ({e}); install it in its own "
                  "environment (pip install crazyflow) and pass that interpreter as --peer-python")

@@ -11,6 +11,8 @@ first: (B, 3) etc.
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 E3 = np.array([0.0, 0.0, 1.0])
@@ -96,7 +98,6 @@ class NumpyClosedLoop:
     @classmethod
     def from_ftcjax(cls, scenarios, gains, variant="proposed", f_chi_t_sign=1, sign_eps=0.0):
         """From a batched ftcjax Scenario and one (unbatched) Gains."""
-        import dataclasses
         B = np.asarray(scenarios.x0.pos_w).shape[0]
         tonp = lambda obj: {f.name: np.asarray(getattr(obj, f.name)) for f in dataclasses.fields(obj)}  # noqa: E731
         g = {k: np.broadcast_to(v, (B,) + v.shape) for k, v in tonp(gains).items()}

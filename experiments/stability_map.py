@@ -18,26 +18,39 @@ check) and DIR/stability_map_<x>_<y>.png.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import time
 
+import jax
+import jax.numpy as jnp
+import matplotlib
+import matplotlib.pyplot as plt
+import numpy as np
+
+import ftcjax
+from ftcjax import stability as st
 from ftcjax.cli import (
     Progress,
     add_common_args,
     file_system_errors,
     prepare_out,
+    resolve_gains,
     save_figure,
     setup_precision,
     write_json,
 )
+from ftcjax.devices import device_summary
+from ftcjax.stability import TUNABLE, StabilityBounds, margin_fn
+from ftcjax.stability import terms as T
 from ftcjax.stability.bounds import BOUND_SETS  # noqa: E402  (no jax computation at import)
 from ftcjax.stability.margins import STATES  # noqa: E402
+from ftcjax.stability.solver import relative, softmin, solve_weights
 
 
 def matched_plant(plant, coeffs, Tr=1e-3):
     """The plant the proofs assume (Eq. 14 with exact coefficients): k_f/m = k_t0,
     k_f l1/Jxx = k_phi0, k_f l2/Jyy = k_theta0, k_q/Jzz = k_psi0, and a negligible motor lag."""
-    import jax.numpy as jnp
     kf = coeffs.kt0 * plant.m
     J = jnp.stack([kf * plant.l1 / coeffs.kphi0, kf * plant.l2 / coeffs.ktheta0, plant.J[2]])
     return plant.replace(kf=kf, J=J, kq=coeffs.kpsi0 * plant.J[2], Tr=jnp.asarray(Tr, plant.Tr.dtype))
@@ -47,9 +60,7 @@ def nominal_scenarios(n, dtype, step=(1.0, 1.0, -1.0), model="matched"):
     """n copies of the nominal (undisturbed, unsaturated) 1 m step scenario. model "matched": the
     plant the proofs assume (``matched_plant``); "paper": the section 9 plant (motor lag 0.05 s,
     about 10 % coefficient mismatch)."""
-    import jax.numpy as jnp
 
-    import ftcjax
     sc = ftcjax.Scenario.case1(dtype)
     big = jnp.asarray([1e6, 1e6, 1e6, 1e6], dtype)
     plant = matched_plant(sc.plant, sc.coeffs) if model == "matched" else sc.plant
@@ -62,9 +73,7 @@ def nominal_scenarios(n, dtype, step=(1.0, 1.0, -1.0), model="matched"):
 def nominal_convergence(gains_batch, dtype, duration=10.0, dt=5e-4, tol=0.01, model="matched"):
     """Simulate each gain set of ``gains_batch`` (leading axis) on the nominal step; returns
     (converged bool (n,), final-second max error (n,), diverged (n,))."""
-    import numpy as np
 
-    import ftcjax
     n = ftcjax.batch_size(gains_batch)
     cfg = ftcjax.SimConfig(dt=dt, duration=duration, log_every=20)
     log = ftcjax.rollout_batch(cfg, gains_batch, nominal_scenarios(n, dtype, model=model), gains_batched=True)
@@ -77,17 +86,12 @@ def nominal_convergence(gains_batch, dtype, duration=10.0, dt=5e-4, tol=0.01, mo
 
 
 def bounds_for(name, gains):
-    from ftcjax.stability import StabilityBounds
     return StabilityBounds.named(name, gains)
 
 
 def grid_margins(base, xname, yname, xs, ys, bounds_name, state="unsaturated"):
     """Smallest margin on the grid; (len(ys), len(xs)) array."""
-    import jax
-    import jax.numpy as jnp
-    import numpy as np
 
-    from ftcjax.stability import margin_fn
 
     def one(x, y):
         g = base.replace(**{xname: x, yname: y})
@@ -101,12 +105,7 @@ def grid_margins(base, xname, yname, xs, ys, bounds_name, state="unsaturated"):
 def random_check(base, n, bounds_name, dtype, seed=0, spread=0.35, tol=0.01, model="matched", state="unsaturated"):
     """Draw gain sets log-normally around ``base``, keep those whose margins are all positive,
     simulate them; returns a dict with the counts and every feasible-but-not-converged set."""
-    import jax
-    import jax.numpy as jnp
-    import numpy as np
 
-    import ftcjax
-    from ftcjax.stability import TUNABLE, margin_fn
     rng = np.random.default_rng(seed)
     names = [k for k in TUNABLE if k not in ("K_1d", "K_2d", "K_3d", "K_4d")]
 
@@ -139,7 +138,6 @@ LOOP_GAINS = {"inner": ("K_q", "K_omega", "K_omegaf", "K_chiM", "K_chiMf"),
 
 def constants(gains):
     """The constants of the derivation at ``gains`` (docs/stability.md), from their formulas."""
-    from ftcjax.stability import terms as T
     a = float(gains.alpha1)
     e = {k: float(v) for k, v in T.exponent_table(a).items()}
     return dict(alpha1=a, alpha2=e["alpha2"], alpha_c2=e["c2"], alpha3=e["alpha3"], c_n=float(T.c_n(a)),
@@ -172,7 +170,6 @@ def paper_findings(gains, bounds_name):
     """The report of ``gains`` under one bound set: each loop's max-min margin in both states, the
     failing conditions, and, with the other gains held, the range of each gain over which each
     loop (unsaturated state) is feasible."""
-    from ftcjax import stability as st
     b = bounds_for(bounds_name, gains)
     r = st.check(gains, b)
     thr = {loop: {k: v for k, v in st.feasible_intervals(gains, names, loop, b).items()}
@@ -218,12 +215,8 @@ def ablation(gains, bounds_name):
     operator-norm derivative bounds ½ K_q^2, K_P^2, C_U K_V^2, C_U K_Vf^2), ``tight bounds`` (the
     radial-eigenvalue bounds, weights 1), ``part weights`` (free weights, earlier bounds) and
     ``both`` (the conditions of ftcjax.stability)."""
-    import dataclasses
 
-    import jax
 
-    from ftcjax.stability import terms as T
-    from ftcjax.stability.solver import relative, softmin, solve_weights
     b = bounds_for(bounds_name, gains)
     loose = {"omega_d rate": lambda g, b_, e: 0.5 * g.K_q ** 2, "V_d rate": lambda g, b_, e: g.K_P ** 2,
              "R3d rate (K_V)": lambda g, b_, e: b_.C_U * g.K_V ** 2,
@@ -280,7 +273,6 @@ def parse(argv=None):
         p.error("--span must be > 1")
     if args.random < 0 or args.seed < 0 or not args.tol > 0:
         p.error("--random and --seed must be >= 0 and --tol > 0")
-    from ftcjax.stability import TUNABLE
     pairs = [tuple(s.split(":")) for s in args.pairs.split(",") if s]
     if not pairs or any(len(pr) != 2 or not all(n in TUNABLE for n in pr) for pr in pairs):
         p.error(f"--pairs must be x:y gain pairs, comma-separated, of {', '.join(TUNABLE)}; got {args.pairs!r}")
@@ -291,13 +283,8 @@ def parse(argv=None):
 def map_pair(args, base, paper, xn, yn, dtype):
     """One gain pair: the smallest margin on a log grid, the simulated convergence overlaid (a
     figure), and the JSON record."""
-    import jax.numpy as jnp
-    import matplotlib
-    import numpy as np
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
-    import ftcjax
     t0 = time.time()
     xs = float(getattr(base, xn)) * np.geomspace(1 / args.span, args.span, args.n)
     ys = float(getattr(base, yn)) * np.geomspace(1 / args.span, args.span, args.n)
@@ -351,10 +338,6 @@ def paper_section(paper):
 def main(argv=None):
     p, args, pairs = parse(argv)
     dtype = setup_precision(args)
-    import ftcjax
-    from ftcjax import stability as st
-    from ftcjax.cli import resolve_gains
-    from ftcjax.devices import device_summary
     base = resolve_gains(p, args.gains, ["proposed"], dtype)["proposed"] if args.gains else None   # inputs first
     paper = ftcjax.Gains.paper(dtype)
     out = {"precision": "float32" if args.float32 else "float64", "dt": 5e-4, "state": args.state,

@@ -26,6 +26,14 @@ import os
 import sys
 import time
 
+import jax
+import jax.numpy as jnp
+import matplotlib
+import matplotlib.pyplot as plt
+import numpy as np
+
+import ftcjax
+import tuning
 from ftcjax.cli import (
     add_cache_arg,
     add_plugin_arg,
@@ -35,6 +43,9 @@ from ftcjax.cli import (
     save_figure,
     write_json,
 )
+from ftcjax.devices import use_all_cores
+from ftcjax.sampling import sample_scenarios
+from tuning.estimators import robust_combine
 
 
 def parse(argv=None):
@@ -57,26 +68,16 @@ def parse(argv=None):
 
 
 def _cos(a, b):
-    import numpy as np
     na, nb = np.linalg.norm(a), np.linalg.norm(b)
     return float(a @ b / (na * nb)) if na > 0 and nb > 0 else float("nan")
 
 
 def _rel(a, ref):
-    import numpy as np
     n = np.linalg.norm(ref)
     return float(np.linalg.norm(a - ref) / n) if n > 0 else float("nan")
 
 
 def measure(args):
-    import jax
-    import jax.numpy as jnp
-    import numpy as np
-
-    import ftcjax
-    import tuning
-    from ftcjax.sampling import sample_scenarios
-    from tuning.estimators import robust_combine
     tuner = tuning.Tuner(controller=args.controller, sim=tuning.TRAIN_SIM.replace(duration=args.duration))
     spec = ftcjax.get_controller(args.controller)
     g64 = spec.gains_cls.from_json(args.gains, jnp.float64) if args.gains else spec.default_gains(jnp.float64)
@@ -145,10 +146,7 @@ def measure(args):
 
 
 def figure(res, path):
-    import matplotlib
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
     cos = np.asarray(res["per_sample"]["cosine"])[np.asarray(res["per_sample"]["compared"])]
     fig, ax = plt.subplots(figsize=(6, 3.5))
     ax.semilogy(np.sort(np.maximum(1 - cos, 1e-16))[::-1], "o", ms=3)
@@ -168,9 +166,7 @@ def main(argv=None):
     p, args = parse(argv)
     prepare_out(p, args.out, ("train_precision.json", "train_precision.png"))
     apply_cache_arg(args)
-    from ftcjax.devices import use_all_cores
     use_all_cores()
-    import jax
     jax.config.update("jax_enable_x64", True)
     res = measure(args)
     write_json(os.path.join(args.out, "train_precision.json"), res)

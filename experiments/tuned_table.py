@@ -18,7 +18,11 @@ import argparse
 import json
 import os
 
+import jax
+
+import ftcjax
 from ftcjax.cli import atomic_path, prepare_out, write_json
+from ftcjax.stability import BOUND_SETS, StabilityBounds
 
 CERTIFIED = ("proposed", "proposed_band20", "proposed_full_envelope")     # the paper's law, one per bound set
 BOUND_OF = {"proposed": "near_hover", "proposed_band20": "band20", "proposed_full_envelope": "full_envelope"}
@@ -26,8 +30,6 @@ BOUND_OF = {"proposed": "near_hover", "proposed_band20": "band20", "proposed_ful
 
 def margins_of(controller, path):
     """{bound set: smallest margin} of the gains in ``path`` (None for a controller without a constraint)."""
-    import ftcjax
-    from ftcjax.stability import BOUND_SETS, StabilityBounds
     spec = ftcjax.get_controller(controller)
     if spec.constraint is None:
         return None
@@ -156,7 +158,6 @@ def main(argv=None):
     if "case2" not in comparison.get("scenarios", {}):
         p.error(f"--compare {args.compare}: no case2 scenario in it")
     prepare_out(p, args.out, files=("summary.json", "summary.md"))
-    import jax
     jax.config.update("jax_enable_x64", True)
     summary = summarise(comparison)
     write_json(os.path.join(args.out, "summary.json"), summary)

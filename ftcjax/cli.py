@@ -4,18 +4,34 @@
 scenario names, plugins, signals, one-line file-system errors, progress, and the writers of
 ``ftcjax.files`` re-exported.
 
-Imports inside functions: a command must choose its XLA host device count
-(``devices.use_all_cores``, through ``setup_precision``) and its precision before jax starts a
-backend or makes an array, so the commands import jax-using modules after parsing their flags.
-Importing ``ftcjax`` itself starts nothing; the delayed imports are for that order only."""
+Order: a command must choose its XLA host device count (``devices.use_all_cores``, through
+``setup_precision``) and its precision before jax starts a backend or makes an array. Importing
+jax or ``ftcjax`` starts neither, so every import is at module level; what must come first is
+the call to ``setup_precision``, before the command computes anything."""
 
 from __future__ import annotations
 
 import argparse
+import atexit
+import fcntl
+import functools
+import importlib
 import json
 import os
+import shutil
+import signal
+import socket
 import sys
+import threading
 import time
+
+import jax
+import jax.numpy as jnp
+
+import ftcjax
+from ftcjax.compile_cache import ENV_OFF
+from ftcjax.devices import use_all_cores
+from ftcjax.simulate import validate_config
 
 from .files import atomic_path, save_figure, save_npz, write_json, write_text  # noqa: F401  (the commands' writers)
 
@@ -57,7 +73,6 @@ def add_cache_arg(p: argparse.ArgumentParser):
 def apply_cache_arg(args):
     """Honour --no-compile-cache before ``use_all_cores`` opens the cache."""
     if getattr(args, "no_compile_cache", False):
-        from ftcjax.compile_cache import ENV_OFF
         os.environ[ENV_OFF] = "1"
 
 
@@ -84,7 +99,6 @@ class _ImportPlugin(argparse.Action):
 def import_plugins(p: argparse.ArgumentParser, modules):
     """Import each module (dotted name, from the current folder too), refusing one that fails in
     one line."""
-    import importlib
     if os.getcwd() not in sys.path and "" not in sys.path:
         sys.path.insert(0, os.getcwd())
     for m in modules or ():
@@ -132,8 +146,6 @@ def add_micro_batch_arg(p: argparse.ArgumentParser):
 def sim_config(p: argparse.ArgumentParser, args, **kw):
     """``SimConfig`` from --duration/--dt/--log-every (and ``kw``), its ValueError turned into one
     usage line naming the flag (exit 2)."""
-    import ftcjax
-    from ftcjax.simulate import validate_config
     try:
         return validate_config(ftcjax.SimConfig(dt=args.dt, duration=args.duration, log_every=args.log_every, **kw))
     except ValueError as e:
@@ -152,7 +164,6 @@ def scenario_help():
 def scenario_from_arg(p: argparse.ArgumentParser, name: str, dtype, flag: str = "--scenario"):
     """The scenario a --scenario value names (``Scenario.from_spec``: a built-in name or a
     waypoint JSON file); a bad value ends the command in one line naming the flag."""
-    import ftcjax
     try:
         return ftcjax.Scenario.from_spec(name, dtype)
     except ValueError as e:
@@ -164,12 +175,9 @@ def setup_precision(args):
     chosen; ``ftcjax.devices.use_all_cores``), lift the CPU collective timeouts, keep compiled
     programs between runs unless --no-compile-cache (``ftcjax.compile_cache``), and enable
     float64 unless --float32; must run before jax computes anything."""
-    from ftcjax.devices import use_all_cores
     apply_cache_arg(args)
     use_all_cores()
-    import jax
     jax.config.update("jax_enable_x64", not args.float32)
-    import jax.numpy as jnp
     return jnp.float32 if args.float32 else jnp.float64
 
 
@@ -200,9 +208,6 @@ def hold_folder(p: argparse.ArgumentParser, out: str, what: str = "sweep"):
     which holds "pid N on HOST" while held. A folder another live process holds is refused in one
     line naming the holder. The operating system releases a dead process's lock, so a lock file
     left by a process that died is taken over (its holder is named on stderr). Cleared at exit."""
-    import atexit
-    import fcntl
-    import socket
     out = os.path.abspath(out)
     if out in _HELD:
         return
@@ -239,7 +244,6 @@ def refuse_other_run(p: argparse.ArgumentParser, out: str, overwrite: bool, file
     """Before anything is written: refuse a fresh run into ``out`` when it holds another run's
     ``files`` or non-empty ``folders`` (one line: what is there and how to go on), unless
     ``overwrite``, in which case those are removed."""
-    import shutil
     found = [f for f in files if os.path.exists(os.path.join(out, f))]
     found += [d for d in folders if os.path.isdir(os.path.join(out, d)) and os.listdir(os.path.join(out, d))]
     if not found:
@@ -261,7 +265,6 @@ def exit_now(code) -> None:
     XLA compiles on its own threads; normal interpreter shutdown would then tear the runtime down
     under them (a segmentation fault after the command had already written its results), which
     ``os._exit`` skips."""
-    import atexit
     code = 0 if code is None else code
     if not isinstance(code, int):              # a SystemExit message
         sys.stderr.write(f"{code}\n")
@@ -286,6 +289,41 @@ def describe_kind(kind) -> str:
     return KINDS.get(kind, f"the results of {kind}" if kind else "another command's results")
 
 
+def resumed_args(p: argparse.ArgumentParser, args, argv, kind: str):
+    """``args`` updated with the settings saved in ``args.resume``/settings.json by a run of the
+    command ``kind``: the one ``--resume DIR`` of the sweep and the comparison. Refused in one line
+    (exit 2), never a traceback: another flag given with it, a missing folder or file, a damaged
+    file, a folder holding another command's results (named, ``describe_kind``) or settings this
+    version does not know (a folder with chunks/ and no kind is a sweep's, from before settings.json
+    recorded its kind). The saved ``--plugin`` modules are imported again."""
+    folder = args.resume
+    given = [a for a in (argv if argv is not None else sys.argv[1:]) if a.startswith("--") and a != "--resume"]
+    if given:
+        p.error(f"--resume takes the saved settings; remove {', '.join(given)}")
+    if not os.path.isdir(folder):
+        p.error(f"--resume {folder}: " + (f"is a file, not the folder of {describe_kind(kind)}"
+                                          if os.path.exists(folder) else "no such folder"))
+    path = os.path.join(folder, "settings.json")
+    if not os.path.isfile(path):
+        p.error(f"--resume {folder}: no settings.json there, so it holds no run of {kind}")
+    try:
+        with open(path) as fh:
+            saved = json.load(fh)
+    except (OSError, ValueError, UnicodeDecodeError) as e:
+        p.error(f"--resume {path} is damaged (not valid JSON: {e}); start afresh with --overwrite")
+    found = saved.get("kind") if isinstance(saved, dict) else None
+    if found is None and os.path.isdir(os.path.join(folder, "chunks")):
+        found = "experiments.monte_carlo"
+    if found != kind or not isinstance(saved.get("settings"), dict):
+        p.error(f"--resume {folder}: holds {describe_kind(found)}, not {describe_kind(kind)}")
+    unknown = sorted(set(saved["settings"]) - set(vars(args)))
+    if unknown:
+        p.error(f"--resume {folder}: settings of another version (unknown {', '.join(unknown)}); start afresh")
+    args = argparse.Namespace(**{**vars(args), **saved["settings"]})
+    import_plugins(p, args.plugin)
+    return args
+
+
 class Terminated(KeyboardInterrupt):
     """SIGTERM (what batch schedulers send), handled like Ctrl-C."""
 
@@ -294,8 +332,6 @@ def handle_sigterm():
     """Until the returned function is called, SIGTERM raises ``Terminated`` (a KeyboardInterrupt)
     in the main thread, so a command's Ctrl-C path (partial results, resumable) runs for it too;
     exit status 143. The returned function restores the previous handler."""
-    import signal
-    import threading
     if threading.current_thread() is not threading.main_thread():
         return lambda: None
 
@@ -311,7 +347,6 @@ def resolve_gains(p: argparse.ArgumentParser, spec: str | None, controllers, dty
     None: each controller's defaults. FILE: the file's gains for every listed controller whose
     gains class it holds (defaults for the others); a file that fits none of them is refused.
     NAME=FILE,...: NAME must be a listed controller and FILE must hold its gains class."""
-    import ftcjax
     out = {c: ftcjax.get_controller(c).default_gains(dtype) for c in controllers}
     if not spec:
         return out
@@ -356,7 +391,6 @@ def file_system_errors(prog: str):
     """Decorator for a command's main: an OSError (a full disk, a folder removed under it, a
     permission) ends the command with one line naming the path and the cause, exit status 1,
     no traceback; so does a log that would not fit in memory (``ftcjax.memory``)."""
-    import functools
 
     def wrap(main):
         @functools.wraps(main)

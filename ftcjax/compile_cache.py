@@ -25,10 +25,13 @@ Call ``enable`` before the first compilation of the process: JAX opens its cache
 
 from __future__ import annotations
 
+import argparse
 import os
 import shutil
 import sys
 import warnings
+
+import jax
 
 __all__ = ["ENV_DIR", "ENV_OFF", "MIN_COMPILE_SECS", "default_dir", "configured_dir", "enable", "disabled_by_env",
            "size_bytes", "clear", "main"]
@@ -95,7 +98,6 @@ def enable(path: str | None = None) -> str | None:
 
     Returns the folder in use, or None when the cache is off (``FTCJAX_NO_CACHE``) or the folder
     cannot be written (then one line on stderr says so and nothing else changes). Idempotent."""
-    import jax
     if path is None and disabled_by_env():
         jax.config.update("jax_enable_compilation_cache", False)
         return None
@@ -140,7 +142,6 @@ def clear(path: str | None = None) -> str:
 
 
 def main(argv=None):
-    import argparse
     p = argparse.ArgumentParser(prog="python -m ftcjax.compile_cache",
                                 description="Where ftcjax keeps compiled programs, how large, and how to clear it.")
     p.add_argument("--clear", action="store_true", help="delete the cache folder")

@@ -10,6 +10,11 @@ set, or ``JAX_PLATFORMS`` names an accelerator), and turns on the persistent com
 from __future__ import annotations
 
 import os
+from importlib.metadata import version
+
+import jax
+
+from .compile_cache import enable as compile_cache_enable
 
 __all__ = ["use_all_cores", "patient_cpu_collectives", "multi_output_fusion", "device_summary", "init_multihost",
            "CPU_COLLECTIVE_FLAGS", "MULTI_OUTPUT_FUSION_FLAG", "ENV_NO_FUSION_FLAG"]
@@ -23,7 +28,7 @@ def _backend_started():
     start goes through the public ``jax.extend.backend.get_backend``, whose results are cached;
     an empty cache means none has started. Without that cache (another JAX), assume not."""
     try:
-        from jax.extend import backend
+        from jax.extend import backend  # noqa: PLC0415  (inside the try: an API another JAX may lack)
         return backend.get_backend.cache_info().currsize > 0
     except Exception:  # noqa: BLE001  (no such API in this JAX: assume not started)
         return False
@@ -37,7 +42,6 @@ _COLLECTIVE_FLAGS_SINCE = (0, 8, 2)
 def _jaxlib_version() -> tuple:
     """The installed jaxlib's (major, minor, patch), read without starting JAX; () if unknown."""
     try:
-        from importlib.metadata import version
         parts = []
         for p in version("jaxlib").split(".")[:3]:
             digits = "".join(ch for ch in p if ch.isdigit())
@@ -106,8 +110,7 @@ def use_all_cores(n: int | None = None, compile_cache: bool = True) -> int | Non
     patient_cpu_collectives()
     multi_output_fusion()
     if compile_cache:
-        from .compile_cache import enable
-        enable()
+        compile_cache_enable()
     flags = os.environ.get("XLA_FLAGS", "")
     platforms = os.environ.get("JAX_PLATFORMS", "")
     if "xla_force_host_platform_device_count" in flags or _backend_started():
@@ -122,7 +125,6 @@ def use_all_cores(n: int | None = None, compile_cache: bool = True) -> int | Non
 
 def device_summary() -> dict:
     """What the results ran on: platform, device count, process count (for every output JSON)."""
-    import jax
     return dict(platform=jax.devices()[0].platform, devices=jax.device_count(), local_devices=jax.local_device_count(),
                 processes=jax.process_count(), device_kind=jax.devices()[0].device_kind)
 
@@ -139,7 +141,6 @@ def init_multihost(coordinator: str, num_processes: int, process_id: int):
     host, _, port = coordinator.rpartition(":")
     if not host or not port.isdigit():
         raise ValueError(f"init_multihost: coordinator must be HOST:PORT, got {coordinator!r}")
-    import jax
     if os.environ.get("JAX_PLATFORMS", "cpu").strip().lower() in ("cpu", ""):
         jax.config.update("jax_cpu_collectives_implementation", "gloo")
     jax.distributed.initialize(coordinator_address=coordinator, num_processes=num_processes, process_id=process_id)

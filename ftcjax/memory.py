@@ -18,6 +18,8 @@ import os
 import jax
 import numpy as np
 
+from .closed_loop import rollout_impl
+
 __all__ = ["LOG_MEMORY_FRACTION", "available_bytes", "log_bytes_per_sample", "check_log_memory", "LogMemoryError"]
 
 LOG_MEMORY_FRACTION = 0.5
@@ -65,7 +67,6 @@ def _spec(tree, drop_axis):
 
 @functools.lru_cache(maxsize=64)
 def _per_sample(cfg, gains_spec, sc_spec, treedefs):
-    from .closed_loop import rollout_impl
     g = jax.tree_util.tree_unflatten(treedefs[0], gains_spec)
     s = jax.tree_util.tree_unflatten(treedefs[1], sc_spec)
     out = jax.eval_shape(functools.partial(rollout_impl, cfg), g, s)

@@ -7,7 +7,11 @@ rows (every ``log_every`` steps), so time fractions have that resolution.
 
 from __future__ import annotations
 
+import math
+
+import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .types import Log
 
@@ -183,14 +187,12 @@ def settling_time(log: Log, tol: float = 0.05):
 
 def tail_count(n: int, level: float) -> int:
     """How many of n samples the CVaR at ``level`` averages: the worst ceil((1 - level) n), >= 1."""
-    import math
     return max(1, int(math.ceil((1.0 - level) * n - 1e-9)))
 
 
 def cvar(x, level: float = 0.95):
     """CVaR_level of the values ``x`` (last axis): the mean of the worst (largest)
     ``tail_count(n, level)`` of them."""
-    import jax
     x = jnp.asarray(x)
     k = tail_count(x.shape[-1], level)
     return jnp.mean(jax.lax.top_k(x, k)[0], -1)
@@ -215,7 +217,6 @@ def near_crash(log: Log, error: float = 2.0, tilt_deg: float = 60.0, rate: float
     value is smooth everywhere, zero error included. The soft maximum is
     log(mean_rows exp(sharpness d)) / sharpness, between the rows' mean and their maximum
     (sharpness -> inf: the maximum), exactly 0 when every row is below every threshold."""
-    import jax
     e2 = jnp.sum(log.pos_error ** 2, -1)
     q = log.state.quat
     one_minus_cos = 2.0 * (q[..., 1] ** 2 + q[..., 2] ** 2)
@@ -228,7 +229,6 @@ def near_crash(log: Log, error: float = 2.0, tilt_deg: float = 60.0, rate: float
 
 def summary(log: Log, steady_window: float = 5.0) -> dict:
     """The results.json schema for one sample: plain Python numbers and lists."""
-    import numpy as np
 
     def lst(x):
         return np.asarray(x).tolist()

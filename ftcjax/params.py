@@ -9,11 +9,13 @@ proposed "true plant" of docs/readings.md (the true plant), which makes the nomi
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .files import write_json
 from .gain_transforms import Interval
 from .types import is_concrete, pytree
 
@@ -280,7 +282,6 @@ class GainsJSON:
 
     def to_json(self, path):
         """Write ``{"controller_gains": class name, "gains": to_dict()}`` to ``path`` atomically."""
-        from .files import write_json
         write_json(path, {"controller_gains": type(self).__name__, "gains": self.to_dict()})
 
     @classmethod
@@ -288,7 +289,6 @@ class GainsJSON:
         """Load gains written by ``to_json`` (or a plain {name: value} file). A file written for
         another gains class is refused, and so are missing fields unless ``partial=True``; every
         error names the file."""
-        import json
         try:
             with open(path) as fh:
                 d = json.load(fh)

@@ -7,6 +7,7 @@ are the paper's settings. ``stack`` turns a list of scenarios into a batch (lead
 
 from __future__ import annotations
 
+import json
 from typing import Any
 
 import jax
@@ -14,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .model import hover_state
-from .params import DisturbanceParams, NominalCoeffs, PlantParams
+from .params import DisturbanceParams, NominalCoeffs, PlantParams, check_finite_leaves
 from .references import Reference
 from .types import PlantState, is_concrete, pytree
 
@@ -131,7 +132,6 @@ class Scenario:
             if tuple(np.shape(getattr(self.x0, name)))[nb:] != shape:
                 raise ValueError(f"Scenario.x0.{name} must have shape {shape}, "
                                  f"got {tuple(np.shape(getattr(self.x0, name)))}")
-        from .params import check_finite_leaves
         check_finite_leaves("Scenario.x0", self.x0)
         if is_concrete(self.x0.quat):
             n = np.linalg.norm(np.asarray(self.x0.quat, np.float64), axis=-1)
@@ -156,7 +156,6 @@ def _is_number(x):
 def read_waypoints(path: str):
     """(times, points) lists from a waypoint JSON file, checked: a ValueError names the file and
     the key or the row that is wrong."""
-    import json
     try:
         with open(path) as fh:
             d = json.load(fh)

@@ -42,6 +42,7 @@ from . import metrics as M
 from .controllers.registry import controller_label
 from .files import save_npz
 from .sampling import PARAM_NAMES, ScenarioRanges, sample_scenarios
+from .scenarios import Scenario, index, stack
 from .simulate import resolve_micro_batch, rollout_batch, validate_config
 from .types import SimConfig
 
@@ -188,7 +189,6 @@ class SweepSpec:
         return self
 
     def resolved(self) -> "SweepSpec":
-        from .scenarios import Scenario
         return dataclasses.replace(
             self, base=Scenario.case2() if self.base is None else self.base,
             ranges=ScenarioRanges.paper() if self.ranges is None else self.ranges,
@@ -383,7 +383,6 @@ def resimulate(cfg: SimConfig, gains, indices, seed: int = 0, base=None, ranges=
     filled with copies. Without them, or with micro_batch 0 (one vmap per device), the samples
     are drawn one by one and run as one batch, and agree with the scored run only to round-off
     (~1e-4 m on the paper's law, whose observers amplify it)."""
-    from .scenarios import index, stack
     if sweep is not None:                         # a sweep's (resolved) spec: its stream and layout
         sp = sweep.resolved()                     # idempotent: a resolved spec is returned as it is
         seed, base, ranges, micro_batch, chunk, n = sp.seed, sp.base, sp.ranges, sp.micro_batch, sp.chunk, sp.n

@@ -9,6 +9,7 @@ unless declared with ``static_field()``, in which case they become part of the t
 from __future__ import annotations
 
 import dataclasses
+import numbers
 from typing import Any
 
 import jax
@@ -145,7 +146,6 @@ class SimConfig:
     def __post_init__(self):
         # NumPy scalars (np.float32(2e-3), np.int64(25)) become Python numbers, so that configs
         # compare and hash as the numbers they hold (SimConfig is a static jit argument).
-        import numbers
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
             if isinstance(v, bool) or not isinstance(v, numbers.Number) or type(v) in (int, float):

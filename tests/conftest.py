@@ -13,7 +13,13 @@ os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
                       os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), ".pytest_cache",
                                    "jax_compilation_cache"))
 
+import json
+import subprocess
+import sys
+
 import jax  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
@@ -22,12 +28,30 @@ jax.config.update("jax_numpy_rank_promotion", "raise")
 def run_on_two_devices(script: str) -> dict:
     """Run ``script`` in a fresh Python with 2 host devices (float64) from the repository root;
     return the JSON object printed on its last stdout line."""
-    import json
-    import subprocess
-    import sys
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_ENABLE_X64="1")
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     out = subprocess.run([sys.executable, "-c", script], env=env, cwd=root, capture_output=True,
                          text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-3000:]
     return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+@pytest.fixture
+def full_disk(monkeypatch):
+    """A disk that fills while ``np.savez`` writes (every checkpoint and chunk goes through it):
+    a few bytes land in the file, then ENOSPC. Undone when the test ends; ``full_disk.undo()``
+    restores ``np.savez`` sooner."""
+    import errno  # noqa: PLC0415  (only this fixture needs it)
+
+    def savez(path, *a, **kw):
+        with open(path, "wb") as fh:
+            fh.write(b"partial")
+        raise OSError(errno.ENOSPC, "No space left on device", str(path))
+
+    monkeypatch.setattr(np, "savez", savez)
+
+    class Undo:
+        @staticmethod
+        def undo():
+            monkeypatch.undo()
+    return Undo

@@ -11,6 +11,9 @@ import ftcjax
 from ftcjax import DisturbanceParams, Reference, Scenario, SimConfig
 from ftcjax import quaternion as quat
 from ftcjax.controllers import cascade as bc
+from ftcjax.controllers.registry import ControllerInfo, ControllerSpec, register_controller, unregister_controller
+from ftcjax.references import ref_eval
+from ftcjax.sampling import ScenarioRanges, sample_scenarios
 
 BASELINES = {"apm": ftcjax.APMGains, "px4": ftcjax.PX4Gains, "se3": ftcjax.SE3Gains}
 
@@ -203,8 +206,6 @@ def test_px4_gradient_finite_at_full_vertical_thrust():
     sqrt(max(., 0)) has the derivative inf * 0 = NaN, and the horizontal thrust (0) limited to a
     norm of 0 was 0/0. The commands (full collective, no moments: nothing asks for a tilt) and
     every gain's derivative of them must be finite."""
-    from ftcjax.controllers.registry import ControllerInfo
-    from ftcjax.references import ref_eval
     spec = ftcjax.get_controller("px4")
     sc = ftcjax.Scenario.case1().replace(ref=ftcjax.Reference.step((0.0, 0.0, -20.0)))
     cfg = SimConfig(dt=2e-3, duration=0.1, controller="px4")
@@ -291,7 +292,6 @@ def test_se3_under_sensor_noise_succeeds_on_most_disturbed_flights():
     16 flights of 12 s, float64, dt 2 ms, default gains: at least 14 of 16 (>= 85 %) end within
     0.5 m of the reference without diverging. Measured on 256 flights of 20 s: 100 %; the
     finite-difference law it replaced succeeded on 10 %."""
-    from ftcjax.sampling import ScenarioRanges, sample_scenarios
     scs, _ = sample_scenarios(3, 16, Scenario.case2(), ScenarioRanges.sensing(noise=1.0))
     cfg = SimConfig(dt=2e-3, duration=12.0, controller="se3", log_every=50)
     log = ftcjax.rollout_batch(cfg, ftcjax.SE3Gains.default(), scs)
@@ -302,7 +302,6 @@ def test_se3_under_sensor_noise_succeeds_on_most_disturbed_flights():
 def _se3_finite_difference_law():
     """The formulation this module replaced, kept here as the comparison: W_d and dW_d as one-step
     differences of R_d (from W_d = 0), no gyroscopic term."""
-    from ftcjax.controllers.registry import ControllerSpec
 
     def init(cfg, g, info, x0, ref0):
         psi = bc.initial_yaw(x0.quat)
@@ -333,7 +332,6 @@ def test_se3_tracks_the_nominal_circle_at_least_as_well_as_finite_differences():
     """The experiment's circle without disturbances, 20 s, dt 1 ms, float64: the flat-output law's
     position RMSE is no larger than that of the finite-difference law it replaced, flown in the
     same harness (measured: 0.0449 against 0.0484 m)."""
-    from ftcjax.controllers.registry import register_controller, unregister_controller
     sc = Scenario.circle().replace(dist=DisturbanceParams.none())
     cfg = SimConfig(dt=1e-3, duration=20.0, controller="se3", log_every=10)
     new = float(ftcjax.metrics.rmse_norm(ftcjax.rollout(cfg, ftcjax.SE3Gains.default(), sc)))

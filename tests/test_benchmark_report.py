@@ -7,6 +7,8 @@ import os
 import subprocess
 import sys
 
+import pytest
+
 from experiments import bench_tuning, benchmark
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -73,8 +75,7 @@ def test_peer_worker_without_crazyflow_names_the_fix():
     """This environment does not have Crazyflow (it pins another JAX); the worker says how to
     provide it, in one line, instead of a traceback."""
     try:
-        import crazyflow  # noqa: F401
-        import pytest
+        import crazyflow  # noqa: F401, PLC0415  (an optional peer: is it installed?)
         pytest.skip("crazyflow is installed here")
     except ImportError:
         pass

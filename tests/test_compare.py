@@ -1,6 +1,7 @@
 """experiments.compare: the side-by-side evaluation, its paired statistics checked against a direct
 computation on the same samples."""
 
+import argparse
 import json
 
 import jax
@@ -9,6 +10,8 @@ import pytest
 
 import ftcjax
 from experiments import compare
+from ftcjax.cli import micro_batch_arg
+from ftcjax.sampling import ScenarioRanges, sample_scenarios
 
 
 def test_bootstrap_paired_matches_a_direct_computation():
@@ -35,7 +38,6 @@ def test_compare_command_on_a_tiny_setting(tmp_path):
                          "--out", str(out)]) == 0
     comp = json.loads((out / "comparison.json").read_text())
     block = comp["scenarios"]["case2"]
-    from ftcjax.sampling import ScenarioRanges, sample_scenarios
     scs, _ = sample_scenarios(2, 4, ftcjax.Scenario.case2(), ScenarioRanges.paper())
     rmse = {}
     for label, ctrl in (("paper", "proposed"), ("se3", "se3")):
@@ -51,9 +53,6 @@ def test_compare_command_on_a_tiny_setting(tmp_path):
 
 
 def test_micro_batch_flag_parsing():
-    import argparse
-
-    from ftcjax.cli import micro_batch_arg
     assert micro_batch_arg("auto") == "auto" and micro_batch_arg("512") == 512 and micro_batch_arg("0") == 0
     for bad in ("-3", "fast", "2.5"):
         with pytest.raises(argparse.ArgumentTypeError, match="'auto' or an int >= 0"):

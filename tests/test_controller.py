@@ -6,6 +6,7 @@ import pytest
 
 import ftcjax
 from ftcjax import quaternion as Q
+from ftcjax.controllers.open_loop import open_loop_init, open_loop_step
 from ftcjax.controllers.paper import paper_step, safe_cbrt
 from ftcjax.filters import ft_filter_update, quat_filter_update, thrust_direction_rate
 from ftcjax.observer import observer_init, observer_update
@@ -233,7 +234,6 @@ def test_safe_cbrt():
 
 
 def _half_open_loop_step(cfg, gains, info, state, x, ref, t):
-    from ftcjax.controllers.open_loop import open_loop_step
     u, state, aux = open_loop_step(cfg, gains, info, state, x, ref, t)
     return 0.5 * u, state, aux
 
@@ -242,7 +242,6 @@ def test_a_reused_controller_name_runs_the_new_step():
     """Rollouts are compiled per SimConfig, which names the controller: a name unregistered and
     registered again with another step must run the new step, not the program compiled for the
     old one (open loop at full and at half the commands: different altitudes after 0.2 s)."""
-    from ftcjax.controllers.open_loop import open_loop_init, open_loop_step
     name = "reused_name_test"
     cfg = ftcjax.SimConfig(dt=2e-3, duration=0.2, log_every=10, controller=name)
     sc = ftcjax.Scenario.case1()

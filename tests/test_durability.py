@@ -4,7 +4,6 @@ full disk, foreign folders and bad inputs refused before anything is written. Ea
 line or in a resume whose result equals an uninterrupted run's, bit for bit on the same devices."""
 
 import contextlib
-import errno
 import json
 import os
 import shutil
@@ -18,7 +17,10 @@ import numpy as np
 import pytest
 
 import ftcjax
-from experiments import compare
+from experiments import compare, monte_carlo
+from ftcjax import sweep
+from ftcjax.sampling import sample_scenarios
+from tuning import core
 from tuning.checkpoint import CheckpointError, read_checkpoint, read_settings, write_checkpoint, write_settings
 from tuning.settings import TuneSettings
 from tuning.tune import Run, main
@@ -182,8 +184,6 @@ def test_bad_inputs_are_refused_before_anything_is_written(tmp_path, capsys):
         line = _last_line(capsys)
         assert want in line, line
         assert not out.exists()
-    from ftcjax.sampling import sample_scenarios
-    from tuning import core
     batch, _ = sample_scenarios(0, 2, ftcjax.Scenario.case2())
     batch = batch.replace(plant=batch.plant.replace(m=batch.plant.m.at[1].set(np.nan)))
     with pytest.raises(ValueError, match=r"PlantParams\.m"):
@@ -260,19 +260,13 @@ def test_a_flipped_checkpoint_resumes_from_the_previous_one_bitwise(tuned, tmp_p
 
 
 @pytest.mark.xdist_group("adam_runs")
-def test_a_full_disk_while_tuning_is_one_line_and_leaves_no_temporary(tmp_path, monkeypatch, capsys):
-    real = np.savez
-
-    def full_disk(path, *a, **kw):
-        with open(path, "wb") as fh:
-            fh.write(b"partial")
-        raise OSError(errno.ENOSPC, "No space left on device", str(path))
-
-    monkeypatch.setattr(np, "savez", full_disk)
+def test_a_full_disk_while_tuning_is_one_line_and_leaves_no_temporary(tmp_path, full_disk, capsys):
+    """The disk fills while the first checkpoint is written: one line naming the cause (exit
+    status non-zero, no traceback), and no temporary file left in the folder."""
     out = tmp_path / "o"
     with pytest.raises(SystemExit) as e:
         main(TINY_ARGS + ["--iters", "4", "--no-progress", "--out", str(out)])
-    monkeypatch.setattr(np, "savez", real)
+    full_disk.undo()
     msg = str(e.value.code)
     assert msg.startswith("tuning.tune: error: ") and "No space left on device" in msg and "\n" not in msg, msg
     left = [f for _, _, fs in os.walk(out) for f in fs if "tmp" in f]
@@ -367,7 +361,6 @@ def test_compare_interrupted_resumes_with_nothing_lost_and_survives_sigkill(tmp_
     exit status 130; --resume reuses the finished scores (no rollout of the first scenario again)
     and completes. A process killed with SIGKILL after the first scenario, resumed, gives the same
     comparison, number for number."""
-    from ftcjax import sweep
     args = CMP + ["--scenarios", "case2,circle"]
     out = tmp_path / "a"
     calls = []
@@ -419,3 +412,32 @@ def test_compare_signalled_while_compiling_exits_cleanly(tmp_path, sig, code):
     assert "Traceback" not in err and "Segmentation" not in err, err[-3000:]
     assert f"--resume {tmp_path / 'c'}" in err
     assert json.loads((tmp_path / "c" / "comparison.json").read_text())["complete"] is False
+
+
+def test_sweep_and_compare_resume_refuse_what_is_not_theirs(tmp_path, capsys):
+    """The sweep's and the comparison's --resume share one reader (``ftcjax.cli.resumed_args``):
+    a tuning run's folder, the other command's folder, a damaged settings.json, a file, a missing
+    folder and a folder with no settings are each refused in one line (exit 2) saying what is
+    there; nothing in the folders changes."""
+    folders = {}
+    for name, body in (("tune", json.dumps(dict(kind="tuning.tune", format=2, settings={}))),
+                       ("cmp", json.dumps(dict(kind="experiments.compare", settings={}))),
+                       ("mc", json.dumps(dict(kind="experiments.monte_carlo", settings={}))),
+                       ("damaged", '{"kind": "experiments.monte_carlo", "sett')):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "settings.json").write_text(body)
+        folders[name] = tmp_path / name
+    (tmp_path / "bare").mkdir()
+    (tmp_path / "afile").write_text("x")
+    common = [("tune", "holds a tuning run (tuning.tune)"), ("damaged", "is damaged (not valid JSON"),
+              ("afile", "is a file"), ("absent", "no such folder"), ("bare", "no settings.json there")]
+    for command, own, other, other_says in ((monte_carlo, "a Monte Carlo sweep", "cmp", "holds a comparison"),
+                                            (compare, "a comparison", "mc", "holds a Monte Carlo sweep")):
+        for name, want in common + [(other, other_says)]:
+            with pytest.raises(SystemExit) as e:
+                command.main(["--resume", str(tmp_path / name)])
+            line = _last_line(capsys)
+            assert e.value.code == 2 and want in line, (command.__name__, name, line)
+            if "holds" in want:
+                assert f"not {own}" in line, line
+    assert sorted(os.listdir(tmp_path / "mc")) == ["settings.json"]

@@ -1,6 +1,8 @@
 """Metrics on a synthetic Log whose values are known in closed form."""
+import jax
 import jax.numpy as jnp
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from ftcjax import metrics
 from ftcjax.types import Log, PlantState
@@ -71,8 +73,6 @@ def test_near_crash_against_a_direct_computation_zero_below_and_smooth_at_its_th
     threshold; bounded by 3; finite gradients at zero error and exactly at each threshold, where
     the bounded excess r^2 / (1 + r^2) has zero slope. Tolerance 1e-12: float64 round-off of a few
     dozen operations."""
-    import jax
-    from scipy.spatial.transform import Rotation
     rng = np.random.default_rng(3)
     n = 40
     err = rng.normal(0, 2.0, (n, 3))

@@ -7,6 +7,7 @@ from scipy.integrate import solve_ivp
 
 import ftcjax
 from ftcjax import quaternion as Q
+from ftcjax.integrators import INTEGRATORS
 from ftcjax.model import A_a, channels_to_motors, motors_to_channels, plant_derivative, saturate
 from ftcjax.params import DisturbanceParams, PlantParams
 from ftcjax.simulate import integrate
@@ -88,7 +89,6 @@ def test_each_integrator_has_its_declared_order(name, T, dts):
     """Halving dt divides each integrator's global error by 2^order, the order its object declares
     (``Integrator.order``), against solve_ivp at 1e-13; +-0.4 allows the next-order terms at
     these steps. Its stage times are the distinct times it evaluates f at."""
-    from ftcjax.integrators import INTEGRATORS
     integ = INTEGRATORS[name]
     f, x0 = _constant_input_problem()
     ref = _reference_solution(f, x0, T, 1e-13, 1e-14)

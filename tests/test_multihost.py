@@ -12,7 +12,7 @@ import sys
 import numpy as np
 
 import ftcjax
-from ftcjax import sweep
+from ftcjax import devices, sweep
 from ftcjax.sampling import ScenarioRanges
 
 ARGS = ["--controllers", "proposed", "--samples", "4", "--chunk", "4", "--duration", "0.5", "--dt", "2.5e-3",
@@ -52,7 +52,6 @@ def test_two_processes_equal_one(tmp_path):
 def test_collective_flags_only_for_a_jaxlib_that_knows_them(monkeypatch):
     """XLA aborts at start-up on a flag it does not know: the collective timeout flags (jaxlib
     >= 0.8.2) are added for a new jaxlib and not for an old one; a user's own setting is kept."""
-    from ftcjax import devices
     monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
     monkeypatch.setattr(devices, "_jaxlib_version", lambda: (0, 8, 1))
     devices.patient_cpu_collectives()

@@ -3,7 +3,22 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ftcjax.numerics import norm_pow, safe_norm, sig, sign_pm, unit, vsig
+from ftcjax.numerics import (
+    dot_last,
+    max_last,
+    norm_pow,
+    pos_pow,
+    real_cbrt,
+    safe_norm,
+    sig,
+    sign_pm,
+    smooth_sig,
+    smooth_vsig,
+    sqrt_pos,
+    sum_last,
+    unit,
+    vsig,
+)
 
 EXPONENTS = [0.1, 0.5, 8.0 / 9.0, 0.9, 1.0, 1.5, 2.0]
 
@@ -109,7 +124,6 @@ def test_pos_pow_and_real_cbrt_against_numpy(dtype):
     # exp(a log x) carries the rounding of log x times a into the result: a relative error of
     # about (|a log x| + 2) ulp, i.e. < 40 ulp for x in [1e-6, 1e6] and a <= 2 (float32: 40 x
     # 6e-8 = 2.4e-6 -> 5e-6; float64: 40 x 1.1e-16 -> 1e-14).
-    from ftcjax.numerics import pos_pow, real_cbrt
     tol = 5e-6 if dtype == jnp.float32 else 1e-14
     x = np.geomspace(1e-6, 1e6, 301)
     for a in (0.1, 1.0 / 3.0, 8.0 / 9.0, 1.7, 2.0):
@@ -132,7 +146,6 @@ def test_pos_pow_and_real_cbrt_against_numpy(dtype):
 
 def test_short_reductions_match_numpy():
     # unrolled sums/maxima over the last axis: the same additions in a fixed order (1e-15).
-    from ftcjax.numerics import dot_last, max_last, sum_last
     x = np.random.default_rng(3).normal(size=(5, 7, 3))
     y = np.random.default_rng(4).normal(size=(5, 7, 3))
     np.testing.assert_allclose(sum_last(jnp.asarray(x)), x.sum(-1), rtol=1e-15)
@@ -160,7 +173,6 @@ def test_vsig_static_and_traced_exponent_agree(a):
 def test_sqrt_pos_value_and_gradient():
     """sqrt(max(x, 0)): exact value; gradient 1/(2 sqrt x) above 0 (analytic) and 0, not NaN, at
     0 and below (the double where)."""
-    from ftcjax.numerics import sqrt_pos
     x = jnp.asarray([-1.0, 0.0, 0.25, 4.0])
     np.testing.assert_array_equal(np.asarray(sqrt_pos(x)), [0.0, 0.0, 0.5, 2.0])
     g = jax.vmap(jax.grad(sqrt_pos))(x)
@@ -173,7 +185,6 @@ def test_smooth_surrogates_match_formula_and_are_smooth_at_zero(a):
     exp(p log(.)) (vectorised on CPU) against NumPy's power in float64: rtol 1e-13 covers the
     few ulps that exp(p log y) differs from y**p by (|p log y| <= 10 here). At exactly 0 the value
     is 0 and the slope is eps^(a-1), the analytic derivative, for a static and a traced exponent."""
-    from ftcjax.numerics import smooth_sig, smooth_vsig
     eps = 0.05
     x = np.random.default_rng(3).normal(size=(40, 3)) * np.array([1e-3, 1.0, 30.0])
     np.testing.assert_allclose(smooth_sig(jnp.asarray(x), a, eps), x * (x * x + eps ** 2) ** ((a - 1) / 2),

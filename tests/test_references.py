@@ -3,7 +3,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ftcjax.references import Reference, ref_eval, ref_position
+import ftcjax
+from ftcjax.references import Reference, ref_eval, ref_eval_autodiff, ref_position
+from ftcjax.simulate import _rollout_jit
 
 TOL = 1e-12  # both sides are closed forms evaluated in float64
 
@@ -64,7 +66,6 @@ def test_step_is_constant():
 def test_hand_derivatives_match_autodiff(kind):
     # ref_eval differentiates Eq. (69)/(70) by hand; nested forward-mode autodiff of the position
     # is the independent check. Both are float64 closed forms: 1e-12 absolute (jerk up to ~1).
-    from ftcjax.references import ref_eval_autodiff
     ref = getattr(Reference, kind)()
     for t in [0.0, 0.5, 2.0, 3.9, 4.0, 4.0 + 1e-9, 5.5, 6.0, 6.0 + 1e-9, 9.1, 17.3]:
         a, b = ref_eval(ref, t), ref_eval_autodiff(ref, t)
@@ -101,8 +102,6 @@ def test_from_fn_rollout_equals_the_built_in_and_does_not_recompile():
     built-in reference to round-off (the two references agree to 1e-15 and the observers' sign
     amplifies round-off to ~1e-9 m in 6 s); new parameter values of the same shapes reuse the
     compiled program; the yaw rate may be a function of time."""
-    import ftcjax
-    from ftcjax.simulate import _rollout_jit
     cfg = ftcjax.SimConfig(dt=2e-3, duration=6.0, log_every=50)
     sc = ftcjax.Scenario.case2()
     a = ftcjax.rollout(cfg, ftcjax.Gains.paper(), sc)
@@ -120,7 +119,6 @@ def test_from_fn_rollout_equals_the_built_in_and_does_not_recompile():
 def test_from_fn_params_vary_per_sample():
     """A batch whose reference params differ per sample (the same function): vmapped like any
     leaf; sample i's rollout equals the single rollout with sample i's params."""
-    import ftcjax
     cfg = ftcjax.SimConfig(dt=2e-3, duration=1.0, log_every=50)
     base = ftcjax.Scenario.case1()
     refs = [
@@ -149,7 +147,6 @@ def test_waypoints_pass_through_with_continuous_derivatives():
     position to jerk continuous at the interior waypoints (one-sided values 1e-7 s apart differ by
     at most (next derivative) x 2e-7 plus round-off: 1e-5 relative to each derivative's scale);
     the derivatives equal autodiff of the position to 1e-9."""
-    from ftcjax.references import ref_eval_autodiff
     times = np.array([0.0, 1.5, 3.0, 5.0, 6.0])
     pts = np.array([[0, 0, 0], [2, 1, -1], [3, -1, -2], [5, 0, -2], [5, 2, -1.0]])
     r = Reference.waypoints(times, pts)

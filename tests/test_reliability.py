@@ -1,6 +1,7 @@
 """Refusals instead of silent substitutions, finite logs for every accepted input, clean command-line
 errors, and the initial-state gradients' agreement with finite differences on the smooth sign."""
 
+import argparse
 import json
 
 import jax
@@ -9,6 +10,16 @@ import numpy as np
 import pytest
 
 import ftcjax
+import ftcjax.sweep as sweep
+import tuning
+from experiments import paper, stability_map
+from experiments.monte_carlo import main
+from ftcjax import memory
+from ftcjax.cli import scenario_from_arg
+from ftcjax.sampling import ScenarioRanges, sample_scenarios
+from ftcjax.simulate import validate_config
+from tuning import gradcheck, tune
+from tuning.objective import batch_loss
 
 CFG = ftcjax.SimConfig(dt=2e-3, duration=0.5, log_every=25)
 
@@ -50,7 +61,6 @@ def test_simconfig_takes_numpy_scalars():
     assert type(a.dt) is float and type(a.log_every) is int and a.dt == float(np.float32(2e-3))
     b = ftcjax.SimConfig(dt=float(np.float32(2e-3)), duration=0.5, log_every=25)
     assert a == b and hash(a) == hash(b)
-    from ftcjax.simulate import validate_config
     validate_config(a)
 
 
@@ -98,14 +108,11 @@ def _cli_error(main, argv, capsys):
     (["--micro-batch", "-2"], "--micro-batch"), (["--micro-batch", "big"], "--micro-batch"),
 ])
 def test_monte_carlo_cli_errors(tmp_path, capsys, argv, flag):
-    from experiments.monte_carlo import main
     line = _cli_error(main, argv + ["--out", str(tmp_path / "o")], capsys)
     assert flag in line, line
 
 
 def test_cli_errors_of_every_command(tmp_path, capsys):
-    from experiments import paper, stability_map
-    from tuning import gradcheck, tune
     f = tmp_path / "file"
     f.write_text("x")
     bad_json = tmp_path / "bad.json"
@@ -133,7 +140,6 @@ def test_initial_state_gradient_on_the_smooth_sign():
     guarded powers' 0); away from it (0.3 m off in x, y, z) and on the smooth sign, reverse mode
     with remat (the tuner's configuration) matches central differences (h = 1e-6 m: truncation
     ~1e-12, round-off ~1e-10) to 1e-6 relative."""
-    from tuning.objective import batch_loss
     sc = ftcjax.Scenario.case1()
     sc = sc.replace(ref=ftcjax.Reference.step((0.0, 0.0, 0.0)), dist=ftcjax.DisturbanceParams.none())
     batch = ftcjax.stack([sc])
@@ -160,7 +166,6 @@ def test_stack_is_one_host_stack_per_leaf():
     on sampled scenarios with sensors and turbulence, and stacks 2,000 scenarios without tracing an
     n-operand concatenation (it used to grow superlinearly: 4,096 took 76-99 s; the time is a
     benchmark figure, not asserted here)."""
-    from ftcjax.sampling import ScenarioRanges, sample_scenarios
     b, _ = sample_scenarios(0, 6, ftcjax.Scenario.case2(), ScenarioRanges.sensing())
     items = [ftcjax.index(b, i) for i in range(6)]
     new = ftcjax.stack(items)
@@ -183,8 +188,6 @@ def test_a_nan_reference_flags_the_sample_everywhere():
     healthy sample, which is untouched), a sweep (counted, left out of the statistics) and the
     tuner's loss (a crash, finite loss). The paper's law maps NaN inputs to finite commands, so
     without the input check it would fly on and report NaN as a result."""
-    import ftcjax.sweep as sweep
-    import tuning
     base = ftcjax.Scenario.case2()
     bad = base.replace(ref=ftcjax.Reference.from_fn(_nan_after, {"t0": 0.3}))
     good = base.replace(ref=ftcjax.Reference.from_fn(_nan_after, {"t0": 1e9}))
@@ -212,8 +215,6 @@ def test_log_memory_estimate_is_exact_and_a_log_too_large_is_refused(monkeypatch
     """log_bytes_per_sample equals the bytes of the Log rollout_batch returns (per sample); with
     the available memory patched down, rollout_batch refuses before allocating, naming the
     estimate and what to change, and a sweep refuses the same way."""
-    import ftcjax.sweep as sweep
-    from ftcjax import memory
     scs = ftcjax.stack([ftcjax.Scenario.case2()] * 3)
     cfg = ftcjax.SimConfig(dt=2e-3, duration=0.2, log_every=5)
     log = ftcjax.rollout_batch(cfg, ftcjax.Gains.paper(), scs, micro_batch=0, shard=False)
@@ -233,9 +234,7 @@ def test_waypoint_files_and_sensor_delays_refused_by_name(tmp_path, capsys):
     and a point count unlike the time count are each refused in one line saying what the file
     must hold (the row named); SensorParams refuses a fractional or
     negative delay by name instead of truncating it."""
-    import argparse
 
-    from ftcjax.cli import scenario_from_arg
     p = argparse.ArgumentParser(prog="t")
     cases = [({"times": ["0", 1], "points": [[0, 0, 0], [1, 0, 0]]}, "times must be a list of numbers"),
              ({"times": [0, 1], "points": [[0, 0, 0], [1, 0, 0]], "speed": 2}, "unknown speed"),

@@ -213,7 +213,7 @@ print(json.dumps({"n": int(a.state.pos_w.shape[0]),
 
 
 def test_sharded_over_two_host_devices_equals_unsharded():
-    from conftest import run_on_two_devices  # not at module level: SHARD_SCRIPT imports this module
+    from conftest import run_on_two_devices  # noqa: PLC0415  (SHARD_SCRIPT imports this module)
     res = run_on_two_devices(SHARD_SCRIPT)
     assert res["n"] == 5
     # XLA compiles the partitioned (2-device) program with different fusion than the 1-device

@@ -9,6 +9,10 @@ observers amplify round-off (docs/performance.md, "The fused step"), so rollouts
 to 1e-8 over a few hundred steps.
 """
 
+import os
+import subprocess
+import sys
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -18,6 +22,7 @@ import ftcjax
 from ftcjax import CONTROLLERS
 from ftcjax.closed_loop import LoopCarry, closed_loop_step, exogenous
 from ftcjax.controllers import ControllerInfo
+from ftcjax.devices import MULTI_OUTPUT_FUSION_FLAG
 from ftcjax.numerics import vsig
 from ftcjax.sampling import ScenarioRanges, sample_scenarios
 from ftcjax.soa import soa_vmap
@@ -213,11 +218,7 @@ def test_the_fusion_flag_is_set_at_import_and_can_be_refused():
     # import ftcjax appends XLA's CPU multi-output fusion to XLA_FLAGS (before the backend
     # starts); FTCJAX_NO_FUSION_FLAG=1 keeps it off, even when a parent process passed it down;
     # a user's own xla_backend_extra_options is left as it is.
-    import os
-    import subprocess
-    import sys
 
-    from ftcjax.devices import MULTI_OUTPUT_FUSION_FLAG
 
     def flags_after_import(**env):
         e = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "FTCJAX_NO_FUSION_FLAG")}

@@ -7,7 +7,9 @@ import numpy as np
 import pytest
 
 import ftcjax
+from experiments.stability_map import random_check
 from ftcjax import stability as st
+from ftcjax.stability.solver import relative, softmin, solve_weights
 
 HOVER = st.StabilityBounds.near_hover()
 
@@ -153,7 +155,6 @@ def test_weights_are_the_max_min():
     """The solved log-weights maximise the smooth minimum: the objective is concave along random
     lines (midpoint >= mean of the ends, up to round-off), and no random perturbation of the
     solution raises it by more than the solver's tolerance (1e-6 of a relative margin)."""
-    from ftcjax.stability.solver import relative, softmin, solve_weights
     rng = np.random.default_rng(3)
     for gains, b in ((ftcjax.Gains.paper(), HOVER), (feasible(), st.StabilityBounds.named("band20"))):
         for loop in st.LOOPS.values():
@@ -237,7 +238,6 @@ def test_theory_meets_simulation():
     """Gain sets drawn log-normally (spread 0.35) around the feasible base, kept where every margin
     is positive, all converge (|P_e| < 1 cm over the last second of 10 s) on the closed loop the
     proofs assume (exact coefficients, no motor lag, no disturbance, no saturation)."""
-    from experiments.stability_map import random_check
     r = random_check(feasible(), 6, "near_hover", jnp.float64, seed=1)
     assert r["n_feasible"] == 6
     assert r["n_converged"] == 6, r["counterexamples"]

@@ -3,13 +3,21 @@
 import dataclasses
 import json
 import os
+import signal
+import subprocess
+import sys
+import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from scipy.signal import welch
 
 import ftcjax
+from experiments import monte_carlo
+from experiments.monte_carlo import faults_table
+from ftcjax import metrics as M
 from ftcjax import sweep
 from ftcjax.sampling import PARAM_NAMES, ScenarioRanges, sample_scenarios
 from ftcjax.turbulence import dryden_components, dryden_psd, low_altitude, turbulence_signal
@@ -54,7 +62,6 @@ def test_turbulence_spectrum_welch():
     """One long realisation (n = 400 cosines, 4096 s at 8 Hz): Welch's PSD estimate, averaged over
     octave bands from 0.4 rad/s (each holding >= 8 of the synthesised lines), matches the Dryden
     PSD within 25 % (about 30 averaged Welch segments per estimate)."""
-    from scipy.signal import welch
     a, f, p = dryden_components(jax.random.PRNGKey(0), SIG, L, V, n=400, omega_max=20.0)
     t = np.arange(0, 4096, 0.125)
     s = np.asarray(jax.jit(jax.vmap(lambda tt: turbulence_signal(tt, a, f, p)))(jnp.asarray(t)))
@@ -165,7 +172,7 @@ def test_sweep_same_on_two_devices():
     """1 vs 2 host devices: the same samples and metrics. Not bitwise: the partitioned program
     rounds differently and the observers' sign amplifies round-off to ~1e-5 m over 1 s
     (test_simulate); metrics agree to 1e-4 m / 1e-3 relative, the flags exactly."""
-    from conftest import run_on_two_devices  # not at module level: SHARD_SCRIPT imports this module
+    from conftest import run_on_two_devices  # noqa: PLC0415  (SHARD_SCRIPT imports this module)
     two = run_on_two_devices(SHARD_SCRIPT)
     assert two["devices"] == 2
     one = sweep.run_sweep(CFG, ftcjax.Gains.paper(), 6, seed=2, chunk=6, micro_batch=2)
@@ -205,7 +212,6 @@ def test_sweep_metrics_are_ftcjax_metrics():
     """The sweep's per-sample metrics are computed by ftcjax.metrics: equal on the same logs to the
     metrics functions called directly, and to plain numpy formulas (RMSE of the error norm, the
     any-channel saturation fraction)."""
-    from ftcjax import metrics as M
     cfg = dataclasses.replace(CFG, duration=0.5)
     res = sweep.run_sweep(cfg, ftcjax.Gains.paper(), 3, seed=4, chunk=3, micro_batch=3)
     scs, _ = sample_scenarios(4, 3, ftcjax.Scenario.case2())
@@ -227,8 +233,6 @@ MC = ["--controllers", "proposed", "--samples", "5", "--chunk", "2", "--duration
 
 
 def _mc(args, **kw):
-    import subprocess
-    import sys
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1", JAX_ENABLE_X64="1")
     return subprocess.Popen([sys.executable, "-m", "experiments.monte_carlo", *args], env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
@@ -239,8 +243,6 @@ def test_sweep_survives_sigkill_and_resumes(tmp_path):
     compiles anew: the kill lands there), resumed with --resume: the per-sample results equal an
     uninterrupted run's bitwise (same device count, same chunks), and the finished chunks were
     reused, not recomputed."""
-    import signal
-    import time
     full, cut = tmp_path / "full", tmp_path / "cut"
     a = _mc(MC + ["--out", str(full)])
     b = _mc(MC + ["--out", str(cut)])
@@ -268,7 +270,6 @@ def test_interrupted_sweep_writes_a_partial_summary(tmp_path, monkeypatch):
     """Ctrl-C during the second controller: summary.json is still written, marked incomplete, with
     the first controller's statistics; the exit code is 130. An input file that is not there is
     refused before any computation; so is an output folder where summary.json is a folder."""
-    from experiments import monte_carlo
     calls = []
     real = sweep.run_sweep
 
@@ -317,7 +318,6 @@ def test_fault_statistics_split_and_the_readme_table():
     np.testing.assert_allclose([h["success_rate"], h["rmse_mean"], b["rmse_mean"]], [2 / 3, 0.2, 0.3], rtol=1e-12)
     P[:, PARAM_NAMES.index("fault_motor")] = -1
     assert sweep.fault_statistics(res) is None
-    from experiments.monte_carlo import faults_table
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     with open(os.path.join(root, "docs", "mc_sensing_faults", "summary.json")) as fh:
         summary = json.load(fh)
@@ -332,10 +332,7 @@ def test_a_second_writer_and_a_fresh_sweep_over_another_are_refused(tmp_path, ca
     lock file left by a dead process is taken over; a fresh sweep into a folder holding another
     sweep is refused before anything is written (settings.json byte for byte unchanged) unless
     --overwrite, which replaces it."""
-    import subprocess
-    import sys
 
-    from experiments import monte_carlo
     held = tmp_path / "held"
     held.mkdir()
     holder = subprocess.Popen([sys.executable, "-c", "import fcntl, os, sys, time\n"
@@ -368,8 +365,6 @@ def test_a_second_writer_and_a_fresh_sweep_over_another_are_refused(tmp_path, ca
 def test_sigterm_writes_a_partial_summary_and_resumes(tmp_path):
     """SIGTERM after the first finished chunk: exit status 143, summary.json marked incomplete,
     and --resume finishes the sweep with the finished chunks reused."""
-    import signal
-    import time
     cut = tmp_path / "cut"
     b = _mc(MC + ["--out", str(cut)])
     chunks = cut / "chunks" / "proposed"
@@ -411,24 +406,14 @@ def test_corrupt_chunks_are_recomputed_on_resume(tmp_path, capsys):
         np.testing.assert_array_equal(full.metrics[k], again.metrics[k])
 
 
-def test_a_full_disk_is_one_line_and_leaves_no_temporary(tmp_path, monkeypatch, capsys):
+def test_a_full_disk_is_one_line_and_leaves_no_temporary(tmp_path, full_disk, capsys):
     """The disk fills while a chunk is written: the command ends with one line naming the file
     and the cause (exit status non-zero, no traceback), and no temporary file is left behind."""
-    import errno
 
-    from experiments import monte_carlo
-    real = np.savez
-
-    def full_disk(path, *a, **kw):
-        with open(path, "wb") as fh:
-            fh.write(b"partial")
-        raise OSError(errno.ENOSPC, "No space left on device", str(path))
-
-    monkeypatch.setattr(np, "savez", full_disk)
     out = tmp_path / "o"
     with pytest.raises(SystemExit) as e:
         monte_carlo.main(MC + ["--out", str(out)])
-    monkeypatch.setattr(np, "savez", real)
+    full_disk.undo()
     msg = str(e.value.code)
     assert msg.startswith("experiments.monte_carlo: error: ") and "No space left on device" in msg, msg
     assert ".tmp.npz" in msg and "\n" not in msg

@@ -13,6 +13,7 @@ import pytest
 
 import ftcjax
 import tuning
+from ftcjax.controllers.open_loop import open_loop_init
 from ftcjax.params import GainsJSON
 from ftcjax.sampling import sample_scenarios
 from ftcjax.types import pytree
@@ -162,7 +163,6 @@ def test_nonfinite_gradients_are_skipped_counted_and_stop_the_run(tmp_path):
     """Every gradient NaN: each step is skipped and counted (not refused, not rejected), theta and
     the optimizer's whole state stay bitwise the start's, the third in a row stops the run with an
     error, and no tuned gains are written."""
-    from ftcjax.controllers.open_loop import open_loop_init
     name = "nan_grad_test"
     ftcjax.register_controller(ftcjax.ControllerSpec(name, open_loop_init, _nan_grad_step, _OneGain,
                                                      default_gains=_OneGain.default, tunable=("k",)))

@@ -15,6 +15,9 @@ import pytest
 import ftcjax
 import tuning
 from examples.pd_controller import PDGains
+from ftcjax.controllers.open_loop import open_loop_init
+from tests.test_tuning import _nan_grad_step, _OneGain
+from tuning import gradcheck
 from tuning.gradcheck import direction_row
 
 jax.config.update("jax_enable_x64", True)
@@ -141,8 +144,6 @@ def test_a_nonfinite_estimate_leaves_both_states_unchanged(estimator):
     test_tuning.test_nonfinite_gradients_are_skipped_counted_and_stop_the_run), theta and the
     projected optimizer's whole state are bitwise unchanged, the step is counted as non-finite,
     not as refused."""
-    from ftcjax.controllers.open_loop import open_loop_init
-    from tests.test_tuning import _nan_grad_step, _OneGain
     name = "nan_grad_pieces"
     ftcjax.register_controller(ftcjax.ControllerSpec(name, open_loop_init, _nan_grad_step, _OneGain,
                                                      default_gains=_OneGain.default, tunable=("k",)))
@@ -182,7 +183,6 @@ def test_gradcheck_records_forward_mode(tmp_path):
     """The command on the example PD controller (cheap to compile; the paper law's gradient is
     checked in test_tuning): 0.5 s, 2 samples, 2 directions, float64: reverse equals forward mode to
     1e-6 (both exact up to round-off) and the JSON has the forward values."""
-    from tuning import gradcheck
     rc = gradcheck.main(["--horizon", "0.5", "--dt", "2.5e-3", "--log-every", "20", "--samples", "2",
                          "--directions", "2", "--h", "1e-5,1e-6", "--seed", "3", "--controller", "pd_example",
                          "--out", str(tmp_path)])

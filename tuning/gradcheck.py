@@ -36,8 +36,18 @@ import statistics
 import sys
 import time
 
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import ftcjax
+import tuning
 from ftcjax.cli import add_cache_arg, add_plugin_arg, apply_cache_arg
+from ftcjax.devices import use_all_cores
 from ftcjax.files import save_figure, write_json
+from ftcjax.sampling import sample_scenarios
+from ftcjax.simulate import validate_config
+from tuning.parametrize import Parametrization
 
 
 def _parser():
@@ -94,8 +104,6 @@ def parse(argv=None):
 
 def config_for(p, args, T):
     """The training configuration at horizon T: the controller with its own training surrogates."""
-    import ftcjax
-    from ftcjax.simulate import validate_config
     try:
         spec = ftcjax.get_controller(args.controller)
         if spec.configure is not None:
@@ -108,8 +116,6 @@ def config_for(p, args, T):
 
 def start_and_directions(p, args, par, spec):
     """theta (the --gains file's, or the defaults moved by --spread) and unit directions."""
-    import jax.numpy as jnp
-    import numpy as np
     rng = np.random.default_rng(args.seed)
     theta0 = np.asarray(par.to_theta(par.base))
     if args.gains:
@@ -126,18 +132,10 @@ def start_and_directions(p, args, par, spec):
 
 def main(argv=None):
     p, args = parse(argv)
-    from ftcjax.devices import use_all_cores
     apply_cache_arg(args)
     use_all_cores()
-    import jax
     jax.config.update("jax_enable_x64", True)
-    import jax.numpy as jnp
-    import numpy as np
 
-    import ftcjax
-    import tuning
-    from ftcjax.sampling import sample_scenarios
-    from tuning.parametrize import Parametrization
 
     cfg = config_for(p, args, args.horizon)
     os.makedirs(args.out, exist_ok=True)
@@ -191,8 +189,6 @@ def main(argv=None):
 
 def result(args, par, value, grad, t_grad, theta, rows, norms):
     """gradcheck.json's content."""
-    import jax
-    import numpy as np
     settings = {k: v for k, v in vars(args).items() if k not in ("hs", "growth_list")}
     return dict(settings=dict(settings, precision="float64", devices=jax.device_count(), names=list(par.names)),
                 loss=float(value), grad_norm=float(np.linalg.norm(grad)), grad_finite=bool(np.all(np.isfinite(grad))),
@@ -238,9 +234,9 @@ def direction_row(i, rev, fwd, fds, tol, forward_tol):
 
 
 def _figure(out, path):
-    import matplotlib
+    import matplotlib  # noqa: PLC0415  (only to draw: importing tuning stays light, picks no display)
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # noqa: PLC0415  (after the Agg backend is chosen)
     fig, ax = plt.subplots(1, 2 if out["growth"] else 1, figsize=(11 if out["growth"] else 6, 4), squeeze=False)
     a = ax[0, 0]
     for r in out["directions"]:

@@ -6,6 +6,9 @@ from __future__ import annotations
 
 import os
 
+import numpy as np
+
+import ftcjax
 from ftcjax.files import save_figure
 from tuning.settings import TuneSettings
 
@@ -72,12 +75,10 @@ def summary_line(history, s: TuneSettings, state):
 
 def figures(run, history, out):
     """tune_loss.png, tune_gains.png and tune_tracking.png of a finished ``tune.Run`` in ``out``."""
-    import matplotlib
-    import numpy as np
+    import matplotlib  # noqa: PLC0415  (only to draw: importing tuning stays light, picks no display)
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # noqa: PLC0415  (after the Agg backend is chosen)
 
-    import ftcjax
     tune = [h for h in history if h["phase"] in ("tune", "es", "start")]
     fig, ax = plt.subplots(1, 2, figsize=(11, 3.8))
     it = [h["iter"] for h in tune if h.get("train_loss") is not None]

@@ -13,6 +13,14 @@ import dataclasses
 import math
 from typing import Optional
 
+import ftcjax
+from ftcjax.scenarios import read_waypoints
+from ftcjax.stability import BOUND_SETS, STATES
+
+from .core import Constraint, Descent, Tuner, adam
+from .estimators import Antithetic, PerSample
+from .objective import Objective
+
 __all__ = ["TuneSettings", "RESUMABLE", "SCENARIOS"]
 
 from ftcjax.scenarios import SCENARIO_NAMES as SCENARIOS  # noqa: E402
@@ -105,7 +113,6 @@ class TuneSettings:
 
     def validate(self):
         """Raise ValueError naming the first setting outside its valid range."""
-        from ftcjax.stability import BOUND_SETS, STATES
 
         def need(cond, name, rng):
             if not cond:
@@ -136,7 +143,6 @@ class TuneSettings:
         need(len(set(self.families())) == len(self.families()), "scenario", "a list without repeats")
         for f in self.families():
             if f.endswith(".json"):
-                from ftcjax.scenarios import read_waypoints
                 read_waypoints(f)                       # the file's form, named by key or row
         if self.weights is not None:
             try:
@@ -158,16 +164,12 @@ class TuneSettings:
             if abs(n - round(n)) > 1e-6 * max(1.0, n) or round(n) % self.log_every:
                 raise ValueError(f"duration must be a whole multiple of {dt_name} x log_every; got duration="
                                  f"{self.duration}, {dt_name}={dt}, log_every={self.log_every}")
-        import ftcjax
         need(self.controller in ftcjax.CONTROLLERS, "controller", f"one of {sorted(ftcjax.CONTROLLERS)}")
         return self
 
     def tuner(self):
         """The static ``tuning.Tuner`` these settings describe."""
-        import ftcjax
 
-        from .core import Constraint, Descent, Tuner, adam
-        from .estimators import Antithetic, PerSample
         sim = ftcjax.SimConfig(dt=self.dt, duration=self.duration, log_every=self.log_every)
         surrogate = (("sign_eps", self.sign_eps), ("aux_eps", self.aux_eps), ("aux_grad_clip", self.aux_grad_clip))
         est = (Antithetic(self.population, self.es_sigma) if self.method == "es"
@@ -179,7 +181,6 @@ class TuneSettings:
                      descent=Descent(self.descent_steps, self.descent_tol))
 
     def objective(self):
-        from .objective import Objective
         return Objective(self.w_sat, self.w_effort, self.cvar, self.crash_weight, self.w_near, self.near_error,
                          self.near_tilt, self.near_rate, w_headroom=self.w_headroom, headroom=self.headroom)
 

@@ -45,6 +45,11 @@ import os
 import sys
 import time
 
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import ftcjax
 from ftcjax.cli import (
     Terminated,
     add_cache_arg,
@@ -57,6 +62,10 @@ from ftcjax.cli import (
     refuse_other_run,
     scenario_help,
 )
+from ftcjax.devices import device_summary, use_all_cores
+from ftcjax.sampling import sample_scenarios
+from ftcjax.stability import BOUND_SETS, STATES
+from tuning import core
 from tuning.checkpoint import (
     RUN_FILES,
     CheckpointError,
@@ -65,6 +74,9 @@ from tuning.checkpoint import (
     write_checkpoint,
     write_settings,
 )
+from tuning.mixture import Mixture
+from tuning.objective import per_sample_cost
+from tuning.projection import RestoreError
 from tuning.report import figures, fmt, summary_line
 from tuning.settings import RESUMABLE, TuneSettings
 
@@ -105,7 +117,6 @@ _HELP = dict(
     gains="starting gains JSON (default: the controller's defaults)",
     val_every="iterations between validations (default 10)", ckpt_every="iterations between checkpoints (default 5)")
 def _choices():
-    from ftcjax.stability import BOUND_SETS, STATES
     return dict(method=("adam", "es"), grad_mode=("reverse", "forward"), state=STATES, bounds=BOUND_SETS)
 
 
@@ -140,11 +151,6 @@ class Run:
     """The host loop around ``tuning.core``: validation, checkpoints, progress, results."""
 
     def __init__(self, settings: TuneSettings, out: str, progress: bool = True):
-        import jax
-        import jax.numpy as jnp
-
-        import ftcjax
-        from ftcjax.sampling import sample_scenarios
         self.s, self.out, self.progress = settings, out, progress
         os.makedirs(out, exist_ok=True)
         self.dtype = jnp.float32 if settings.float32 else jnp.float64
@@ -152,7 +158,6 @@ class Run:
         spec = ftcjax.get_controller(settings.controller)
         self.defaults = spec.default_gains(self.dtype)
         self.g0 = spec.gains_cls.from_json(settings.gains, self.dtype) if settings.gains else self.defaults
-        from tuning.mixture import Mixture
         self.families = settings.families()
         trains, self.vals = [], []
         for fam in self.families:
@@ -187,10 +192,6 @@ class Run:
         return out
 
     def _validate_one(self, gains, val):
-        import numpy as np
-
-        import ftcjax
-        from tuning.objective import per_sample_cost
         log = ftcjax.rollout_batch(self.val_cfg, gains, val)
         sc, _ = per_sample_cost(log, val, self.val_cfg, self.tuner.objective)
         J, crashed, rmse = (np.asarray(x) for x in sc)
@@ -202,14 +203,9 @@ class Run:
 
     # -- checkpoints (tuning.checkpoint: the state and its history in one verified file)
     def save(self, state, history):
-        import jax
         write_checkpoint(self.out, jax.tree_util.tree_leaves(state), history)
 
     def load(self):
-        import jax
-        import jax.numpy as jnp
-
-        from tuning import core
         template = core.state_template(self.tuner, self.g0, self.train)
         leaves, tdef = jax.tree_util.tree_flatten(template)
         saved, history, name = read_checkpoint(self.out, warn=lambda m: sys.stderr.write(f"warning: {m}\n"))
@@ -221,7 +217,6 @@ class Run:
         return jax.tree_util.tree_unflatten(tdef, new), history
 
     def _record(self, state, info, t0):
-        import numpy as np
         rec = dict(phase=self.s.method if self.s.method == "es" else "tune", iter=int(state.evals),
                    step=int(state.steps), elapsed=time.time() - t0)
         for k, v in info._asdict().items():
@@ -238,10 +233,7 @@ class Run:
     def _start(self, t0):
         """The initial validations (defaults, and the starting gains when they differ) and the
         restored start; raises RestoreError (one line, what to change) if it cannot be restored."""
-        import jax.numpy as jnp
-        import numpy as np
 
-        from tuning import core
         state = core.init(self.tuner, self.g0, self.train, seed=self.s.seed)    # restore first: fail fast
         tv = time.time()
         history = [dict(phase="initial", iter=-1, elapsed=0.0, **self.validate(self.g0))]
@@ -262,7 +254,6 @@ class Run:
         return state, history
 
     def run(self, resume=False):
-        from tuning import core
         s = self.s
         if resume:
             state, history = self.load()
@@ -350,7 +341,6 @@ class Run:
         return dict(phase="chosen", iter=src["iter"], step=src.get("step", 0), **{k: src.get(k) for k in keys})
 
     def _progress(self, state, rec, history, step_times, val_times, per_step):
-        import numpy as np
         s = self.s
         # Time left: steps at the median uncompiled step time, plus the validations still due at
         # the median uncompiled validation time. The first step and the first validation of a
@@ -418,9 +408,7 @@ def settings_from_args(p, args):
 
 def _check_inputs(p, s):
     """Every input read and checked before anything is written: the gains file, the scenario."""
-    import jax.numpy as jnp
 
-    import ftcjax
     dtype = jnp.float32 if s.float32 else jnp.float64
     if s.gains:
         try:
@@ -451,10 +439,8 @@ def main(argv=None):
     out = getattr(args, "resume", None) or getattr(args, "out", "results/tune")
     if os.path.exists(out) and not os.path.isdir(out):
         p.error(f"--out {out}: exists and is not a folder")
-    from ftcjax.devices import device_summary, use_all_cores
     apply_cache_arg(args)
     use_all_cores()
-    import jax
     jax.config.update("jax_enable_x64", not s.float32)
     _check_inputs(p, s)                       # nothing is created on disk before this
     prepare_out(p, out, files=RUN_FILES)
@@ -462,7 +448,6 @@ def main(argv=None):
     if not resume:
         refuse_other_run(p, out, getattr(args, "overwrite", False), files=RUN_FILES)
         write_settings(out, s.to_dict(), precision="float32" if s.float32 else "float64", **device_summary())
-    from tuning.projection import RestoreError
     run = Run(s, out, progress=not getattr(args, "no_progress", False))
     restore_sigterm = handle_sigterm()
     try:

@@ -12,6 +12,7 @@ import optax
 
 import ftcjax
 from ftcjax.controllers import ControllerSpec
+from ftcjax.simulate import validate_config
 from ftcjax.stability import BOUND_SETS, STATES
 
 from .estimators import EstimatorLike, PerSample
@@ -124,7 +125,6 @@ class Tuner:
             )
         if self.constraint is not None and not isinstance(self.constraint, Constraint):
             raise TypeError(f"Tuner.constraint must be None or a Constraint, got {type(self.constraint).__name__}")
-        from ftcjax.simulate import validate_config
         validate_config(self.train_config)
 
     @property

@@ -28,6 +28,7 @@ import jax
 import jax.numpy as jnp
 
 from .. import quaternion as quat
+from .. import stability
 from ..filters import ft_filter_update, quat_filter_update, thrust_direction_rate
 from ..numerics import (
     clip_cotangent,
@@ -316,7 +317,6 @@ def paper_step(cfg, gains: Gains, info: ControllerInfo, cs: PaperState, x: Plant
 def stability_constraint(gains, bounds=None, state="unsaturated", *, variant: PaperVariant = PaperVariant()):
     """(6,) relative margins the tuner keeps above its floor: each loop's max-min (Eq. 52, 62) and
     the four observer conditions (Eq. 17), at the variant's alpha1 (``ftcjax.stability``)."""
-    from .. import stability
 
     g = (
         gains
