@@ -34,9 +34,6 @@ from ftcjax.cli import add_precision_arg, file_system_errors, prepare_out, save_
 from ftcjax.sampling import ScenarioRanges
 from ftcjax.stability import StabilityBounds
 
-# jax, ftcjax's simulation and matplotlib are imported inside the functions: nothing may start
-# JAX's backend before ``setup_precision`` has set the device count and the precision.
-
 # The certified sets, narrowest band first: (bound set, its half-width as a fraction of hover
 # thrust; None for the full envelope, gains file).
 SETS = (("near_hover", 0.0, "docs/tuned/proposed.json"), ("band10", 0.1, "docs/tuned/proposed_band10.json"),

@@ -13,13 +13,15 @@ os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
                       os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), ".pytest_cache",
                                    "jax_compilation_cache"))
 
+import contextlib
+import errno
 import json
 import subprocess
 import sys
 
 import jax  # noqa: E402
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
+import numpy as np
+import pytest
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
@@ -41,8 +43,6 @@ def full_disk(monkeypatch):
     """A disk that fills while ``np.savez`` writes (every checkpoint and chunk goes through it):
     a few bytes land in the file, then ENOSPC. Undone when the test ends; ``full_disk.undo()``
     restores ``np.savez`` sooner."""
-    import errno  # noqa: PLC0415  (only this fixture needs it)
-
     def savez(path, *a, **kw):
         with open(path, "wb") as fh:
             fh.write(b"partial")
@@ -55,3 +55,18 @@ def full_disk(monkeypatch):
         def undo():
             monkeypatch.undo()
     return Undo
+
+
+@contextlib.contextmanager
+def lock_held_by_another_process(folder):
+    """folder/.lock held by a live process that says it is "pid 4242 on testhost"."""
+    holder = subprocess.Popen([sys.executable, "-c", "import fcntl, os, time\n"
+                               f"fd = os.open({str(folder / '.lock')!r}, os.O_RDWR | os.O_CREAT)\n"
+                               "fcntl.flock(fd, fcntl.LOCK_EX); os.write(fd, b'pid 4242 on testhost')\n"
+                               "print('held', flush=True); time.sleep(60)"], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        yield
+    finally:
+        holder.kill()
+        holder.wait()

@@ -3,7 +3,6 @@ resume, SIGTERM and Ctrl-C, a truncated and a bit-flipped checkpoint, a concurre
 full disk, foreign folders and bad inputs refused before anything is written. Each ends in one
 line or in a resume whose result equals an uninterrupted run's, bit for bit on the same devices."""
 
-import contextlib
 import json
 import os
 import shutil
@@ -15,6 +14,7 @@ import time
 import jax
 import numpy as np
 import pytest
+from conftest import lock_held_by_another_process
 
 import ftcjax
 from experiments import compare, monte_carlo
@@ -50,21 +50,6 @@ def _popen(module, args, devices=1):
             f"runpy.run_module({module!r}, run_name='__main__', alter_sys=True)\n")
     return subprocess.Popen([sys.executable, "-c", boot, *args], cwd=ROOT, env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
-
-
-@contextlib.contextmanager
-def _lock_held_by_another_process(folder):
-    """folder/.lock held by a live process that says it is "pid 4242 on testhost"."""
-    holder = subprocess.Popen([sys.executable, "-c", "import fcntl, os, time\n"
-                               f"fd = os.open({str(folder / '.lock')!r}, os.O_RDWR | os.O_CREAT)\n"
-                               "fcntl.flock(fd, fcntl.LOCK_EX); os.write(fd, b'pid 4242 on testhost')\n"
-                               "print('held', flush=True); time.sleep(60)"], stdout=subprocess.PIPE, text=True)
-    try:
-        assert holder.stdout.readline().strip() == "held"
-        yield
-    finally:
-        holder.kill()
-        holder.wait()
 
 
 def _checkpoint_step(folder):
@@ -196,7 +181,7 @@ def test_a_second_writer_and_a_fresh_run_over_another_are_refused(tmp_path, caps
     written (settings.json byte for byte unchanged); --resume with --overwrite is refused."""
     held = tmp_path / "held"
     held.mkdir()
-    with _lock_held_by_another_process(held):
+    with lock_held_by_another_process(held):
         with pytest.raises(SystemExit):
             main(TINY_ARGS + ["--out", str(held)])
         line = _last_line(capsys)
@@ -331,7 +316,7 @@ def test_sigterm_then_sigkill_then_resume_equals_an_uninterrupted_run(tmp_path):
 def test_compare_refuses_a_second_writer_another_run_and_foreign_folders(tmp_path, capsys):
     held = tmp_path / "held"
     held.mkdir()
-    with _lock_held_by_another_process(held):
+    with lock_held_by_another_process(held):
         with pytest.raises(SystemExit):
             compare.main(CMP + ["--scenarios", "case2", "--out", str(held)])
         assert "another comparison is writing there (pid 4242 on testhost)" in _last_line(capsys)

@@ -335,20 +335,13 @@ def test_a_second_writer_and_a_fresh_sweep_over_another_are_refused(tmp_path, ca
 
     held = tmp_path / "held"
     held.mkdir()
-    holder = subprocess.Popen([sys.executable, "-c", "import fcntl, os, sys, time\n"
-                               f"fd = os.open({str(held / '.lock')!r}, os.O_RDWR | os.O_CREAT)\n"
-                               "fcntl.flock(fd, fcntl.LOCK_EX); os.write(fd, b'pid 4242 on testhost')\n"
-                               "print('held', flush=True); time.sleep(60)"], stdout=subprocess.PIPE, text=True)
-    try:
-        assert holder.stdout.readline().strip() == "held"
+    from conftest import lock_held_by_another_process  # noqa: PLC0415  (SHARD_SCRIPT imports this module)
+    with lock_held_by_another_process(held):
         with pytest.raises(SystemExit):
             monte_carlo.main(MC + ["--out", str(held)])
         err = capsys.readouterr().err.strip().splitlines()[-1]
         assert "another sweep is writing there (pid 4242 on testhost)" in err, err
         assert not (held / "settings.json").exists()
-    finally:
-        holder.kill()
-        holder.wait()
     # the holder died: its lock file remains, the lock does not
     assert monte_carlo.main(MC + ["--out", str(held)]) == 0
     assert "stale lock (pid 4242 on testhost" in capsys.readouterr().err

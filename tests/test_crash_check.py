@@ -1,0 +1,75 @@
+"""The crash check of every committed tuned set: docs/tuning.md's table is rendered from the
+committed docs/crash_check.json, the check covers every gains file in docs/tuned (a set added
+later without being checked fails here), and bad --sets are refused before anything runs."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+import ftcjax
+from experiments import crash_check
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+RESULT = os.path.join(ROOT, "docs", "crash_check.json")
+
+
+def test_the_table_is_the_committed_json_and_covers_every_committed_set():
+    """The table in docs/tuning.md is ``render`` of the committed JSON; its sets are exactly the
+    gains files in docs/tuned; each row's total is the sum of its families, and each family's
+    count is the length of its list of crashed samples (a second record of the same result)."""
+    res = json.load(open(RESULT))
+    assert res["complete"] and res["seed"] not in (0, 1) and res["precision"] == "float64"
+    assert crash_check.render(res) in open(os.path.join(ROOT, "docs", "tuning.md")).read()
+    old = os.getcwd()
+    try:
+        os.chdir(ROOT)
+        committed = {label: path for label, _, path in crash_check.default_sets()}
+    finally:
+        os.chdir(old)
+    assert {s["label"]: s["gains_file"] for s in res["sets"]} == committed
+    names = [f["name"] for f in res["families"]]
+    assert names == [f for f, _, _, _ in crash_check.FAMILIES]
+    assert res["families"][0]["n"] == 2048 and all(f["n"] == 256 for f in res["families"][1:])
+    for s in res["sets"]:
+        assert set(s["families"]) == set(names)
+        assert s["crashed"] == sum(v["crashed"] for v in s["families"].values())
+        for v in s["families"].values():
+            assert v["crashed"] == len(v["crashed_samples"]) and all(0 <= i < v["n"] for i in v["crashed_samples"])
+    assert res["crash_free"] == [s["label"] for s in res["sets"] if s["crashed"] == 0]
+
+
+@pytest.mark.parametrize("sets, want", [
+    ("bs", "must be LABEL=CONTROLLER:FILE"),
+    ("x=nosuch:docs/tuned/bs.json", "controller 'nosuch' is not one of"),
+    ("x=bs:docs/tuned/missing.json", "no such file"),
+    ("x=se3:docs/tuned/bs.json", "holds"),
+])
+def test_bad_sets_are_refused_in_one_line_before_anything_runs(tmp_path, capsys, sets, want):
+    """A malformed item, an unknown controller, a missing file and a file of another controller's
+    gains: exit status 2, one line naming the problem, no result written."""
+    old = os.getcwd()
+    try:
+        os.chdir(ROOT)
+        with pytest.raises(SystemExit) as e:
+            crash_check.main(["--sets", sets, "--samples", "2", "--samples-case2", "2", "--out", str(tmp_path / "o")])
+    finally:
+        os.chdir(old)
+    line = capsys.readouterr().err.strip().splitlines()[-1]
+    assert e.value.code == 2 and want in line, line
+    assert not (tmp_path / "o" / "crash_check.json").exists()
+
+
+def test_crashes_are_counted_per_sample():
+    """Independent of the gains: with a divergence threshold every sampled start exceeds (1 um from
+    the reference) every flight is a crash, listed by index; with the default threshold the paper's
+    gains crash none of the same flights."""
+    sets = [("paper", "proposed", "-", ftcjax.Gains.paper())]
+    fams = (("case2", "case2", "paper", 0.5),)
+    strict = crash_check.run(sets, fams, 3, 3, 2, 2.5e-3, np.float64, progress=False,
+                             cfg_kw=dict(diverge_pos_error=1e-6))
+    sound = crash_check.run(sets, fams, 3, 3, 2, 2.5e-3, np.float64, progress=False)
+    hard, easy = strict["sets"][0]["families"]["case2"], sound["sets"][0]["families"]["case2"]
+    assert hard["crashed_samples"] == [0, 1, 2] and hard["rmse_mean"] is None and strict["crash_free"] == []
+    assert easy["crashed"] == 0 and easy["rmse_mean"] > 0 and sound["crash_free"] == ["paper"]
