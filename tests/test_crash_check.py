@@ -12,15 +12,17 @@ import ftcjax
 from experiments import crash_check
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-RESULT = os.path.join(ROOT, "docs", "crash_check.json")
+RESULTS = {2: os.path.join(ROOT, "docs", "crash_check.json"), 3: os.path.join(ROOT, "docs", "crash_check_seed3.json")}
 
 
-def test_the_table_is_the_committed_json_and_covers_every_committed_set():
-    """The table in docs/tuning.md is ``render`` of the committed JSON; its sets are exactly the
-    gains files in docs/tuned; each row's total is the sum of its families, and each family's
-    count is the length of its list of crashed samples (a second record of the same result)."""
-    res = json.load(open(RESULT))
-    assert res["complete"] and res["seed"] not in (0, 1) and res["precision"] == "float64"
+@pytest.mark.parametrize("seed", sorted(RESULTS))
+def test_the_table_is_the_committed_json_and_covers_every_committed_set(seed):
+    """Each table in docs/tuning.md is ``render`` of its committed JSON (seeds 2 and 3, neither
+    training's 0 nor validation's 1); its sets are exactly the gains files in docs/tuned; each
+    row's total is the sum of its families, and each family's count is the length of its list of
+    crashed samples (a second record of the same result)."""
+    res = json.load(open(RESULTS[seed]))
+    assert res["complete"] and res["seed"] == seed and res["precision"] == "float64" and res["dt"] == 1e-3
     assert crash_check.render(res) in open(os.path.join(ROOT, "docs", "tuning.md")).read()
     old = os.getcwd()
     try:
