@@ -328,17 +328,49 @@ class Terminated(KeyboardInterrupt):
     """SIGTERM (what batch schedulers send), handled like Ctrl-C."""
 
 
+# Signals whose handler raised: Python drops an exception raised while it runs a garbage-collector
+# callback or a finaliser (XLA's own gc callback among them: "Exception ignored in ..."), so a
+# Ctrl-C or SIGTERM landing there would be lost; ``raise_if_interrupted`` raises it again.
+_RAISED: list = []
+
+
 def handle_sigterm():
     """Until the returned function is called, SIGTERM raises ``Terminated`` (a KeyboardInterrupt)
     in the main thread, so a command's Ctrl-C path (partial results, resumable) runs for it too;
-    exit status 143. The returned function restores the previous handler."""
+    exit status 143. SIGINT keeps raising KeyboardInterrupt (unless it is ignored, as in a shell's
+    background job). Both are recorded, so that one Python swallowed is raised again by
+    ``raise_if_interrupted`` at the command's next safe point. The returned function restores the
+    previous handlers."""
     if threading.current_thread() is not threading.main_thread():
         return lambda: None
+    _RAISED.clear()
 
     def raise_terminated(signum, frame):
+        _RAISED.append(signum)
         raise Terminated()
-    previous = signal.signal(signal.SIGTERM, raise_terminated)
-    return lambda: signal.signal(signal.SIGTERM, previous)
+
+    def raise_interrupt(signum, frame):
+        _RAISED.append(signum)
+        raise KeyboardInterrupt()
+    previous = {signal.SIGTERM: signal.signal(signal.SIGTERM, raise_terminated)}
+    if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+        previous[signal.SIGINT] = signal.signal(signal.SIGINT, raise_interrupt)
+
+    def restore():
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        _RAISED.clear()
+    return restore
+
+
+def raise_if_interrupted():
+    """Raise the interrupt (``Terminated`` for SIGTERM, else KeyboardInterrupt) of a signal whose
+    handler's exception Python swallowed (``_RAISED``); called where a command may stop: each
+    progress update, each tuner step. Nothing happens when no signal came."""
+    if _RAISED:
+        signum = _RAISED[-1]
+        _RAISED.clear()
+        raise Terminated() if signum == signal.SIGTERM else KeyboardInterrupt()
 
 
 def resolve_gains(p: argparse.ArgumentParser, spec: str | None, controllers, dtype):
@@ -415,6 +447,7 @@ class Progress:
         self.total, self.label, self.n, self.t0 = total, label, 0, time.time()
 
     def update(self, k: int = 1, note: str = ""):
+        raise_if_interrupted()                 # a Ctrl-C that landed where Python dropped it
         self.n += k
         el = time.time() - self.t0
         eta = el / self.n * (self.total - self.n) if self.n else float("nan")

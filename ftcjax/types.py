@@ -10,10 +10,13 @@ from __future__ import annotations
 
 import dataclasses
 import numbers
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import jax
 import jax.numpy as jnp
+
+if TYPE_CHECKING:          # for the annotation only: the registry imports this module
+    from .controllers.registry import ControllerSpec
 
 __all__ = ["pytree", "static_field", "PlantState", "Log", "SimConfig", "tree_cast", "is_concrete"]
 
@@ -133,7 +136,7 @@ class SimConfig:
 
     dt: float = 5e-4
     duration: float = 20.0
-    controller: str = "proposed"
+    controller: ControllerSpec | str = "proposed"
     integrator: str = "rk4"
     log_every: int = 20
     com_model: str = "literal"

@@ -3,6 +3,7 @@ resume, SIGTERM and Ctrl-C, a truncated and a bit-flipped checkpoint, a concurre
 full disk, foreign folders and bad inputs refused before anything is written. Each ends in one
 line or in a resume whose result equals an uninterrupted run's, bit for bit on the same devices."""
 
+import gc
 import json
 import os
 import shutil
@@ -19,6 +20,7 @@ from conftest import lock_held_by_another_process
 import ftcjax
 from experiments import compare, monte_carlo
 from ftcjax import sweep
+from ftcjax.cli import Progress, Terminated, handle_sigterm, raise_if_interrupted
 from ftcjax.sampling import sample_scenarios
 from tuning import core
 from tuning.checkpoint import CheckpointError, read_checkpoint, read_settings, write_checkpoint, write_settings
@@ -426,3 +428,36 @@ def test_sweep_and_compare_resume_refuse_what_is_not_theirs(tmp_path, capsys):
             if "holds" in want:
                 assert f"not {own}" in line, line
     assert sorted(os.listdir(tmp_path / "mc")) == ["settings.json"]
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")   # the swallowed exception
+@pytest.mark.parametrize("sig, exc", [(signal.SIGINT, KeyboardInterrupt), (signal.SIGTERM, Terminated)])
+def test_an_interrupt_python_swallowed_is_raised_at_the_next_safe_point(sig, exc):
+    """Python drops an exception raised inside a garbage-collector callback ("Exception ignored
+    in ..."), as it did for a Ctrl-C that landed in XLA's gc callback while a comparison compiled:
+    the command then ran to the end. The commands' handlers record each signal, and the next safe
+    point (a progress update, a tuner step) raises it again; the restore puts the old handlers back."""
+    before = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    restore = handle_sigterm()
+    handler = signal.getsignal(sig)
+    fired = []
+
+    def in_gc(phase, info):
+        if phase == "start" and not fired:
+            fired.append(True)
+            handler(sig, None)                       # the exception it raises is swallowed here
+
+    gc.callbacks.append(in_gc)
+    try:
+        gc.collect()
+        assert fired
+        with pytest.raises(exc):
+            Progress(2, "x").update()
+        raise_if_interrupted()                       # raised once, then forgotten
+    finally:
+        gc.callbacks.remove(in_gc)
+        restore()
+        for s, h in before.items():
+            signal.signal(s, h)
+    assert signal.getsignal(signal.SIGTERM) is before[signal.SIGTERM]

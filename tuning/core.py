@@ -95,14 +95,21 @@ def stability_constraint(tuner: Tuner, base):
     c = tuner.active_constraint
     if c is None:
         return None
-    par = parametrization(tuner, base)
-    spec = tuner.spec
+    return functools.partial(_constraint_values, tuner.spec, c, base)
 
-    def values(theta):
-        g = par.to_gains(theta)
-        b = StabilityBounds.named(c.bounds, g) if c.bounds != "full_envelope" else None
-        return spec.constraint(g, b, c.state)
-    return values
+
+def _constraint_values(spec, constraint, base, theta):
+    g = Parametrization(base, spec.tunable).to_gains(theta)
+    b = StabilityBounds.named(constraint.bounds, g) if constraint.bounds != "full_envelope" else None
+    return spec.constraint(g, b, constraint.state)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1))
+def _smallest_constraint(spec, constraint, base, theta):
+    """min over the constraint's values at theta, for ``restore``'s first test: one program per
+    (controller, constraint) and process, whatever the base gains and the rest of the tuner (a
+    closure jitted afresh in each run traced and compiled it again every time)."""
+    return jnp.min(_constraint_values(spec, constraint, base, theta))
 
 
 def _bound(tuner, base):
@@ -291,7 +298,8 @@ def init(tuner: Tuner, gains0, batch, seed: int = 0) -> TuneState:
     bound = _bound(tuner, gains0)
     smallest = float("inf")
     if bound is not None:
-        theta, smallest, _ = restore(bound.values, theta, bound.floor)
+        cmin = functools.partial(_smallest_constraint, tuner.spec, tuner.active_constraint, gains0)
+        theta, smallest, _ = restore(bound.values, theta, bound.floor, cmin=cmin)
     theta, gains0 = _placed_like((jnp.asarray(theta), gains0), batch)
     loss = train_loss(tuner, gains0, theta, batch)
     return _init_state(tuner, gains0, theta, loss, jnp.asarray(seed, jnp.uint32), jnp.asarray(smallest, theta.dtype))

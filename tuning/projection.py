@@ -189,7 +189,7 @@ class RestoreError(ValueError):
 
 
 def restore(constraint: Callable, theta, floor: float = 0.01, iters: int = 400, step: float = 0.05,
-            projection_iters: int = 60):
+            projection_iters: int = 60, cmin: Optional[Callable] = None):
     """A feasible start near ``theta``: (theta', smallest constraint there, how: "unchanged",
     "projected" or "ascent"). Runs eagerly (it loops on the host).
 
@@ -200,9 +200,13 @@ def restore(constraint: Callable, theta, floor: float = 0.01, iters: int = 400, 
        ``iters``) of a soft minimum of the constraints until all are >= floor + 2 BUFFER, then 30
        bisections back toward ``theta`` along the segment to the least fraction that stays
        >= floor + 2 BUFFER.
+    ``cmin``: a compiled theta -> min(constraint(theta)) to use for the tests of steps 1 and 3
+    (default: ``constraint``'s minimum, jitted here), so that a caller that restores often can
+    compile it once (``tuning.init`` does).
     Raises RestoreError if none reaches the set."""
     theta = jnp.asarray(theta)
-    cmin = jax.jit(lambda x: jnp.min(constraint(x)))
+    if cmin is None:
+        cmin = jax.jit(lambda x: jnp.min(constraint(x)))
     c0 = float(cmin(theta))
     if c0 >= floor:
         return theta, c0, "unchanged"

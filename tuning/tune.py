@@ -59,6 +59,7 @@ from ftcjax.cli import (
     handle_sigterm,
     hold_folder,
     prepare_out,
+    raise_if_interrupted,
     refuse_other_run,
     scenario_help,
 )
@@ -308,6 +309,7 @@ class Run:
             self._progress(state, rec, history, step_times, val_times, per_step)
             if rec["step"] % s.ckpt_every == 0 or last:
                 self.save(state, history)
+            raise_if_interrupted()                 # a signal that landed where Python dropped it
         if self.progress:
             sys.stderr.write("\n")
         gains = core.gains_of(state)
