@@ -17,8 +17,6 @@ class PDGains(GainsJSON):
     def default(cls, dtype=None):
         return cls(*(jnp.asarray(v, dtype) for v in (2.0, 2.5, 60.0, 12.0)))
 
-    _defaults = default
-
     def validate(self, nb=0):
         return self
 

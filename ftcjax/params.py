@@ -246,8 +246,8 @@ class DisturbanceParams:
 
 
 class GainsJSON:
-    """Dict and JSON I/O for a gains pytree; the class supplies ``_defaults(dtype)`` (the values
-    a ``partial=True`` load fills in) and ``validate()``."""
+    """Dict and JSON I/O for a gains pytree; the class supplies the classmethod ``default(dtype)``
+    (its default gains, the values a ``partial=True`` load fills in) and ``validate()``."""
 
     def to_dict(self):
         """Plain-Python dict (lists and floats), for JSON."""
@@ -273,7 +273,7 @@ class GainsJSON:
         if missing and not partial:
             raise ValueError(f"{where}{cls.__name__} is missing {missing}; give every field, or load with "
                              "partial=True to take the missing ones from the defaults")
-        base = cls._defaults(dtype).to_dict() if missing else {}
+        base = cls.default(dtype).to_dict() if missing else {}
         base.update(d)
         try:
             return cls(**{k: as_float(base[k], dtype) for k in names}).validate()
@@ -357,7 +357,8 @@ class Gains(GainsJSON):
                    T_bar=f(1.0), xi_t0=f(0.01), xi_M0=f([0.01, 0.01, 0.01]))
 
     @classmethod
-    def _defaults(cls, dtype=None):
+    def default(cls, dtype=None):
+        """The default gains: the paper's (``paper``)."""
         return cls.paper(dtype)
 
     POSITIVE = ("K_P", "K_V", "K_q", "K_omega", "K_Vf", "K_gamma", "K_omegaf", "K_1d", "K_2d",

@@ -144,10 +144,6 @@ class _OneGain(GainsJSON):
     def default(cls, dtype=None):
         return cls(k=jnp.asarray(1.0, dtype))
 
-    @classmethod
-    def _defaults(cls, dtype=None):
-        return cls.default(dtype)
-
     def validate(self, nb=0):
         return self
 

@@ -54,10 +54,6 @@ class GainsIO(GainsJSON):
         check_finite_leaves(name, self)
         return self
 
-    @classmethod
-    def _defaults(cls, dtype=None):
-        return cls.default(dtype)
-
 
 # --------------------------------------------------------------------------------------------
 # Shaping.

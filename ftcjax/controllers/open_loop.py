@@ -28,10 +28,6 @@ class OpenLoopGains(GainsJSON):
     def default(cls, dtype=None):
         return cls(u=as_float([1.0, 0.0, 0.0, 0.0], dtype))
 
-    @classmethod
-    def _defaults(cls, dtype=None):
-        return cls.default(dtype)
-
     def validate(self, nb=0):
         if tuple(np.shape(self.u))[nb:] != (4,):
             raise ValueError(f"OpenLoopGains.u must have shape (4,), got {tuple(np.shape(self.u))}")
