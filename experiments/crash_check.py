@@ -31,7 +31,7 @@ import time
 import numpy as np
 
 import ftcjax
-from experiments.compare import DURATION
+from experiments.compare import DURATION, summarise
 from ftcjax import sweep
 from ftcjax.cli import add_precision_arg, file_system_errors, prepare_out, setup_precision, write_json
 from ftcjax.sampling import ScenarioRanges
@@ -81,13 +81,13 @@ def check_sets(sets, dtype):
     return loaded
 
 
-def check_family(res, n) -> dict:
-    """The crash count of one sweep, the mean RMSE of the flights that did not crash, the worst."""
-    crashed = np.asarray(res.metrics["diverged"], bool)
-    rmse = np.asarray(res.metrics["rmse"], float)
-    return dict(n=int(n), crashed=int(crashed.sum()), crashed_samples=[int(i) for i in np.flatnonzero(crashed)],
-                rmse_mean=float(rmse[~crashed].mean()) if (~crashed).any() else None,
-                worst_sample=int(res.worst(1)[0]))
+def check_family(res) -> dict:
+    """The crash count of one sweep and which samples crashed, the mean RMSE of the flights that
+    did not crash (``experiments.compare.summarise``) and the worst flight."""
+    s = summarise(res)
+    return dict(n=s["n"], crashed=s["n_diverged"],
+                crashed_samples=[int(i) for i in np.flatnonzero(res.metrics["diverged"])],
+                rmse_mean=s["rmse_mean"], worst_sample=int(res.worst(1)[0]))
 
 
 def run(sets, families, n_first, n_other, seed, dt, dtype, out_path=None, chunk=2048, progress=True, cfg_kw=None):
@@ -106,7 +106,7 @@ def run(sets, families, n_first, n_other, seed, dt, dtype, out_path=None, chunk=
             n = n_first if i == 0 else n_other
             cfg = ftcjax.SimConfig(dt=dt, duration=d, log_every=100, controller=ctrl, **(cfg_kw or {}))
             sw = sweep.run_sweep(cfg, gains, n, seed, bases[f], RANGES[r](), chunk=chunk)
-            row["families"][f] = check_family(sw, n)
+            row["families"][f] = check_family(sw)
         row["crashed"] = sum(v["crashed"] for v in row["families"].values())
         res["sets"].append(row)
         if progress:

@@ -53,6 +53,8 @@ from ftcjax.devices import device_summary, init_multihost
 from ftcjax.sampling import PARAM_NAMES, ScenarioRanges
 from ftcjax.sweep import SweepSpec
 
+KIND = "experiments.monte_carlo"          # what settings.json says this folder holds (ftcjax.cli.KINDS)
+
 
 def parse(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
@@ -95,7 +97,7 @@ def parse(argv=None):
     args = p.parse_args(argv)
     if args.resume:
         folder = args.resume
-        args = resumed_args(p, args, argv, "experiments.monte_carlo")   # its --plugin modules imported again
+        args = resumed_args(p, args, argv, KIND)   # its --plugin modules imported again
         args.out, args.resume = folder, True
     else:
         args.resume = False
@@ -208,7 +210,7 @@ def _run(p, args, names, writer):
     cfgs = {c: sim_config(p, args, controller=c) for c in names}
     settings = {k: v for k, v in vars(args).items() if k not in ("resume", "coordinator", "process_id", "overwrite")}
     if not args.resume and writer:
-        write_json(os.path.join(args.out, "settings.json"), dict(kind="experiments.monte_carlo", settings=settings))
+        write_json(os.path.join(args.out, "settings.json"), dict(kind=KIND, settings=settings))
     summary = {"complete": False, "settings": dict(settings, precision="float32" if args.float32 else "float64",
                                                    ranges=dataclasses.asdict(ranges), **device_summary()),
                "controllers": {}}

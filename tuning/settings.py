@@ -14,6 +14,7 @@ import math
 from typing import Optional
 
 import ftcjax
+from ftcjax.scenarios import SCENARIO_NAMES as SCENARIOS
 from ftcjax.scenarios import read_waypoints
 from ftcjax.stability import BOUND_SETS, STATES
 
@@ -22,8 +23,6 @@ from .estimators import Antithetic, PerSample
 from .objective import Objective
 
 __all__ = ["TuneSettings", "RESUMABLE", "SCENARIOS"]
-
-from ftcjax.scenarios import SCENARIO_NAMES as SCENARIOS  # noqa: E402
 
 # Settings that may differ when a run is resumed (they change the budget and the reporting, not
 # the optimisation already done); every other setting must be the saved one.
