@@ -168,6 +168,7 @@ def profile_table(profiles) -> str:
 
 
 QUICK_TUNE_TARGETS = {"cold": 90.0, "warm": 40.0}    # s: the README's quick tune, cold / warm compilation cache
+QUICK_TUNE_FIRST_STEP_SPEEDUP = 5.0     # a second identical run reaches its first step this many times sooner
 
 
 def targets_table(profiles, quick_tune=None) -> str:
@@ -175,12 +176,19 @@ def targets_table(profiles, quick_tune=None) -> str:
     with ``quick_tune`` ({"cold_s", "warm_s"}, the README's quick tune timed end to end) its two
     targets as well."""
     rows = ["| target | measured | verdict |", "|---|---|---|"]
-    items = list(targets(profiles).items())
+    items = [(name, v, "s") for name, v in targets(profiles).items()]
     if quick_tune:
-        items += [(f"README quick tune, {c} compilation cache (s) <= {lim:g}", quick_tune.get(f"{c}_s"))
+        items += [(f"README quick tune, {c} compilation cache (s) <= {lim:g}", quick_tune.get(f"{c}_s"), "s")
                   for c, lim in QUICK_TUNE_TARGETS.items()]
-    for name, v in items:
-        limit = float(name.rsplit("<=", 1)[1])
-        verdict = "not measured" if v is None else ("met" if v <= limit else "missed")
-        rows.append(f"| {name} | {'-' if v is None else f'{v:.1f} s'} | {verdict} |")
+        items.append((f"README quick tune, first step, cold / warm (x) >= {QUICK_TUNE_FIRST_STEP_SPEEDUP:g}",
+                      quick_tune.get("first_step_speedup"), "x"))
+    for name, v, unit in items:
+        if "<=" in name:
+            limit = float(name.rsplit("<=", 1)[1])
+            ok = v is not None and v <= limit
+        else:
+            limit = float(name.rsplit(">=", 1)[1])
+            ok = v is not None and v >= limit
+        verdict = "not measured" if v is None else ("met" if ok else "missed")
+        rows.append(f"| {name} | {'-' if v is None else f'{v:.1f} {unit}'} | {verdict} |")
     return "\n".join(rows)

@@ -11,6 +11,7 @@ import numpy as np
 from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from . import trace_cache
 from .closed_loop import rollout_impl
 from .memory import check_log_memory
 from .scenarios import Scenario, batch_size
@@ -51,7 +52,14 @@ def _batch_local(cfg, gains, scenarios, gains_batched, micro_batch, engine=DEFAU
     return jax.tree_util.tree_map(lambda x: x.reshape((B,) + x.shape[2:]), out)
 
 
-@functools.partial(jax.jit, static_argnums=(0, 3, 4, 5, 6))
+def _mesh_token(cfg, gains_batched, micro_batch, mesh, engine=DEFAULT_ENGINE):
+    """The static arguments with the mesh as what the program reads of it (a mesh holds devices,
+    which do not pickle): its axis names and device ids."""
+    m = None if mesh is None else (tuple(mesh.axis_names), tuple(int(d.id) for d in mesh.devices.flat))
+    return cfg, gains_batched, micro_batch, m, engine
+
+
+@functools.partial(trace_cache.program, static_argnums=(0, 3, 4, 5, 6), key=_mesh_token)
 def _rollout_batch_jit(cfg, gains, scenarios, gains_batched, micro_batch, mesh, engine=DEFAULT_ENGINE):
     local = functools.partial(_batch_local, cfg, gains_batched=gains_batched, micro_batch=micro_batch,
                               engine=engine)

@@ -21,6 +21,10 @@ run goes on. Clear it with ``python -m ftcjax.compile_cache --clear`` (or delete
 
 The cache changes no result: an entry is the executable XLA compiled for that exact program.
 Call ``enable`` before the first compilation of the process: JAX opens its cache once.
+
+The same folder's ``traced/`` subfolder keeps the traced programs of the rollout, the tuner's
+gradient, training rollout and projection (``ftcjax.trace_cache``), so that a warm run skips
+JAX's tracing as well; ``FTCJAX_NO_TRACE_CACHE=1`` turns that part off alone.
 """
 
 from __future__ import annotations
@@ -33,8 +37,8 @@ import warnings
 
 import jax
 
-__all__ = ["ENV_DIR", "ENV_OFF", "MIN_COMPILE_SECS", "default_dir", "configured_dir", "enable", "disabled_by_env",
-           "size_bytes", "clear", "main"]
+__all__ = ["ENV_DIR", "ENV_OFF", "MIN_COMPILE_SECS", "default_dir", "configured_dir", "enable", "active_dir",
+           "disabled_by_env", "size_bytes", "clear", "main"]
 
 ENV_DIR = "FTCJAX_CACHE_DIR"
 ENV_OFF = "FTCJAX_NO_CACHE"
@@ -121,6 +125,11 @@ def enable(path: str | None = None) -> str | None:
     return path
 
 
+def active_dir() -> str | None:
+    """The folder ``enable`` opened in this process (None before, or when the cache is off)."""
+    return _state["dir"]
+
+
 def size_bytes(path: str | None = None) -> int:
     """Bytes held by the cache folder (0 if absent)."""
     path = path or configured_dir() or default_dir()
@@ -154,7 +163,10 @@ def main(argv=None):
         print(f"cleared {clear(path)}")
         return
     n = sum(len(f) for _, _, f in os.walk(path)) if os.path.isdir(path) else 0
-    print(f"{path}: {n} entries, {size_bytes(path) / 2 ** 20:.1f} MiB (clear: python -m ftcjax.compile_cache --clear)")
+    traced = os.path.join(path, "traced")
+    k = len(os.listdir(traced)) if os.path.isdir(traced) else 0
+    print(f"{path}: {n} entries ({k} of them traced programs, in traced/), {size_bytes(path) / 2 ** 20:.1f} MiB "
+          "(clear: python -m ftcjax.compile_cache --clear)")
 
 
 if __name__ == "__main__":

@@ -23,8 +23,12 @@ import jax  # noqa: E402
 import numpy as np
 import pytest
 
+from ftcjax import compile_cache
+
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
+# The same folder keeps traced programs too (ftcjax.trace_cache), for this process and the others.
+compile_cache.enable()
 
 
 def run_on_two_devices(script: str) -> dict:

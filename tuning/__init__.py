@@ -15,6 +15,8 @@ The pieces: ``Objective`` (mean or CVaR, crashes counted: ``tuning.objective``),
 command line (``python -m tuning.tune``) is a host loop over the same pieces.
 """
 
+from ftcjax import trace_cache as _trace_cache
+
 from .core import (
     TRAIN_SIM,
     Constraint,
@@ -46,6 +48,8 @@ from .objective import (
 )
 from .parametrize import Parametrization
 from .projection import ProjectedState, RestoreError, project, projected, restore
+
+_trace_cache.trust("tuning")       # its programs are kept between runs (ftcjax.trace_cache)
 
 __all__ = [
     "TRAIN_SIM",

@@ -44,6 +44,7 @@ import jax.numpy as jnp
 from jax.sharding import NamedSharding, PartitionSpec
 
 import ftcjax
+from ftcjax import trace_cache
 from ftcjax.soa import soa_vmap
 from ftcjax.stability import StabilityBounds
 from ftcjax.types import pytree, static_field
@@ -104,7 +105,7 @@ def _constraint_values(spec, constraint, base, theta):
     return spec.constraint(g, b, constraint.state)
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1))
+@functools.partial(trace_cache.program, static_argnums=(0, 1))
 def _smallest_constraint(spec, constraint, base, theta):
     """min over the constraint's values at theta, for ``restore``'s first test: one program per
     (controller, constraint) and process, whatever the base gains and the rest of the tuner (a
@@ -235,7 +236,11 @@ class StepInfo(NamedTuple):
     scale: jax.Array
 
 
-@functools.partial(jax.jit, static_argnums=0)
+def _programs_tuner(tuner):
+    return (tuner.for_programs(),)
+
+
+@functools.partial(trace_cache.program, static_argnums=0, canonical=_programs_tuner)
 def train_loss(tuner: Tuner, base, theta, batch):
     """The training loss at theta on ``batch``: one forward batch rollout of the training
     controller (its per-sample costs aggregated by the objective). One compiled program serves
@@ -317,7 +322,7 @@ def state_template(tuner: Tuner, gains0, batch):
 
 # -- one step, as a host loop over compiled pieces (module docstring)
 
-@functools.partial(jax.jit, static_argnums=0)
+@functools.partial(trace_cache.program, static_argnums=0, canonical=_programs_tuner)
 def _estimate(tuner: Tuner, base, theta, key, batch):
     """The estimator's (loss, gradient) at theta, and the next PRNG key."""
     key, sub = jax.random.split(key)
@@ -337,7 +342,7 @@ def _inner_update(tuner: Tuner, state: TuneState, est: Estimate):
     return grad, u, inner_new, state.theta + u
 
 
-@functools.partial(jax.jit, static_argnums=0)
+@functools.partial(trace_cache.program, static_argnums=0, canonical=_programs_tuner)
 def _project_point(tuner: Tuner, base, x):
     """``projection.project`` of x onto {constraint >= floor}: one compiled program for the
     proposal and every descent trial. (point, constraint values there, updates used)."""

@@ -71,6 +71,14 @@ def adam(lr: float = 0.08, clip: float = 1.0) -> optax.GradientTransformation:
     return optax.chain(optax.clip_by_global_norm(clip), optax.adam(lr))
 
 
+def _unread(*_a, **_k):
+    raise TypeError("the rollout, gradient and projection programs must not read the tuner's optimizer")
+
+
+# The optimizer of ``Tuner.for_programs``: a stand-in that refuses to be used.
+UNREAD_OPTIMIZER = optax.GradientTransformation(_unread, _unread)
+
+
 @dataclasses.dataclass(frozen=True)
 class Tuner:
     """Everything one tuning step depends on (static under jit; see the module docstring).
@@ -142,3 +150,15 @@ class Tuner:
 
     def replace(self, **changes):
         return dataclasses.replace(self, **changes)
+
+    def for_programs(self) -> "Tuner":
+        """The tuner as the gradient, the training rollout and the projection read it: the same,
+        with the optimizer and the descent check (which those programs never read) at fixed
+        stand-ins. Tuners that differ only there share those compiled programs, in one process and,
+        through ``ftcjax.trace_cache``, between runs."""
+        return _for_programs(self)
+
+
+@functools.lru_cache(maxsize=256)
+def _for_programs(tuner: Tuner) -> Tuner:
+    return tuner.replace(optimizer=UNREAD_OPTIMIZER, descent=Descent())

@@ -1,0 +1,192 @@
+"""Traced programs kept between runs (ftcjax.trace_cache): a second process runs the program the
+first traced without tracing it, bitwise the same as plain jit; a changed source, an untrusted
+or unpicklable static argument, a traced call and a damaged or unwritable folder each do the
+safe thing.
+
+Each check runs in fresh processes (a process traces each program once and keeps it in memory),
+on a package written for the test, so that its source can be changed."""
+
+import json
+import os
+import subprocess
+import sys
+
+import optax
+import pytest
+
+import tuning
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+PKG = '''
+import jax.numpy as jnp
+TRACES = []
+
+def f(cfg, x, y):
+    TRACES.append(1)                       # runs only while JAX traces f
+    for _ in range(dict(cfg)["n"]):
+        x = jnp.sin(x) * 1.0001 + y
+    return dict(out=x, s=jnp.sum(x))
+'''
+
+# argv: mode. Prints one JSON line: the results (as lists), how often f was traced, the entries.
+SCRIPT = r'''
+import functools, json, os, sys
+import jax, jax.numpy as jnp, numpy as np
+from ftcjax import compile_cache, trace_cache
+import tmppkg
+mode = sys.argv[1]
+compile_cache.enable()
+if mode != "untrusted":
+    trace_cache.trust("tmppkg")
+prog = trace_cache.program(tmppkg.f, static_argnums=0)
+x, y = jnp.linspace(0.0, 1.0, 5), jnp.float32(0.25)
+cfg = (("n", 40),)
+if mode == "closure":
+    k = 3
+    cfg = (("n", 40), ("g", lambda: k))      # a lambda: cannot be pickled by reference
+out = prog(cfg, x, y)
+traces = len(tmppkg.TRACES)                              # by the kept program's call alone
+inner = jax.jit(lambda a: prog(cfg, a, y)["s"])(x)     # traced arguments: plain jit inside
+plain = jax.jit(tmppkg.f, static_argnums=0)(cfg, x, y)
+folder = trace_cache.folder()
+entries = sorted(os.listdir(folder)) if folder and os.path.isdir(folder) else []
+print(json.dumps(dict(out=np.asarray(out["out"]).tolist(), s=float(out["s"]), inner=float(inner),
+                      same_as_jit=bool(np.array_equal(out["out"], plain["out"])), traces=traces,
+                      entries=entries, folder=folder)))
+'''
+
+
+def _run(tmp_path, mode="plain", **env_extra):
+    env = {k: v for k, v in os.environ.items() if k not in ("JAX_COMPILATION_CACHE_DIR", "FTCJAX_CACHE_DIR",
+                                                            "FTCJAX_NO_CACHE")}
+    env.update(FTCJAX_CACHE_DIR=str(tmp_path / "cache"), PYTHONPATH=f"{tmp_path / 'src'}{os.pathsep}{ROOT}",
+               XLA_FLAGS="--xla_force_host_platform_device_count=1")
+    env.update(env_extra)
+    out = subprocess.run([sys.executable, "-c", SCRIPT, mode], env=env, cwd=ROOT, capture_output=True, text=True,
+                         timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
+    return json.loads(out.stdout.strip().splitlines()[-1]), out.stderr
+
+
+def _package(tmp_path, source=PKG):
+    d = tmp_path / "src" / "tmppkg"
+    d.mkdir(parents=True, exist_ok=True)
+    (d / "__init__.py").write_text(source)
+
+
+def test_a_second_process_runs_the_kept_program_without_tracing_and_bitwise_as_jit(tmp_path):
+    _package(tmp_path)
+    a, err_a = _run(tmp_path)
+    assert a["traces"] == 1 and len(a["entries"]) == 1 and a["entries"][0].startswith("f-")
+    assert a["same_as_jit"] and a["inner"] == a["s"]
+    assert oct(os.stat(a["folder"]).st_mode & 0o777) == "0o700"
+    b, err_b = _run(tmp_path)
+    assert b["traces"] == 0, "the kept program was traced again"
+    assert b["out"] == a["out"] and b["s"] == a["s"] and b["same_as_jit"] and b["entries"] == a["entries"]
+    assert "ftcjax:" not in err_a + err_b
+    off, _ = _run(tmp_path, FTCJAX_NO_CACHE="1")                           # off: plain jit, same numbers
+    assert off["folder"] is None and off["traces"] == 1 and off["out"] == a["out"]
+
+
+def test_a_changed_source_is_a_new_program(tmp_path):
+    _package(tmp_path)
+    a, _ = _run(tmp_path)
+    _package(tmp_path, PKG.replace("1.0001", "1.0002"))
+    b, _ = _run(tmp_path)
+    assert b["traces"] == 1 and len(b["entries"]) == 2 and b["out"] != a["out"]
+
+
+@pytest.mark.parametrize("mode", ["untrusted", "closure"])
+def test_what_the_key_cannot_cover_runs_as_plain_jit_and_keeps_nothing(tmp_path, mode):
+    """A static argument from a module outside the trusted packages, or holding a lambda, cannot
+    be keyed by its source: the call runs as plain jit (its results those of jit) and no entry is
+    written."""
+    _package(tmp_path)
+    a, err = _run(tmp_path, mode)
+    assert a["entries"] == [] and a["same_as_jit"] and a["inner"] == a["s"]
+    assert "ftcjax:" not in err
+
+
+def test_a_damaged_entry_or_an_unusable_folder_costs_one_line(tmp_path):
+    _package(tmp_path)
+    a, _ = _run(tmp_path)
+    entry = os.path.join(a["folder"], a["entries"][0])
+    with open(entry, "r+b") as fh:
+        fh.truncate(os.path.getsize(entry) // 2)
+    b, err = _run(tmp_path)
+    lines = [l for l in err.splitlines() if l.startswith("ftcjax:")]
+    assert len(lines) == 1 and "could not be read" in lines[0] and "tracing it again" in lines[0], err[-2000:]
+    assert b["out"] == a["out"] and b["traces"] == 1
+    c, err = _run(tmp_path)                                 # rewritten whole by the run that re-traced it
+    assert c["traces"] == 0 and "ftcjax:" not in err
+    blocked = tmp_path / "blocked"
+    (blocked / "cache").mkdir(parents=True)
+    (blocked / "cache" / "traced").write_text("a file where the folder goes")
+    _package(blocked)
+    d, err = _run(blocked)
+    lines = [l for l in err.splitlines() if l.startswith("ftcjax:")]
+    assert len(lines) == 1 and "cannot be kept" in lines[0] and d["out"] == a["out"], err[-2000:]
+
+
+def test_tuners_that_differ_only_in_optimizer_or_descent_share_their_programs():
+    """The gradient, training rollout and projection programs are keyed by ``Tuner.for_programs``:
+    the optimizer and descent check replaced by stand-ins, which those programs must not read."""
+    a = tuning.Tuner(optimizer=tuning.adam(0.05))
+    b = tuning.Tuner(optimizer=optax.sgd(0.1), descent=tuning.Descent(steps=2))
+    assert a != b and a.for_programs() == b.for_programs() and hash(a.for_programs()) == hash(b.for_programs())
+    assert a.for_programs() != tuning.Tuner(sim=a.sim.replace(duration=1.0)).for_programs()
+    with pytest.raises(TypeError, match="must not read the tuner's optimizer"):
+        a.for_programs().optimizer.init(None)
+
+
+# The keys of a tuning run's kept programs, computed without tracing anything.
+TUNER_KEYS = r'''
+import json, sys
+import jax, jax.numpy as jnp
+import ftcjax
+from ftcjax import batching, compile_cache, trace_cache, validation
+from tuning import core
+from tuning.settings import TuneSettings
+compile_cache.enable()
+s = TuneSettings(samples=2, val_samples=2, duration=0.5, dt=2.5e-3, val_dt=2.5e-3, log_every=10)
+t = s.tuner()
+spec = ftcjax.get_controller(s.controller)
+g0 = spec.default_gains(jnp.float64)
+train, _ = ftcjax.sampling.sample_scenarios(0, 2, ftcjax.Scenario.from_spec("case2", jnp.float64))
+theta = jnp.asarray(core.parametrization(t, g0).to_theta(g0))
+key = jax.random.PRNGKey(0)
+def disk_key(prog, *args):
+    statics, dyn = prog._split(args)
+    if prog.canonical is not None:
+        statics = prog.canonical(*statics)
+    leaves, tdef = jax.tree_util.tree_flatten(dyn)
+    return prog.disk_key(statics, tdef, tuple(trace_cache._leaf_sig(x) for x in leaves))
+cfg = validation.resolved(ftcjax.SimConfig(dt=2.5e-3, duration=0.5, log_every=10, controller=s.controller))
+keys = dict(estimate=disk_key(core._estimate, t, g0, theta, key, train),
+            train_loss=disk_key(core.train_loss, t, g0, theta, train),
+            other_lr=disk_key(core._estimate, s.replace(lr=0.5).tuner(), g0, theta, key, train),
+            project=disk_key(core._project_point, t, g0, theta),
+            smallest=disk_key(core._smallest_constraint, t.spec, t.active_constraint, g0, theta),
+            validation=disk_key(batching._rollout_batch_jit, cfg, g0, train, False, 64, None, "fused"))
+print(json.dumps(keys))
+'''
+
+
+def test_a_tuning_runs_programs_have_keys_that_do_not_depend_on_the_process():
+    """Every program a tuning run keeps has a key (none is uncacheable), the same in two
+    processes with different string hashing (PYTHONHASHSEED): so a second run finds what the
+    first kept. A learning rate (the optimizer, which these programs do not read) changes no key.
+    (That the run then equals an uncached one bit for bit: tests/test_durability.py's resumed
+    runs, whose four processes share the kept programs.)"""
+    outs = []
+    for seed in ("1", "2"):
+        env = dict(os.environ, PYTHONHASHSEED=seed, XLA_FLAGS="--xla_force_host_platform_device_count=1")
+        env.pop("FTCJAX_NO_CACHE", None)
+        r = subprocess.run([sys.executable, "-c", TUNER_KEYS], env=env, cwd=ROOT, capture_output=True, text=True,
+                           timeout=300)
+        assert r.returncode == 0, r.stderr[-3000:]
+        outs.append(json.loads(r.stdout.strip().splitlines()[-1]))
+    assert outs[0] == outs[1]
+    keys = outs[0]
+    assert keys["other_lr"] == keys["estimate"] and len(set(keys.values())) == len(keys) - 1
