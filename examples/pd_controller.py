@@ -37,7 +37,7 @@ def pd_step(cfg, g, info, state, x, ref, t):
 
 
 ftcjax.register_controller(ftcjax.ControllerSpec(
-    "pd_example", pd_init, pd_step, PDGains, default_gains=PDGains.default, tunable=("kp", "kd", "katt", "krate")))
+    "pd_example", pd_init, pd_step, PDGains, tunable=("kp", "kd", "katt", "krate")))
 
 if __name__ == "__main__":
     cfg = ftcjax.SimConfig(dt=1e-3, duration=10.0, controller="pd_example")

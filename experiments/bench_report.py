@@ -1,5 +1,6 @@
-"""The benchmark's outputs from a ``bench.json`` dict: the throughput figure, the tables printed
-by ``python -m experiments.benchmark`` and the user guide's table (``table``, docs/guide/benchmark.md)."""
+"""The benchmark's outputs from a ``bench.json`` dict: the derived ratios and targets
+(``derive``), the throughput figure, the tables printed by ``python -m experiments.benchmark``
+and the user guide's table (``table``, docs/guide/benchmark.md)."""
 
 from __future__ import annotations
 
@@ -43,6 +44,34 @@ def _fmt(v, spec):
     return "n/a" if v is None or v != v else format(v, spec)
 
 
+def _kernel_rows(res, d, census):
+    """The table's rows of the fusion census: kernels and bytes per step, fused against vmap,
+    the gradient's loops."""
+    return [
+        (
+            "kernels per step / bytes materialised per sample-step (forward loop)",
+            f"{census['kernels_per_step']} / {census['bytes_materialised_per_sample_step']:.0f} B",
+            "",
+        ),
+        (
+            "kernels per step, forward loop, groups of 64: fused / vmap engine",
+            f"{res['fusion_census']['64']['kernels_per_step']} / "
+            f"{res['fusion_census']['vmap']['64']['kernels_per_step']}",
+            "<= 40",
+        )
+        if "vmap" in res["fusion_census"]
+        else None,
+        (
+            "kernels per step, the gradient's loops (forward, recomputation, reverse)",
+            " + ".join(str(x["kernels_per_step"]) for x in res["fusion_census"]["gradient_loops"])
+            + f" = {d['gradient_kernels_over_forward']:.1f}x the forward loop's",
+            "<= 4x",
+        )
+        if "gradient_loops" in res["fusion_census"]
+        else None,
+    ]
+
+
 def table(res) -> str:
     """The benchmark table of docs/guide/benchmark.md (markdown) from a ``bench.json`` dict."""
     d, f, s = res["derived"], res["forward"], res["settings"]
@@ -77,27 +106,7 @@ def table(res) -> str:
         )
         if "tuning_step" in res
         else None,
-        (
-            "kernels per step / bytes materialised per sample-step (forward loop)",
-            f"{census['kernels_per_step']} / {census['bytes_materialised_per_sample_step']:.0f} B",
-            "",
-        ),
-        (
-            "kernels per step, forward loop, groups of 64: fused / vmap engine",
-            f"{res['fusion_census']['64']['kernels_per_step']} / "
-            f"{res['fusion_census']['vmap']['64']['kernels_per_step']}",
-            "<= 40",
-        )
-        if "vmap" in res["fusion_census"]
-        else None,
-        (
-            "kernels per step, the gradient's loops (forward, recomputation, reverse)",
-            " + ".join(str(x["kernels_per_step"]) for x in res["fusion_census"]["gradient_loops"])
-            + f" = {d['gradient_kernels_over_forward']:.1f}x the forward loop's",
-            "<= 4x",
-        )
-        if "gradient_loops" in res["fusion_census"]
-        else None,
+        *_kernel_rows(res, d, census),
         (
             "forward, fused / vmap engine (same process), B = 64 / 1024 / 4096",
             " / ".join(_fmt(d.get(f"fused_over_vmap_engine_B{B}"), ".2f") + "x" for B in (64, 1024, 4096)),
@@ -169,3 +178,51 @@ def report(res, args):
     )
     for k, v in res["targets"].items():
         print(f"  {k}: {v}")
+
+
+def derive(args, res):
+    """Ratios and the targets' figures from the timings."""
+    alld = res["forward"][str(args.devices)]
+    by_b = {r["B"]: r for r in alld}
+    np_by_b = {r["B"]: r for r in res["numpy"]}
+    f = res["flops"]
+    best = max(r["sample_steps_per_s"] for r in alld)
+    res["derived"] = {
+        "speedup_vs_numpy_B64": by_b.get(64, {}).get("sample_steps_per_s", float("nan"))
+        / np_by_b[64]["sample_steps_per_s"],
+        "speedup_vs_numpy_B4096": by_b.get(4096, {}).get("sample_steps_per_s", float("nan"))
+        / np_by_b[4096]["sample_steps_per_s"],
+        "first_compile_s_B1024": next((r["compile_s"] for r in res["forward"]["1"] if r["B"] == 1024), None),
+        "grad_over_forward_B1024_all_devices": res["grad"][str(args.devices)]["sample_steps_per_s"]
+        / by_b.get(1024, {}).get("sample_steps_per_s", float("nan")),
+        "achieved_flops_per_s": best * f["flops_per_sample_step"],
+        "fraction_of_matmul_peak": best * f["flops_per_sample_step"] / (f["matmul_flops_per_s"] * args.devices),
+    }
+    d = res["derived"]
+    for B in args.engine_batches:
+        r = by_b.get(B, {})
+        if "vmap_engine" in r:
+            d[f"fused_over_vmap_engine_B{B}"] = r["sample_steps_per_s"] / r["vmap_engine"]["sample_steps_per_s"]
+    if "previous" in res:
+        prev = {r["B"]: r for r in res["previous"]["forward"]}
+        for B in (64, 1024, 4096):
+            if B in prev and B in by_b:
+                d[f"forward_over_previous_engine_B{B}"] = by_b[B]["sample_steps_per_s"] / prev[B]["sample_steps_per_s"]
+        d["grad_over_previous_engine_grad"] = (res["grad"][str(args.devices)]["sample_steps_per_s"]
+                                               / res["previous"]["grad"]["sample_steps_per_s"])
+    c = res["fusion_census"]
+    fwd_k = c["64"]["kernels_per_step"]
+    grad_k = sum(x["kernels_per_step"] for x in c.get("gradient_loops", []))
+    d["kernels_forward_loop_mb64"] = fwd_k
+    d["kernels_gradient_loops_mb64"] = grad_k
+    d["gradient_kernels_over_forward"] = grad_k / fwd_k
+    res["targets"] = {
+        "forward_B4096_all_devices >= 6.5e6": by_b.get(4096, {}).get("sample_steps_per_s"),
+        "numpy_speedup_B4096 >= 10": res["derived"]["speedup_vs_numpy_B4096"],
+        "numpy_speedup_B64 >= 50": res["derived"]["speedup_vs_numpy_B64"],
+        "grad / forward at B1024 >= 0.25": res["derived"]["grad_over_forward_B1024_all_devices"],
+        "grad_memory_GiB <= 3.73 (4 GB)": res.get("grad_memory", {}).get("peak_rss_GiB"),
+        "first_compile_s <= 10": res["derived"]["first_compile_s_B1024"],
+        "kernels per step, forward loop <= 40": fwd_k,
+        "kernels per step, all gradient loops <= 4x the forward's": d["gradient_kernels_over_forward"],
+    }

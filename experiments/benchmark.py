@@ -39,8 +39,8 @@ import jax.numpy as jnp
 import numpy as np
 
 import ftcjax
-from experiments import bench_tuning, peer_crazyflow
-from experiments.bench_report import plot, report, table  # noqa: F401  (table: the user guide's, re-exported)
+from experiments import bench_sweep, bench_tuning, peer_crazyflow
+from experiments.bench_report import derive, plot, report, table  # noqa: F401  (table: the user guide's, re-exported)
 from experiments.fusion_census import census, forward_hlo, gradient_hlo, loops
 from experiments.reference_numpy import NumpyClosedLoop, x0_from_ftcjax
 from ftcjax.cli import add_precision_arg, micro_batch_arg, write_json
@@ -272,6 +272,11 @@ def parse(argv=None):
     p.add_argument("--no-tune-warm", dest="tune_warm", action="store_false",
                    help="skip the warm-cache rerun of the first tuner profile")
     p.add_argument("--tuning-only", action="store_true", help="only the tuner profiles (with --tuning)")
+    p.add_argument("--sweep", action="store_true",
+                   help="also time a Monte Carlo sweep against the forward pass in one process (bench_sweep)")
+    p.add_argument("--sweep-only", action="store_true", help="only the sweep timing (with --sweep)")
+    p.add_argument("--sweep-samples", type=int, default=bench_sweep.SWEEP_SAMPLES)
+    p.add_argument("--sweep-steps", type=int, default=bench_sweep.SWEEP_STEPS)
     p.add_argument("--peer", choices=["crazyflow"], default=None,
                    help="also time a peer simulator's closest closed loop, interleaved with ftcjax's forward pass")
     p.add_argument("--peer-python", default=sys.executable,
@@ -288,6 +293,11 @@ def parse(argv=None):
         p.error("--peer-only needs --peer")
     if args.tuning_only and not args.tuning:
         p.error("--tuning-only needs --tuning")
+    if args.sweep_only and not args.sweep:
+        p.error("--sweep-only needs --sweep")
+    for name in ("sweep_samples", "sweep_steps"):
+        if getattr(args, name) < 1:
+            p.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     bad = [q for q in str(args.tune_precisions).split(",") if q not in ("float32", "float64")]
     if bad or not str(args.tune_precisions).strip(","):
         p.error(f"--tune-precisions must list float32 and/or float64, got {args.tune_precisions!r}")
@@ -334,77 +344,34 @@ def measure_tuning(args, res):
                           "what": "tuning.step (experiments.bench_tuning, float64, cold cache)"}
 
 
-def derive(args, res):
-    """Ratios and the targets' figures from the timings."""
-    alld = res["forward"][str(args.devices)]
-    by_b = {r["B"]: r for r in alld}
-    np_by_b = {r["B"]: r for r in res["numpy"]}
-    f = res["flops"]
-    best = max(r["sample_steps_per_s"] for r in alld)
-    res["derived"] = {
-        "speedup_vs_numpy_B64": by_b.get(64, {}).get("sample_steps_per_s", float("nan"))
-        / np_by_b[64]["sample_steps_per_s"],
-        "speedup_vs_numpy_B4096": by_b.get(4096, {}).get("sample_steps_per_s", float("nan"))
-        / np_by_b[4096]["sample_steps_per_s"],
-        "first_compile_s_B1024": next((r["compile_s"] for r in res["forward"]["1"] if r["B"] == 1024), None),
-        "grad_over_forward_B1024_all_devices": res["grad"][str(args.devices)]["sample_steps_per_s"]
-        / by_b.get(1024, {}).get("sample_steps_per_s", float("nan")),
-        "achieved_flops_per_s": best * f["flops_per_sample_step"],
-        "fraction_of_matmul_peak": best * f["flops_per_sample_step"] / (f["matmul_flops_per_s"] * args.devices),
-    }
-    d = res["derived"]
-    for B in args.engine_batches:
-        r = by_b.get(B, {})
-        if "vmap_engine" in r:
-            d[f"fused_over_vmap_engine_B{B}"] = r["sample_steps_per_s"] / r["vmap_engine"]["sample_steps_per_s"]
-    if "previous" in res:
-        prev = {r["B"]: r for r in res["previous"]["forward"]}
-        for B in (64, 1024, 4096):
-            if B in prev and B in by_b:
-                d[f"forward_over_previous_engine_B{B}"] = by_b[B]["sample_steps_per_s"] / prev[B]["sample_steps_per_s"]
-        d["grad_over_previous_engine_grad"] = (res["grad"][str(args.devices)]["sample_steps_per_s"]
-                                               / res["previous"]["grad"]["sample_steps_per_s"])
-    c = res["fusion_census"]
-    fwd_k = c["64"]["kernels_per_step"]
-    grad_k = sum(x["kernels_per_step"] for x in c.get("gradient_loops", []))
-    d["kernels_forward_loop_mb64"] = fwd_k
-    d["kernels_gradient_loops_mb64"] = grad_k
-    d["gradient_kernels_over_forward"] = grad_k / fwd_k
-    res["targets"] = {
-        "forward_B4096_all_devices >= 6.5e6": by_b.get(4096, {}).get("sample_steps_per_s"),
-        "numpy_speedup_B4096 >= 10": res["derived"]["speedup_vs_numpy_B4096"],
-        "numpy_speedup_B64 >= 50": res["derived"]["speedup_vs_numpy_B64"],
-        "grad / forward at B1024 >= 0.25": res["derived"]["grad_over_forward_B1024_all_devices"],
-        "grad_memory_GiB <= 3.73 (4 GB)": res.get("grad_memory", {}).get("peak_rss_GiB"),
-        "first_compile_s <= 10": res["derived"]["first_compile_s_B1024"],
-        "kernels per step, forward loop <= 40": fwd_k,
-        "kernels per step, all gradient loops <= 4x the forward's": d["gradient_kernels_over_forward"],
-    }
-
-
 def main(argv=None):
     args = parse(argv)
     if args.worker:
         {"forward": worker_forward, "grad": worker_grad, "flops": worker_flops, "numpy": worker_numpy,
-         "census": worker_census, "tuning": bench_tuning.worker_tuning}[args.worker](args)
+         "census": worker_census, "tuning": bench_tuning.worker_tuning,
+         "sweep": bench_sweep.worker_sweep}[args.worker](args)
         return
     os.makedirs(args.out, exist_ok=True)
     t0 = time.time()
     res = {"settings": {"dtype": "float64" if args.float64 else "float32", "dt": 1e-3, "controller": "proposed",
                         "scenario": "case2 (wind, drag, CoM), RK4, motor lag", "micro_batch": args.micro_batch,
                         "cores": os.cpu_count(), "budget": args.budget, "repeats": args.repeats}}
-    if not args.peer_only and not args.tuning_only:
+    only = args.peer_only or args.tuning_only or args.sweep_only
+    if not only:
         measure(args, res)
         derive(args, res)
-    if args.tuning:
+    if args.tuning and not (args.peer_only or args.sweep_only):
         measure_tuning(args, res)
+    if args.sweep and not (args.peer_only or args.tuning_only):
+        sys.stderr.write("a Monte Carlo sweep against the forward pass, one process...\n")
+        res["sweep"] = bench_sweep.measure(args, _spawn)
     if args.peer:
         sys.stderr.write(f"peer {args.peer}, interleaved with ftcjax's forward pass...\n")
         peer_crazyflow.measure(args, res, lambda B: _spawn("forward", args.devices, args, [
             "--batches", str(B), "--baseline-micro-batch", "0"])[0], _steps_for)
     res["settings"]["wall_time_s"] = round(time.time() - t0, 1)
     write_json(os.path.join(args.out, "bench.json"), res)
-    full = not (args.peer_only or args.tuning_only)
+    full = not only
     try:
         if full:
             plot(res, os.path.join(args.out, "throughput.png"))
@@ -413,8 +380,10 @@ def main(argv=None):
     if full:
         report(res, args)
         print("\n" + table(res))
-    if args.tuning:
+    if "tuning_profile" in res:
         print("\n" + bench_tuning.profile_table(res["tuning_profile"]))
+    if "sweep" in res:
+        print("\n" + bench_sweep.table(res["sweep"]))
     if args.peer:
         for B, r in res["peer"]["ratio_median"].items():
             print(

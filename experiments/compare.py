@@ -29,7 +29,6 @@ write comparison.json of the finished scenarios (``"complete": false``) and exit
 
 from __future__ import annotations
 
-import argparse
 import itertools
 import os
 import re
@@ -51,6 +50,7 @@ from ftcjax.cli import (
     add_plugin_arg,
     add_precision_arg,
     atomic_path,
+    command_parser,
     file_system_errors,
     handle_sigterm,
     hold_folder,
@@ -210,11 +210,7 @@ def figure(results, comp, path):
 
 
 def parse(argv=None):
-    p = argparse.ArgumentParser(
-        description=__doc__.split("\n\n")[0],
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-        epilog=__doc__.split("\n\n", 1)[1],
-    )
+    p = command_parser(__doc__)
     add_plugin_arg(p)
     p.add_argument("--out", default="results/compare", help="output folder (default results/compare)")
     p.add_argument("--entries", default=None, help="LABEL=CONTROLLER[:GAINS.json],...")

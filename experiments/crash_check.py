@@ -22,7 +22,6 @@ Writes DIR/crash_check.json (rewritten after each set, ``complete`` false until 
 
 from __future__ import annotations
 
-import argparse
 import glob
 import os
 import sys
@@ -33,7 +32,7 @@ import numpy as np
 import ftcjax
 from experiments.compare import DURATION, summarise
 from ftcjax import sweep
-from ftcjax.cli import add_precision_arg, file_system_errors, prepare_out, setup_precision, write_json
+from ftcjax.cli import add_precision_arg, command_parser, file_system_errors, prepare_out, setup_precision, write_json
 from ftcjax.sampling import ScenarioRanges
 
 WAYPOINTS = "examples/waypoints.json"
@@ -135,9 +134,7 @@ def render(res) -> str:
 
 @file_system_errors("experiments.crash_check")
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter,
-                                epilog=__doc__.split("\n\n", 1)[1])
+    p = command_parser(__doc__)
     p.add_argument("--out", default="results/crash_check", help="output folder (default results/crash_check)")
     p.add_argument("--sets", default=None, metavar="LABEL=CONTROLLER:FILE,...",
                    help="the gain sets (default: every docs/tuned/*.json, controller = the name up to '_')")

@@ -19,7 +19,6 @@ frontier.json (a test checks that the README holds it as rendered).
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 
@@ -30,7 +29,15 @@ import numpy as np
 import ftcjax
 from experiments.compare import paired, summarise
 from ftcjax import sweep
-from ftcjax.cli import add_precision_arg, file_system_errors, prepare_out, save_figure, setup_precision, write_json
+from ftcjax.cli import (
+    add_precision_arg,
+    command_parser,
+    file_system_errors,
+    prepare_out,
+    save_figure,
+    setup_precision,
+    write_json,
+)
 from ftcjax.sampling import ScenarioRanges
 from ftcjax.stability import StabilityBounds
 
@@ -136,9 +143,7 @@ def figure(fr, path):
 
 @file_system_errors("experiments.frontier")
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter,
-                                epilog=__doc__.split("\n\n", 1)[1])
+    p = command_parser(__doc__)
     p.add_argument("--out", default="docs", help="output folder (default docs)")
     p.add_argument("--samples", type=int, default=2048, help="fresh Case 2 draws (default 2048)")
     p.add_argument("--seed", type=int, default=2, help="sampler seed (default 2; training 0, validation 1)")

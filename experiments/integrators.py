@@ -14,7 +14,6 @@ Case 2 at B = 1024 (this machine, all devices). Writes DIR/integrators.json and 
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 import time
@@ -23,7 +22,7 @@ import jax
 import numpy as np
 
 import ftcjax
-from ftcjax.cli import atomic_path, prepare_out, setup_precision, write_json
+from ftcjax.cli import atomic_path, command_parser, prepare_out, setup_precision, write_json
 from ftcjax.integrators import INTEGRATORS
 from ftcjax.scenarios import DURATIONS
 
@@ -32,9 +31,7 @@ DURATION = {k: DURATIONS[k] for k in ("case1", "case2")}
 
 
 def parse(argv=None):
-    p = argparse.ArgumentParser(
-        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
-    )
+    p = command_parser(__doc__, epilog=False)
     p.add_argument("--out", default="results/integrators")
     p.add_argument("--dts", default="5e-4,1e-3,2e-3", help="steps, s (default 5e-4,1e-3,2e-3)")
     p.add_argument("--bench-batch", type=int, default=1024)

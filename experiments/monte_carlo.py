@@ -16,7 +16,6 @@ samples), and PNGs: the error envelope over time, metric histograms, and a robus
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import os
 import sys
@@ -34,6 +33,7 @@ from ftcjax.cli import (
     add_common_args,
     add_micro_batch_arg,
     add_sim_args,
+    command_parser,
     file_system_errors,
     handle_sigterm,
     hold_folder,
@@ -57,8 +57,7 @@ KIND = "experiments.monte_carlo"          # what settings.json says this folder 
 
 
 def parse(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = command_parser(__doc__, epilog=False)
     add_common_args(p, "results/monte_carlo")
     p.add_argument("--resume", default=None, metavar="DIR",
                    help="continue the sweep saved in DIR (its settings.json; finished chunks are reused, "

@@ -13,7 +13,6 @@ through which it overflows. Writes DIR/overflow_ablation.json.
 
 from __future__ import annotations
 
-import argparse
 import functools
 import inspect
 import os
@@ -25,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import ftcjax
-from ftcjax.cli import prepare_out, setup_precision, write_json
+from ftcjax.cli import command_parser, prepare_out, setup_precision, write_json
 from ftcjax.controllers import paper
 from ftcjax.sampling import sample_scenarios
 from tuning.objective import batch_loss
@@ -80,9 +79,7 @@ def variant_step(paper, edits):
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(
-        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
-    )
+    p = command_parser(__doc__, epilog=False)
     p.add_argument("--out", default="results/overflow")
     p.add_argument("--horizon", type=float, default=8.0, help="seconds (default 8: beyond the ~7 s where it overflows)")
     p.add_argument("--samples", type=int, default=8, help="training scenarios (default 8)")
@@ -106,7 +103,7 @@ def main(argv=None):
         variant = paper.PaperVariant(sign_eps=0.05)
         spec = ftcjax.ControllerSpec(name, functools.partial(paper.paper_init, variant=variant),
                                      functools.partial(variant_step(paper, edits), variant=variant),
-                                     ftcjax.Gains, default_gains=ftcjax.Gains.paper, tunable=base.tunable)
+                                     ftcjax.Gains, tunable=base.tunable)
         ftcjax.register_controller(spec)
         try:
             cfg = ftcjax.SimConfig(dt=args.dt, duration=args.horizon, log_every=50, remat=True, controller=name)

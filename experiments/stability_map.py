@@ -17,7 +17,6 @@ check) and DIR/stability_map_<x>_<y>.png.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import os
 import time
@@ -33,6 +32,7 @@ from ftcjax import stability as st
 from ftcjax.cli import (
     Progress,
     add_common_args,
+    command_parser,
     file_system_errors,
     prepare_out,
     resolve_gains,
@@ -247,8 +247,7 @@ def ablation(gains, bounds_name):
 
 
 def parse(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = command_parser(__doc__, epilog=False)
     add_common_args(p, "results/stability")
     p.add_argument("--pairs", default="K_q:K_omegaf,K_gamma:K_Vf",
                    help="comma-separated x:y gain pairs (default K_q:K_omegaf,K_gamma:K_Vf)")

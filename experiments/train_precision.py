@@ -21,7 +21,6 @@ Writes DIR/train_precision.json and DIR/train_precision.png (per-flight 1 - cosi
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 import time
@@ -38,6 +37,7 @@ from ftcjax.cli import (
     add_cache_arg,
     add_plugin_arg,
     apply_cache_arg,
+    command_parser,
     file_system_errors,
     prepare_out,
     save_figure,
@@ -49,8 +49,7 @@ from tuning.estimators import robust_combine
 
 
 def parse(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 1)[1],
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = command_parser(__doc__)
     add_plugin_arg(p)
     p.add_argument("--out", default="results/train_precision")
     p.add_argument("--samples", type=int, default=64, help="fresh flights (default 64)")

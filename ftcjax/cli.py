@@ -2,7 +2,7 @@
 ``tuning.gradcheck``), below both: precision and devices, output folders
 (probes, one-writer locks, refusing another run's folder), gains files, simulation settings and
 scenario names, plugins, signals, one-line file-system errors, progress, and the writers of
-``ftcjax.files`` re-exported.
+``ftcjax.files`` and the run control of ``ftcjax.runs`` (folder locks, signals, exit) re-exported.
 
 Order: a command must choose its XLA host device count (``devices.use_all_cores``, through
 ``setup_precision``) and its precision before jax starts a backend or makes an array. Importing
@@ -12,17 +12,11 @@ the call to ``setup_precision``, before the command computes anything."""
 from __future__ import annotations
 
 import argparse
-import atexit
-import fcntl
 import functools
 import importlib
 import json
 import os
-import shutil
-import signal
-import socket
 import sys
-import threading
 import time
 
 import jax
@@ -34,8 +28,24 @@ from ftcjax.devices import use_all_cores
 from ftcjax.simulate import validate_config
 
 from .files import atomic_path, save_figure, save_npz, write_json, write_text  # noqa: F401  (the commands' writers)
+from .runs import (  # noqa: F401  (the commands' run control)
+    Terminated,
+    exit_now,
+    handle_sigterm,
+    hold_folder,
+    raise_if_interrupted,
+    refuse_other_run,
+)
 
 PRECISIONS = ("float32", "float64")
+
+
+def command_parser(doc: str, epilog: bool = True, **kw) -> argparse.ArgumentParser:
+    """A command's parser from its module docstring: the first paragraph is the description and,
+    with ``epilog``, the rest is shown after the flags, as written (every command's preamble)."""
+    head, _, rest = (doc or "").strip().partition("\n\n")
+    return argparse.ArgumentParser(description=head, epilog=(rest or None) if epilog else None,
+                                   formatter_class=argparse.RawDescriptionHelpFormatter, **kw)
 
 
 class _Precision(argparse.Action):
@@ -200,86 +210,6 @@ def prepare_out(p: argparse.ArgumentParser, out: str, files=()):
             p.error(f"--out {out}: {f} is a folder, so the results could not be written there")
 
 
-_HELD = {}
-
-
-def hold_folder(p: argparse.ArgumentParser, out: str, what: str = "sweep"):
-    """Take ``out``'s one-writer lock for the rest of the process: ``fcntl.flock`` on out/.lock,
-    which holds "pid N on HOST" while held. A folder another live process holds is refused in one
-    line naming the holder. The operating system releases a dead process's lock, so a lock file
-    left by a process that died is taken over (its holder is named on stderr). Cleared at exit."""
-    out = os.path.abspath(out)
-    if out in _HELD:
-        return
-    path = os.path.join(out, ".lock")
-    try:
-        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
-    except OSError as e:
-        p.error(f"--out {out}: cannot create its lock file {path} ({e.strerror or e})")
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError:
-        holder = os.read(fd, 200).decode(errors="replace").strip() or "another process"
-        os.close(fd)
-        p.error(f"--out {out}: another {what} is writing there ({holder}); wait for it or choose another folder")
-    prev = os.read(fd, 200).decode(errors="replace").strip()
-    if prev:
-        sys.stderr.write(f"note: {out} had a stale lock ({prev}, no longer running); taken over\n")
-    os.ftruncate(fd, 0)
-    os.pwrite(fd, f"pid {os.getpid()} on {socket.gethostname()}".encode(), 0)
-    _HELD[out] = fd
-
-    def release():
-        try:
-            os.ftruncate(fd, 0)
-            os.close(fd)
-        except OSError:
-            pass
-        _HELD.pop(out, None)
-    atexit.register(release)
-    return release
-
-
-def refuse_other_run(p: argparse.ArgumentParser, out: str, overwrite: bool, files=(), folders=()):
-    """Before anything is written: refuse a fresh run into ``out`` when it holds another run's
-    ``files`` or non-empty ``folders`` (one line: what is there and how to go on), unless
-    ``overwrite``, in which case those are removed."""
-    found = [f for f in files if os.path.exists(os.path.join(out, f))]
-    found += [d for d in folders if os.path.isdir(os.path.join(out, d)) and os.listdir(os.path.join(out, d))]
-    if not found:
-        return
-    if not overwrite:
-        p.error(f"--out {out}: holds another run ({', '.join(found)}); continue it with --resume {out}, "
-                "choose another folder, or pass --overwrite to replace it")
-    for f in found:
-        path = os.path.join(out, f)
-        try:
-            shutil.rmtree(path) if os.path.isdir(path) else os.remove(path)
-        except OSError as e:
-            p.error(f"--overwrite: cannot remove {path} ({e.strerror or e})")
-
-
-def exit_now(code) -> None:
-    """End a command's process with ``code`` (an int; None is 0): flush stdout and stderr, run
-    the exit handlers (the folder locks' release), then ``os._exit``. An interrupt can land while
-    XLA compiles on its own threads; normal interpreter shutdown would then tear the runtime down
-    under them (a segmentation fault after the command had already written its results), which
-    ``os._exit`` skips."""
-    code = 0 if code is None else code
-    if not isinstance(code, int):              # a SystemExit message
-        sys.stderr.write(f"{code}\n")
-        code = 1
-    try:
-        atexit._run_exitfuncs()
-    finally:
-        for stream in (sys.stdout, sys.stderr):
-            try:
-                stream.flush()
-            except (OSError, ValueError):
-                pass
-        os._exit(code)
-
-
 # What each command's settings.json says it is (its "kind"), for refusing a folder by what it holds.
 KINDS = {"tuning.tune": "a tuning run (tuning.tune)", "experiments.compare": "a comparison (experiments.compare)",
          "experiments.monte_carlo": "a Monte Carlo sweep (experiments.monte_carlo)"}
@@ -322,55 +252,6 @@ def resumed_args(p: argparse.ArgumentParser, args, argv, kind: str):
     args = argparse.Namespace(**{**vars(args), **saved["settings"]})
     import_plugins(p, args.plugin)
     return args
-
-
-class Terminated(KeyboardInterrupt):
-    """SIGTERM (what batch schedulers send), handled like Ctrl-C."""
-
-
-# Signals whose handler raised: Python drops an exception raised while it runs a garbage-collector
-# callback or a finaliser (XLA's own gc callback among them: "Exception ignored in ..."), so a
-# Ctrl-C or SIGTERM landing there would be lost; ``raise_if_interrupted`` raises it again.
-_RAISED: list = []
-
-
-def handle_sigterm():
-    """Until the returned function is called, SIGTERM raises ``Terminated`` (a KeyboardInterrupt)
-    in the main thread, so a command's Ctrl-C path (partial results, resumable) runs for it too;
-    exit status 143. SIGINT keeps raising KeyboardInterrupt (unless it is ignored, as in a shell's
-    background job). Both are recorded, so that one Python swallowed is raised again by
-    ``raise_if_interrupted`` at the command's next safe point. The returned function restores the
-    previous handlers."""
-    if threading.current_thread() is not threading.main_thread():
-        return lambda: None
-    _RAISED.clear()
-
-    def raise_terminated(signum, frame):
-        _RAISED.append(signum)
-        raise Terminated()
-
-    def raise_interrupt(signum, frame):
-        _RAISED.append(signum)
-        raise KeyboardInterrupt()
-    previous = {signal.SIGTERM: signal.signal(signal.SIGTERM, raise_terminated)}
-    if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
-        previous[signal.SIGINT] = signal.signal(signal.SIGINT, raise_interrupt)
-
-    def restore():
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
-        _RAISED.clear()
-    return restore
-
-
-def raise_if_interrupted():
-    """Raise the interrupt (``Terminated`` for SIGTERM, else KeyboardInterrupt) of a signal whose
-    handler's exception Python swallowed (``_RAISED``); called where a command may stop: each
-    progress update, each tuner step. Nothing happens when no signal came."""
-    if _RAISED:
-        signum = _RAISED[-1]
-        _RAISED.clear()
-        raise Terminated() if signum == signal.SIGTERM else KeyboardInterrupt()
 
 
 def resolve_gains(p: argparse.ArgumentParser, spec: str | None, controllers, dtype):

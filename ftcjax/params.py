@@ -361,6 +361,11 @@ class Gains(GainsJSON):
         """The default gains: the paper's (``paper``)."""
         return cls.paper(dtype)
 
+    # The gains a tuner may change (T_bar and the initial auxiliary states are settings, not
+    # gains): the one list; ``controllers.PAPER_TUNED`` and ``stability.TUNABLE`` (without alpha1,
+    # which the stability margins take as given) are read from it.
+    TUNABLE = ("alpha1", "K_P", "K_V", "K_q", "K_omega", "K_Vf", "K_gamma", "K_omegaf", "K_1d", "K_2d",
+               "K_3d", "K_4d", "K_chit", "K_chitf", "K_chiM", "K_chiMf")
     POSITIVE = ("K_P", "K_V", "K_q", "K_omega", "K_Vf", "K_gamma", "K_omegaf", "K_1d", "K_2d",
                 "K_3d", "K_4d", "K_chitf", "K_chiMf", "T_bar")
     NONNEG = ("K_chit", "K_chiM")

@@ -44,7 +44,6 @@ import sys
 import jax
 
 from . import compile_cache
-from .files import atomic_path
 
 __all__ = ["program", "trust", "trusted_packages", "folder", "stats", "disabled_by_env", "Program", "ENV_OFF"]
 
@@ -193,6 +192,20 @@ def _environment() -> tuple:
             tuple(sorted({d.device_kind for d in devs})))
 
 
+def _committed(leaves):
+    """The leaves with every uncommitted one (a fresh array, a NumPy array, a Python number) placed
+    on the default device: a jitted exported program is compiled once per committedness of its
+    arguments, where plain jit treats the two alike on one device."""
+    dev = None
+    out = []
+    for x in leaves:
+        if not getattr(x, "committed", False):
+            dev = dev or jax.devices()[0]
+            x = jax.device_put(x, dev)
+        out.append(x)
+    return out
+
+
 class Program:
     """``jax.jit(fun, static_argnums=...)`` whose traced program is kept between runs (module
     docstring). ``canonical(statics) -> statics`` may replace the static arguments by equivalent
@@ -244,7 +257,7 @@ class Program:
         if entry is None:
             return self.jitted(*args)
         call, out_tree = entry
-        return jax.tree_util.tree_unflatten(out_tree, call(*leaves))
+        return jax.tree_util.tree_unflatten(out_tree, call(*_committed(leaves)))
 
     def disk_key(self, statics, tdef, sig) -> str:
         """The entry's file-name key (raises Uncacheable)."""
@@ -293,7 +306,10 @@ class Program:
             _stats["exported"] += 1
         else:
             _stats["loaded"] += 1
-        return jax.jit(exp.call), out_tree
+        def call(*a):
+            return exp.call(*a)
+        call.__name__ = call.__qualname__ = self.name.rsplit(".", 1)[-1]   # named so in profiles and logs
+        return jax.jit(call), out_tree
 
     def _export(self, statics, tdef, leaves):
         """(the exported program, its output's tree), or (None, None) if JAX cannot export it."""
@@ -318,12 +334,20 @@ class Program:
             _warn("traced programs are not kept between runs: jax.export's serializer needs the flatbuffers "
                   "package (pip install flatbuffers)")
             return
+        # A temporary of this process's own (several processes may write the same entry at once:
+        # the test workers, a sweep's hosts), renamed into place whole: a reader sees no part.
+        tmp = f"{path}.{os.getpid()}.tmp"
         try:
             os.makedirs(where, mode=0o700, exist_ok=True)
-            with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+            with open(tmp, "wb") as fh:
                 fh.write(blob)
+            os.replace(tmp, path)
         except OSError as e:
             _warn(f"traced programs cannot be kept in {where} ({e.strerror or e}); the run goes on")
+            try:
+                os.remove(tmp)
+            except OSError:
+                pass
 
 
 def program(fun=None, *, static_argnums=(), canonical=None, key=None):

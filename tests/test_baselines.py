@@ -324,7 +324,7 @@ def _se3_finite_difference_law():
         u = jnp.concatenate([(-jnp.dot(A, R[:, 2]) / info.kt0)[None], dW / info.K_omega0])
         return u, (psi + cfg.dt * ref.yaw_rate, R_d, W_d), {}
 
-    return ControllerSpec("se3_finite_difference", init, step, ftcjax.SE3Gains, default_gains=ftcjax.SE3Gains.default,
+    return ControllerSpec("se3_finite_difference", init, step, ftcjax.SE3Gains,
                           tunable=ftcjax.SE3Gains.TUNABLE)
 
 

@@ -9,7 +9,7 @@ import sys
 
 import pytest
 
-from experiments import bench_tuning, benchmark
+from experiments import bench_sweep, bench_tuning, benchmark
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 BENCH = os.path.join(ROOT, "docs", "bench_2core_float32.json")
@@ -83,3 +83,18 @@ def test_peer_worker_without_crazyflow_names_the_fix():
                        cwd=ROOT, capture_output=True, text=True)
     assert r.returncode == 1
     assert "--peer-python" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_the_sweep_table_is_the_committed_run():
+    """docs/guide/benchmark.md's sweep table is rendered from docs/bench_sweep.json, whose sweep
+    timed every chunk's pieces and whose ratio is the two rates it names."""
+    with open(os.path.join(ROOT, "docs", "bench_sweep.json")) as f:
+        r = json.load(f)["sweep"]
+    with open(os.path.join(ROOT, "docs", "guide", "benchmark.md")) as f:
+        guide = f.read()
+    assert bench_sweep.table(r) in guide
+    rate = r["sample_steps_per_s"]
+    assert abs(r["sweep_over_forward_same_family"] - rate["sweep"] / rate["forward (sweep scenarios)"]) < 1e-12
+    assert set(r["sweep_pieces_s"]) == {"sample", "rollout", "to_host", "metrics"}
+    # the pieces are timed inside the sweep's own rounds: together they cannot exceed its median much
+    assert sum(r["sweep_pieces_s"].values()) <= 1.1 * r["seconds"]["sweep"]

@@ -248,8 +248,7 @@ def test_a_reused_controller_name_runs_the_new_step():
     g = ftcjax.OpenLoopGains.hover(sc.plant)
     z = []
     for step in (open_loop_step, _half_open_loop_step):
-        ftcjax.register_controller(ftcjax.ControllerSpec(name, open_loop_init, step, ftcjax.OpenLoopGains,
-                                                         default_gains=ftcjax.OpenLoopGains.default, tunable=()))
+        ftcjax.register_controller(ftcjax.ControllerSpec(name, open_loop_init, step, ftcjax.OpenLoopGains, tunable=()))
         try:
             z.append(float(ftcjax.rollout(cfg, g, sc).state.pos_w[-1, 2]))
         finally:

@@ -438,6 +438,8 @@ def test_an_interrupt_python_swallowed_is_raised_at_the_next_safe_point(sig, exc
     the command then ran to the end. The commands' handlers record each signal, and the next safe
     point (a progress update, a tuner step) raises it again; the restore puts the old handlers back."""
     before = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    hook_before, reported = sys.unraisablehook, []
+    sys.unraisablehook = lambda u: reported.append(type(u.exc_value).__name__)   # what Python would print
     signal.signal(signal.SIGINT, signal.default_int_handler)
     restore = handle_sigterm()
     handler = signal.getsignal(sig)
@@ -447,17 +449,27 @@ def test_an_interrupt_python_swallowed_is_raised_at_the_next_safe_point(sig, exc
         if phase == "start" and not fired:
             fired.append(True)
             handler(sig, None)                       # the exception it raises is swallowed here
+        elif phase == "start" and len(fired) == 1:
+            fired.append(True)
+            raise ValueError("another error dropped in a callback")
 
     gc.callbacks.append(in_gc)
     try:
         gc.collect()
-        assert fired
+        gc.collect()
+        assert len(fired) == 2
+        # the interrupt is not reported as an error ("Exception ignored in ..."), being raised again
+        # below; any other dropped exception still reaches the hook before
+        assert reported == ["ValueError"], reported
         with pytest.raises(exc):
             Progress(2, "x").update()
         raise_if_interrupted()                       # raised once, then forgotten
     finally:
         gc.callbacks.remove(in_gc)
         restore()
+        restored_hook = sys.unraisablehook
+        sys.unraisablehook = hook_before
         for s, h in before.items():
             signal.signal(s, h)
     assert signal.getsignal(signal.SIGTERM) is before[signal.SIGTERM]
+    assert restored_hook is not hook_before and restored_hook.__name__ == "<lambda>"     # the recorder, back

@@ -50,8 +50,7 @@ def _schedule_spec(hover, amp):
         return jnp.stack([hover * (1.0 + 0.05 * jnp.sin(2.1 * t)), amp * hover * jnp.sin(3.0 * t + 0.3),
                           amp * hover * jnp.sin(1.7 * t + 1.1), 0.5 * amp * hover * jnp.sin(2.6 * t)]), s, {}
 
-    return ControllerSpec(f"peer_schedule_{amp:g}", init, step, ftcjax.OpenLoopGains,
-                          default_gains=ftcjax.OpenLoopGains.default, tunable=())
+    return ControllerSpec(f"peer_schedule_{amp:g}", init, step, ftcjax.OpenLoopGains, tunable=())
 
 
 def ftcjax_flight(amp):

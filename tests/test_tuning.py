@@ -160,8 +160,7 @@ def test_nonfinite_gradients_are_skipped_counted_and_stop_the_run(tmp_path):
     the optimizer's whole state stay bitwise the start's, the third in a row stops the run with an
     error, and no tuned gains are written."""
     name = "nan_grad_test"
-    ftcjax.register_controller(ftcjax.ControllerSpec(name, open_loop_init, _nan_grad_step, _OneGain,
-                                                     default_gains=_OneGain.default, tunable=("k",)))
+    ftcjax.register_controller(ftcjax.ControllerSpec(name, open_loop_init, _nan_grad_step, _OneGain, tunable=("k",)))
     try:
         run = Run(TINY.replace(controller=name, iters=5), str(tmp_path), progress=False)
         with pytest.raises(RuntimeError, match="non-finite gradients in a row"):

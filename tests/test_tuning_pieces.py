@@ -145,8 +145,7 @@ def test_a_nonfinite_estimate_leaves_both_states_unchanged(estimator):
     projected optimizer's whole state are bitwise unchanged, the step is counted as non-finite,
     not as refused."""
     name = "nan_grad_pieces"
-    ftcjax.register_controller(ftcjax.ControllerSpec(name, open_loop_init, _nan_grad_step, _OneGain,
-                                                     default_gains=_OneGain.default, tunable=("k",)))
+    ftcjax.register_controller(ftcjax.ControllerSpec(name, open_loop_init, _nan_grad_step, _OneGain, tunable=("k",)))
     try:
         ctrl = name if isinstance(estimator, tuning.PerSample) else "pd_example"
         g = _OneGain.default(jnp.float64) if ctrl == name else PDGains.default(jnp.float64)

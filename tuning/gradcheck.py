@@ -30,7 +30,6 @@ their spread).
 
 from __future__ import annotations
 
-import argparse
 import os
 import statistics
 import sys
@@ -42,7 +41,7 @@ import numpy as np
 
 import ftcjax
 import tuning
-from ftcjax.cli import add_cache_arg, add_plugin_arg, apply_cache_arg
+from ftcjax.cli import add_cache_arg, add_plugin_arg, apply_cache_arg, command_parser
 from ftcjax.devices import use_all_cores
 from ftcjax.files import save_figure, write_json
 from ftcjax.sampling import sample_scenarios
@@ -51,8 +50,7 @@ from tuning.parametrize import Parametrization
 
 
 def _parser():
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = command_parser(__doc__, epilog=False)
     add_plugin_arg(p)
     a = p.add_argument
     a("--out", default="results/gradcheck", help="output folder (default results/gradcheck)")

@@ -114,9 +114,9 @@ def figures(run, history, out):
     ax.set_xticks(range(len(names)), names, rotation=60), ax.set_ylabel("tuned / initial"), ax.set_yscale("log")
     fig.tight_layout(), save_figure(fig, os.path.join(out, "tune_gains.png"), dpi=130), plt.close(fig)
     sub = ftcjax.stack([ftcjax.index(run.val, i) for i in range(min(3, run.s.val_samples))])
-    # one vmap of the three (micro_batch=0): "auto" would pad them to a group of 64 per device
-    before = ftcjax.rollout_batch(run.val_cfg, run.g0, sub, micro_batch=0)
-    after = ftcjax.rollout_batch(run.val_cfg, g1, sub, micro_batch=0)
+    # padded as the validation's batch is, so that it runs the validation's program
+    before = ftcjax.rollout_batch(run.val_cfg, run.g0, sub)
+    after = ftcjax.rollout_batch(run.val_cfg, g1, sub)
     n = ftcjax.batch_size(sub)
     fig, ax = plt.subplots(1, n, figsize=(4.4 * n, 4), squeeze=False)
     for i in range(n):

@@ -200,7 +200,6 @@ register_controller(
         apm_init,
         apm_step,
         APMGains,
-        default_gains=APMGains.default,
         tunable=APMGains.TUNABLE,
         description="ArduPilot-style cascade: sqrt_controller, PIDs, tilt limit, thrust-priority mixer",
     )

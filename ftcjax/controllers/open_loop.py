@@ -43,6 +43,5 @@ def open_loop_step(cfg, gains, info, state, x, ref, t):
     return gains.u + 0.0 * x.vel_w[0], state, {}
 
 
-register_controller(ControllerSpec("open_loop", open_loop_init, open_loop_step, OpenLoopGains,
-                                   default_gains=OpenLoopGains.default, tunable=(),
+register_controller(ControllerSpec("open_loop", open_loop_init, open_loop_step, OpenLoopGains, tunable=(),
                                    description="constant channel commands"))

@@ -107,9 +107,7 @@ VARIANTS = {
 }
 PAPER_VARIANTS = tuple(VARIANTS)
 
-# The gains the tuner may change (T_bar and the initial auxiliary states are settings, not gains).
-PAPER_TUNED = ("alpha1", "K_P", "K_V", "K_q", "K_omega", "K_Vf", "K_gamma", "K_omegaf", "K_1d", "K_2d",
-               "K_3d", "K_4d", "K_chit", "K_chitf", "K_chiM", "K_chiMf")
+PAPER_TUNED = Gains.TUNABLE         # the gains the tuner may change (ftcjax.params.Gains.TUNABLE)
 
 
 @pytree
@@ -339,7 +337,7 @@ _UNUSED = {"proposed": (), "bs": ("alpha1",), "no_do": ("K_1d", "K_2d", "K_3d", 
 def _spec(name: str, variant: PaperVariant) -> ControllerSpec:
     return ControllerSpec(
         name, functools.partial(paper_init, variant=variant), functools.partial(paper_step, variant=variant), Gains,
-        default_gains=Gains.paper, tunable=tuple(n for n in PAPER_TUNED if n not in _UNUSED[name]),
+        tunable=tuple(n for n in PAPER_TUNED if n not in _UNUSED[name]),
         constraint=(functools.partial(stability_constraint, variant=variant) if variant.certified else None),
         description=_DESCRIPTIONS[name], options=variant,
         configure=functools.partial(paper_controller, name))

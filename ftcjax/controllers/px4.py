@@ -196,7 +196,6 @@ register_controller(
         px4_init,
         px4_step,
         PX4Gains,
-        default_gains=PX4Gains.default,
         tunable=PX4Gains.TUNABLE,
         description="PX4-style cascade: P-PID position/velocity, reduced attitude, rate PID",
     )

@@ -63,7 +63,9 @@ class ControllerSpec:
     """A controller, by name.
 
     name: the ``SimConfig.controller`` value.  init, step: see the module docstring.
-    gains_cls: the class of its gains pytree.  default_gains: ``dtype -> gains``.
+    gains_cls: the class of its gains pytree; its ``default(dtype=None)`` classmethod gives the
+      controller's default gains (``default_gains``), its ``from_dict``/``to_json`` read and write
+      them (``ftcjax.params.GainsJSON``).
     tunable: the (scalar, positive unless ``alpha1``) gain fields the tuner changes.
     constraint: ``None``, or ``(gains, bounds, state) -> (k,)`` relative margins that must stay
       >= the tuner's floor (``bounds``: ``stability.StabilityBounds`` or None for the full
@@ -78,7 +80,6 @@ class ControllerSpec:
     init: Callable
     step: Callable
     gains_cls: type
-    default_gains: Callable
     tunable: tuple
     constraint: Optional[Callable] = None
     description: str = ""
@@ -88,15 +89,22 @@ class ControllerSpec:
     def __post_init__(self):
         if not (isinstance(self.name, str) and self.name):
             raise ValueError(f"ControllerSpec.name must be a non-empty string, got {self.name!r}")
-        for f in ("init", "step", "default_gains"):
+        for f in ("init", "step"):
             if not callable(getattr(self, f)):
                 raise ValueError(f"ControllerSpec.{f} must be callable, got {getattr(self, f)!r}")
+        if not callable(getattr(self.gains_cls, "default", None)):
+            raise ValueError(f"ControllerSpec.gains_cls {getattr(self.gains_cls, '__name__', self.gains_cls)!r} must "
+                             "have a default(dtype=None) classmethod: the controller's default gains")
         names = (
             {f.name for f in dataclasses.fields(self.gains_cls)} if dataclasses.is_dataclass(self.gains_cls) else set()
         )
         bad = [n for n in self.tunable if n not in names]
         if bad:
             raise ValueError(f"ControllerSpec.tunable names {bad} are not fields of {self.gains_cls.__name__}")
+
+    def default_gains(self, dtype=None):
+        """The controller's default gains: ``gains_cls.default(dtype)``."""
+        return self.gains_cls.default(dtype)
 
 
 CONTROLLERS: dict[str, ControllerSpec] = {}

@@ -182,7 +182,6 @@ register_controller(
         se3_init,
         se3_step,
         SE3Gains,
-        default_gains=SE3Gains.default,
         tunable=SE3Gains.TUNABLE,
         description="geometric tracking on SE(3) (Lee, Leok & McClamroch 2010)",
     )

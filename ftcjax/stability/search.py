@@ -16,8 +16,7 @@ from .solver import softmin
 
 __all__ = ["TUNABLE", "nearest_feasible", "ascend_then_pull_back", "feasible_intervals", "sensitivity"]
 
-TUNABLE = ("K_P", "K_V", "K_q", "K_omega", "K_Vf", "K_gamma", "K_omegaf", "K_1d", "K_2d", "K_3d",
-           "K_4d", "K_chit", "K_chitf", "K_chiM", "K_chiMf")
+TUNABLE = tuple(n for n in Gains.TUNABLE if n != "alpha1")     # the gains the margins move with
 
 _WHAT = ("inner", "outer", "all")
 

@@ -1,0 +1,140 @@
+"""The tuner's costs, the one path that ``step``, ``loss_fn`` and ``tuning.gradcheck`` run: the
+per-sample costs and gradients of one batch or a mixture (``sample_costs``), their aggregate
+(``loss_fn``, and ``train_loss``, the compiled program of ``init`` and the descent check), the
+parametrization and the stability constraint bound to the base gains. ``tuning.core`` re-exports
+the public names."""
+
+from __future__ import annotations
+
+import functools
+from typing import Any, NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+from jax.sharding import PartitionSpec
+
+import ftcjax
+from ftcjax import trace_cache
+from ftcjax.soa import soa_vmap
+from ftcjax.stability import StabilityBounds
+
+from .estimators import _mean_ok
+from .mixture import Mixture
+from .objective import SampleCosts, sample_cost
+from .parametrize import Parametrization
+from .tuner import Tuner
+
+__all__ = ["Bound", "parametrization", "stability_constraint", "sample_costs", "loss_fn", "train_loss"]
+
+
+class Bound(NamedTuple):
+    """A constraint bound to the base gains: values theta -> (m,), floor, iters."""
+
+    values: Any
+    floor: float
+    iters: int
+
+
+def parametrization(tuner: Tuner, base) -> Parametrization:
+    return Parametrization(base, tuner.spec.tunable)
+
+
+def stability_constraint(tuner: Tuner, base):
+    """theta -> (m,) values of the controller's constraint (relative margins) at the tuner's bound
+    set, with the untuned fields from ``base``; None when no constraint applies. This is the
+    ``constraint`` to give ``tuning.projected`` in a loop of your own."""
+    c = tuner.active_constraint
+    if c is None:
+        return None
+    return functools.partial(_constraint_values, tuner.spec, c, base)
+
+
+def _constraint_values(spec, constraint, base, theta):
+    g = Parametrization(base, spec.tunable).to_gains(theta)
+    b = StabilityBounds.named(constraint.bounds, g) if constraint.bounds != "full_envelope" else None
+    return spec.constraint(g, b, constraint.state)
+
+
+@functools.partial(trace_cache.program, static_argnums=(0, 1))
+def _smallest_constraint(spec, constraint, base, theta):
+    """min over the constraint's values at theta, for ``restore``'s first test: one program per
+    (controller, constraint) and process, whatever the base gains and the rest of the tuner (a
+    closure jitted afresh in each run traced and compiled it again every time)."""
+    return jnp.min(_constraint_values(spec, constraint, base, theta))
+
+
+def _bound(tuner, base):
+    v = stability_constraint(tuner, base)
+    return None if v is None else Bound(v, tuner.constraint.floor, tuner.constraint.iters)
+
+
+def sample_costs(tuner: Tuner, base, theta, batch, mode: Optional[str] = None):
+    """Per-sample costs (``SampleCosts``) at theta, and with ``mode`` "reverse"/"forward" their
+    gradients G (B, n): ``vmap`` of one sample's rollout, split over the devices by ``shard_map``
+    when the batch divides evenly."""
+    if isinstance(batch, Mixture):
+        return _mixture_costs(tuner, base, theta, batch, mode)
+    par = parametrization(tuner, base)
+    cfg = tuner.train_config
+
+    def one(th, sc):
+        out = sample_cost(cfg, par.to_gains(th), sc, tuner.objective)
+        return out.J, out
+
+    if mode is None:
+        fn = lambda th, sc: one(th, sc)[1]  # noqa: E731
+    elif mode == "reverse":
+        def fn(th, sc):
+            (_, out), g = jax.value_and_grad(one, has_aux=True)(th, sc)
+            return out, g
+    else:
+        def fn(th, sc):
+            return one(th, sc)[1], jax.jacfwd(lambda t: one(t, sc)[0])(th)
+    # Costs alone (the descent check, validation): the fused engine (ftcjax.soa). Gradients: vmap,
+    # which with XLA's multi-output fusion ran as fast and compiled faster (docs/performance.md).
+    local = (soa_vmap if mode is None else jax.vmap)(fn, in_axes=(None, 0))
+    n_dev = jax.device_count()
+    if n_dev > 1 and ftcjax.batch_size(batch) % n_dev == 0:
+        spec = PartitionSpec("samples")
+        local = jax.shard_map(local, mesh=ftcjax.sample_mesh(), in_specs=(PartitionSpec(), spec), out_specs=spec,
+                              check_vma=False)
+    return local(theta, batch)
+
+
+def _mixture_costs(tuner, base, theta, mix: Mixture, mode):
+    """Each family's per-sample costs (and gradients), concatenated, each scaled by w_f B / B_f
+    (``tuning.mixture``): the objective's mean over them is the weighted mixture of the families'."""
+    outs = [sample_costs(tuner, base, theta, b, mode) for b in mix.batches]
+    costs = [o if mode is None else o[0] for o in outs]
+    sc = SampleCosts(J=jnp.concatenate([c.J * s for c, s in zip(costs, mix.scales(), strict=True)]),
+                     crashed=jnp.concatenate([c.crashed for c in costs]),
+                     rmse=jnp.concatenate([c.rmse for c in costs]))
+    if mode is None:
+        return sc
+    return sc, jnp.concatenate([o[1] * s for o, s in zip(outs, mix.scales(), strict=True)])
+
+
+def loss_fn(tuner: Tuner, base):
+    """(theta, batch) -> (loss, aux): the training loss by the path ``step`` runs (the per-sample
+    costs of ``sample_costs``, aggregated by the tuner's objective), for gradient checks and your
+    own loops. aux: n_diverged (crashed samples, counted in the loss), rmse (mean RMSE of the
+    others, m)."""
+
+    def f(theta, batch):
+        sc = sample_costs(tuner, base, theta, batch)
+        rmse = _mean_ok(sc.rmse, ~sc.crashed)
+        return tuner.objective.aggregate(sc.J), dict(n_diverged=jnp.sum(sc.crashed), rmse=rmse)
+
+    return f
+
+
+def _programs_tuner(tuner):
+    return (tuner.for_programs(),)
+
+
+@functools.partial(trace_cache.program, static_argnums=0, canonical=_programs_tuner)
+def train_loss(tuner: Tuner, base, theta, batch):
+    """The training loss at theta on ``batch``: one forward batch rollout of the training
+    controller (its per-sample costs aggregated by the objective). One compiled program serves
+    ``init`` and every trial of the descent check."""
+    return tuner.objective.aggregate(sample_costs(tuner, base, theta, batch).J)
