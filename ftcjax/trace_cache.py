@@ -194,16 +194,20 @@ def _environment() -> tuple:
 
 def _committed(leaves):
     """The leaves with every uncommitted one (a fresh array, a NumPy array, a Python number) placed
-    on the default device: a jitted exported program is compiled once per committedness of its
-    arguments, where plain jit treats the two alike on one device."""
-    dev = None
-    out = []
+    where the committed ones are (replicated over their mesh, or on their device; else on the
+    default device): a jitted exported program is compiled once per committedness of its
+    arguments, where plain jit treats the two alike."""
+    target = None
     for x in leaves:
-        if not getattr(x, "committed", False):
-            dev = dev or jax.devices()[0]
-            x = jax.device_put(x, dev)
-        out.append(x)
-    return out
+        if getattr(x, "committed", False):
+            sh = x.sharding
+            if isinstance(sh, jax.sharding.NamedSharding) and len(sh.device_set) > 1:
+                target = jax.sharding.NamedSharding(sh.mesh, jax.sharding.PartitionSpec())
+                break
+            target = target or sh
+    if target is None:
+        target = jax.devices()[0]
+    return [x if getattr(x, "committed", False) else jax.device_put(x, target) for x in leaves]
 
 
 class Program:

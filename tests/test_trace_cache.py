@@ -190,3 +190,38 @@ def test_a_tuning_runs_programs_have_keys_that_do_not_depend_on_the_process():
     assert outs[0] == outs[1]
     keys = outs[0]
     assert keys["other_lr"] == keys["estimate"] and len(set(keys.values())) == len(keys) - 1
+
+
+# A batched rollout on two devices: one gain set (uncommitted: a fresh pytree) shared by scenarios
+# sharded over both devices, as a validation or a sweep runs it.
+TWO_DEVICES = r'''
+import json
+import jax, jax.numpy as jnp, numpy as np
+import ftcjax
+from ftcjax import compile_cache, trace_cache
+compile_cache.enable()
+cfg = ftcjax.SimConfig(dt=2.5e-3, duration=0.2, log_every=10)
+scs, _ = ftcjax.sampling.sample_scenarios(0, 4, ftcjax.Scenario.from_spec("case2", jnp.float64))
+log = ftcjax.rollout_batch(cfg, ftcjax.Gains.paper(jnp.float64), scs, micro_batch=0)
+print(json.dumps(dict(devices=jax.device_count(), pos=np.asarray(log.state.pos_w).ravel().tolist(),
+                      stats=trace_cache.stats())))
+'''
+
+
+def test_kept_programs_run_on_two_devices_as_plain_jit_does(tmp_path):
+    """Uncommitted arguments (the shared gains) beside arguments sharded over two devices: the
+    kept program places them on the mesh (not on one device, which jit refuses), and the results
+    equal plain jit's, cold and warm."""
+    def run(**extra):
+        env = {k: v for k, v in os.environ.items() if k not in ("JAX_COMPILATION_CACHE_DIR", "FTCJAX_NO_CACHE",
+                                                                "FTCJAX_NO_TRACE_CACHE")}
+        env.update(FTCJAX_CACHE_DIR=str(tmp_path / "cache"), XLA_FLAGS="--xla_force_host_platform_device_count=2",
+                   JAX_ENABLE_X64="1", **extra)
+        r = subprocess.run([sys.executable, "-c", TWO_DEVICES], env=env, cwd=ROOT, capture_output=True, text=True,
+                           timeout=300)
+        assert r.returncode == 0, r.stderr[-3000:]
+        return json.loads(r.stdout.strip().splitlines()[-1])
+
+    cold, warm, plain = run(), run(), run(FTCJAX_NO_TRACE_CACHE="1")
+    assert cold["devices"] == 2 and cold["stats"]["exported"] == 1 and warm["stats"]["loaded"] == 1
+    assert cold["pos"] == warm["pos"] == plain["pos"] and plain["stats"] == dict(loaded=0, exported=0, plain=0)
