@@ -271,13 +271,10 @@ class Program:
         if "<locals>" in getattr(self.fun, "__qualname__", "<locals>"):
             raise Uncacheable(f"{self.name} is a closure")
         blob, modules = _pickled((self.name, stand_in, tdef))
-        modules |= {self.fun.__module__, "ftcjax"}          # the function's own module must be trusted too
+        # the modules the key references, the function's own (which must be trusted too) and every
+        # trusted package the process has imported (the traced code may read any of them)
+        modules |= {self.fun.__module__} | {p for p in trusted_packages() if p in sys.modules}
         mods = tuple(sorted({_module_token(m) for m in modules}))
-        for pkg in trusted_packages():            # every trusted package the process has imported
-            if pkg in sys.modules:
-                mods += (_module_token(pkg),)
-        if os.environ.get("FTCJAX_TRACE_DEBUG"):
-            sys.stderr.write(f"trace key {self.name}: {sig}\n")
         h = hashlib.sha256(repr((_environment(), mods, sig)).encode())
         h.update(blob)
         return h.hexdigest()[:40]
