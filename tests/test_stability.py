@@ -251,3 +251,20 @@ def test_nearest_feasible_restores():
                                   free=("K_q", "K_omegaf"))
     assert info["feasible"] and st.check(g, HOVER).ok
     assert info["ratio"]["K_q"] < 1.0 or info["ratio"]["K_omegaf"] > 1.0
+
+
+def test_any_whole_percent_band_is_a_named_bound_set_and_the_bands_nest():
+    """``bandNN`` is the band (1 -+ NN/100) g: band20 by its general name is the band of its
+    definition, widening a band only lowers the smallest margin (the conditions are monotone in
+    F_max and C_U), and names outside 1..99 or with a leading zero are refused."""
+    g = ftcjax.Gains.paper()
+    for name, lo, hi in (("band20", 0.8, 1.2), ("band65", 0.35, 1.65)):
+        assert st.StabilityBounds.named(name, g).to_dict() == st.StabilityBounds.band(lo * 9.81, hi * 9.81).to_dict()
+    vals = [float(st.smallest_margin(g, st.StabilityBounds.named(f"band{n}", g))) for n in (5, 20, 45, 70, 95)]
+    assert all(a >= b for a, b in zip(vals[:-1], vals[1:], strict=True)), vals
+    for bad in ("band0", "band100", "band05", "band", "band20x", 20):
+        assert not st.is_bound_set(bad)
+        if isinstance(bad, str):
+            with pytest.raises(ValueError, match="bandNN"):
+                st.StabilityBounds.named(bad, g)
+    assert all(st.is_bound_set(n) for n in st.BOUND_SETS)

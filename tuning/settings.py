@@ -16,7 +16,7 @@ from typing import Optional
 import ftcjax
 from ftcjax.scenarios import SCENARIO_NAMES as SCENARIOS
 from ftcjax.scenarios import read_waypoints
-from ftcjax.stability import BOUND_SETS, STATES
+from ftcjax.stability import BOUND_SETS_HELP, STATES, is_bound_set
 
 from .core import Constraint, Descent, Tuner, adam
 from .estimators import Antithetic, PerSample
@@ -152,7 +152,7 @@ class TuneSettings:
                  "weights", f"{len(self.families())} numbers > 0 separated by commas, one per --scenario family")
         for name in ("dt", "val_dt"):                   # the range the sweep and compare take
             need(getattr(self, name) <= MAX_DT, name, f"in (0, {MAX_DT}] s")
-        need(self.bounds in BOUND_SETS, "bounds", f"one of {BOUND_SETS}")
+        need(is_bound_set(self.bounds), "bounds", BOUND_SETS_HELP)
         need(self.state in STATES, "state", f"one of {STATES}")
         need(self.method in ("adam", "es"), "method", "'adam' or 'es'")
         need(self.grad_mode in ("reverse", "forward"), "grad_mode", "'reverse' or 'forward'")

@@ -13,7 +13,7 @@ import optax
 import ftcjax
 from ftcjax.controllers import ControllerSpec
 from ftcjax.simulate import validate_config
-from ftcjax.stability import BOUND_SETS, STATES
+from ftcjax.stability import BOUND_SETS_HELP, STATES, is_bound_set
 
 from .estimators import EstimatorLike, PerSample
 from .objective import Objective, ObjectiveLike
@@ -30,7 +30,7 @@ TRAIN_SURROGATE = (("sign_eps", 0.05), ("aux_eps", 0.01))
 @dataclasses.dataclass(frozen=True)
 class Constraint:
     """The controller's declared constraint (``ControllerSpec.constraint``) at a bound set
-    (``ftcjax.stability.BOUND_SETS``) and anti-windup state, kept >= ``floor`` (a relative margin in
+    (``ftcjax.stability.StabilityBounds.named``) and anti-windup state, kept >= ``floor`` (a relative margin in
     [0, 1)) by ``iters`` Gauss-Newton steps of the projection."""
 
     bounds: str = "near_hover"
@@ -39,8 +39,8 @@ class Constraint:
     iters: int = 8
 
     def __post_init__(self):
-        if self.bounds not in BOUND_SETS:
-            raise ValueError(f"Constraint.bounds must be one of {BOUND_SETS}, got {self.bounds!r}")
+        if not is_bound_set(self.bounds):
+            raise ValueError(f"Constraint.bounds must be {BOUND_SETS_HELP}, got {self.bounds!r}")
         if self.state not in STATES:
             raise ValueError(f"Constraint.state must be one of {STATES}, got {self.state!r}")
         if not (isinstance(self.floor, (int, float)) and 0 <= self.floor < 1):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import re
 
 import jax
 import numpy as np
@@ -68,14 +69,16 @@ class StabilityBounds:
     def named(cls, name, gains=None, g=9.81):
         """The bound sets by name, from the narrowest to the widest: ``near_hover``, ``band10``,
         ``band20``, ``band40`` (the commanded thrust within +-10, 20, 40 % of hover) and
-        ``full_envelope``."""
+        ``full_envelope``; also ``bandNN`` for any whole percent NN in 1..99 (``band_fraction``),
+        the steps of a continuation from one band to a wider one."""
         if name == "full_envelope":
             return cls.full_envelope(gains)
         if name == "near_hover":
             return cls.near_hover(g)
-        if name in BANDS:
-            return cls.band((1 - BANDS[name]) * g, (1 + BANDS[name]) * g)
-        raise ValueError(f"bound set must be one of {BOUND_SETS}, got {name!r}")
+        frac = band_fraction(name)
+        if frac is not None:
+            return cls.band((1 - frac) * g, (1 + frac) * g)
+        raise ValueError(f"bound set must be {BOUND_SETS_HELP}, got {name!r}")
 
     def validate(self):
         for f in dataclasses.fields(self):
@@ -91,6 +94,18 @@ class StabilityBounds:
         return {f.name: float(np.asarray(getattr(self, f.name))) for f in dataclasses.fields(self)}
 
 
-# The named thrust bands around hover: +-10, 20, 40 %.
-BANDS = {"band10": 0.1, "band20": 0.2, "band40": 0.4}
+# The named bound sets (the frontier's points); ``bandNN`` names any other band around hover.
 BOUND_SETS = ("full_envelope", "near_hover", "band10", "band20", "band40")
+BOUND_SETS_HELP = f"one of {BOUND_SETS} or bandNN (+-NN % of hover thrust, NN a whole number in 1..99)"
+
+
+def band_fraction(name) -> float | None:
+    """The half-width (a fraction of hover thrust) of the band named ``bandNN`` (NN a whole
+    number in 1..99, no leading zero), or None for any other name."""
+    m = re.fullmatch(r"band([1-9][0-9]?)", name) if isinstance(name, str) else None
+    return int(m.group(1)) / 100 if m else None
+
+
+def is_bound_set(name) -> bool:
+    """Whether ``StabilityBounds.named`` takes ``name``."""
+    return name in BOUND_SETS or band_fraction(name) is not None
