@@ -277,13 +277,14 @@ def test_a_start_where_every_flight_crashes_stops_in_one_line(tmp_path, monkeypa
     assert not [f for f in os.listdir(out) if not f.startswith(".")]     # nothing to resume, nothing left
 
 
-@pytest.mark.xdist_group("tuner_signals")
+@pytest.mark.xdist_group("adam_runs")    # the uninterrupted run reuses the programs the fixture compiled
 def test_sigterm_then_sigkill_then_resume_equals_an_uninterrupted_run(tmp_path):
     """python -m tuning.tune, 12 steps: SIGTERM after a checkpoint ends it with status 143, the
     history marked incomplete and a resume hint; resumed, it is killed with SIGKILL between two
     later checkpoints; resumed again, it finishes with the tuned gains and history of an
     uninterrupted run, bit for bit (one device each; the persistent compilation cache makes the
-    later processes start warm)."""
+    later processes start warm). The uninterrupted run is the same command run in this process
+    (one device too), so the comparison also holds across processes."""
     args = TINY_ARGS + ["--iters", "12", "--no-progress"]
     cut = tmp_path / "cut"
     a = _popen("tuning.tune", args + ["--out", str(cut)])
@@ -304,9 +305,8 @@ def test_sigterm_then_sigkill_then_resume_equals_an_uninterrupted_run(tmp_path):
     out, err = c.communicate(timeout=600)
     assert c.returncode == 0, err[-3000:]
     ref = tmp_path / "ref"
-    r = _popen("tuning.tune", args + ["--out", str(ref)])
-    out, err = r.communicate(timeout=600)
-    assert r.returncode == 0, err[-3000:]
+    assert len(jax.devices()) == 1
+    main(args + ["--out", str(ref)])
     assert (cut / "tuned_gains.json").read_bytes() == (ref / "tuned_gains.json").read_bytes()
     assert (cut / "best_gains.json").read_bytes() == (ref / "best_gains.json").read_bytes()
     strip = lambda f: [{k: v for k, v in h.items() if k != "elapsed"} for h in json.loads(f.read_text())]  # noqa: E731
