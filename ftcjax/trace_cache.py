@@ -132,10 +132,16 @@ def _source_digest(package: str) -> str:
 
 
 class _KeyPickler(pickle.Pickler):
-    """Pickles a key; records the module of every class and function it meets by reference."""
+    """Pickles a key; records the module of every class and function it meets by reference.
+
+    Without the memo (``fast``): a pickle's memo refers back to an object met before by its
+    identity, so two equal settings whose strings or numbers are distinct objects (one parsed
+    from the command line, one read back from a resumed run's settings.json) would pickle to
+    different bytes. Written out in full each time, equal values give equal keys."""
 
     def __init__(self, buf, modules):
         super().__init__(buf, protocol=4)
+        self.fast = True
         self.modules = modules
 
     def reducer_override(self, obj):
@@ -162,8 +168,8 @@ def _pickled(obj) -> tuple[bytes, set]:
     buf, modules = io.BytesIO(), set()
     try:
         _KeyPickler(buf, modules).dump(obj)
-    except (pickle.PicklingError, TypeError, AttributeError) as e:
-        raise Uncacheable(f"cannot be pickled ({e})") from None
+    except (pickle.PicklingError, TypeError, AttributeError, ValueError, RecursionError) as e:
+        raise Uncacheable(f"cannot be pickled ({type(e).__name__}: {str(e)[:80]})") from None
     return buf.getvalue(), modules
 
 

@@ -5,6 +5,10 @@ Rank promotion is strict so that a silent broadcast between mismatched shapes fa
 import os
 
 os.environ.setdefault("JAX_ENABLE_X64", "1")
+# Set as a variable, not only in this process's config, so that the commands the tests run in
+# subprocesses trace under the same settings: their traced programs (ftcjax.trace_cache, whose
+# key holds these settings) are then the ones the workers kept, loaded instead of traced again.
+os.environ.setdefault("JAX_NUMPY_RANK_PROMOTION", "raise")
 # Compiled programs are kept on disk for the run, the subprocesses the tests start included (they
 # inherit the variable): a program that one xdist worker or subprocess compiled is loaded, not
 # compiled again, by the others. The cache key is the program itself, so a changed program is

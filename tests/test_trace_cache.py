@@ -15,6 +15,7 @@ import optax
 import pytest
 
 import tuning
+from ftcjax import trace_cache
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -225,3 +226,15 @@ def test_kept_programs_run_on_two_devices_as_plain_jit_does(tmp_path):
     cold, warm, plain = run(), run(), run(FTCJAX_NO_TRACE_CACHE="1")
     assert cold["devices"] == 2 and cold["stats"]["exported"] == 1 and warm["stats"]["loaded"] == 1
     assert cold["pos"] == warm["pos"] == plain["pos"] and plain["stats"] == dict(loaded=0, exported=0, plain=0)
+
+
+def test_equal_static_arguments_held_by_distinct_objects_have_one_key():
+    """A resumed run reads its settings back from JSON, so its strings are other objects than a
+    fresh run's, which may share one object between two fields (the controller's name in the
+    tuner and in its SimConfig). A pickle's memo would write the shared one as a back-reference
+    and the other in full; the key's pickle has no memo, so equal values give equal bytes and the
+    resumed run finds the programs the fresh run kept."""
+    a, b = "".join(["pro", "posed"]), "".join(["pro", "posed"])
+    assert a is not b
+    shared, distinct = dict(x=a, y=(a, 0.5)), dict(x=a, y=(b, 0.5))
+    assert trace_cache._pickled(shared)[0] == trace_cache._pickled(distinct)[0]
