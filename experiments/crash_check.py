@@ -18,11 +18,19 @@ A flight crashes when it leaves the valid region (``SimConfig.diverge_*``). Per 
 the crashed count, the mean RMSE over the flights that did not crash and the worst flight's index.
 Writes DIR/crash_check.json (rewritten after each set, ``complete`` false until the last);
 ``render`` gives the table of docs/tuning.md (a test checks that it holds it as rendered).
+
+``--update`` flies only the sets ``--sets`` names and puts their rows into the DIR/crash_check.json
+already there (a set of the same label is replaced, a new one added, the others kept in file
+order), refusing a file whose seed, dt, precision or families differ from this run's:
+
+    python -m experiments.crash_check --out docs --update --sets px4_mix=px4:docs/tuned/px4_mix.json
+    python -m experiments.crash_check --out docs --name crash_check_seed3.json --seed 3 --update --sets ...
 """
 
 from __future__ import annotations
 
 import glob
+import json
 import os
 import sys
 import time
@@ -89,15 +97,33 @@ def check_family(res) -> dict:
                 rmse_mean=s["rmse_mean"], worst_sample=int(res.worst(1)[0]))
 
 
+def _header(families, n_first, n_other, seed, dt, dtype):
+    return dict(seed=seed, dt=dt, precision=np.dtype(dtype).name,
+                families=[dict(name=f, base=spec, ranges=r, duration=d, n=n_first if i == 0 else n_other)
+                          for i, (f, spec, r, d) in enumerate(families)])
+
+
+def merge(old: dict, new: dict) -> dict:
+    """``old`` (a finished crash_check.json's content) with ``new``'s rows put in: a row of the same
+    label replaced where it stood, a new label appended. ValueError if the two runs differ in
+    seed, dt, precision or families (their rows would not be comparable)."""
+    for k in ("seed", "dt", "precision", "families"):
+        if old.get(k) != new.get(k):
+            raise ValueError(f"the file there was made with another {k} ({old.get(k)!r}, this run {new.get(k)!r}); "
+                             "run the whole check instead of --update")
+    if not old.get("complete"):
+        raise ValueError("the file there is not complete; run the whole check instead of --update")
+    rows = {r["label"]: r for r in new["sets"]}
+    sets = [rows.pop(r["label"], r) for r in old["sets"]] + list(rows.values())
+    return dict(old, sets=sets, complete=True, crash_free=[r["label"] for r in sets if r["crashed"] == 0])
+
+
 def run(sets, families, n_first, n_other, seed, dt, dtype, out_path=None, chunk=2048, progress=True, cfg_kw=None):
     """The check (module docstring) of ``sets`` (from ``check_sets``) on ``families``; with
     ``out_path`` the JSON is rewritten after each set. ``cfg_kw``: further ``SimConfig`` fields
     (e.g. other ``diverge_*`` thresholds)."""
     bases = {f: ftcjax.Scenario.from_spec(spec, dtype) for f, spec, _, _ in families}
-    res = dict(seed=seed, dt=dt, precision=np.dtype(dtype).name,
-               families=[dict(name=f, base=spec, ranges=r, duration=d, n=n_first if i == 0 else n_other)
-                         for i, (f, spec, r, d) in enumerate(families)],
-               sets=[], complete=False)
+    res = dict(_header(families, n_first, n_other, seed, dt, dtype), sets=[], complete=False)
     t0 = time.perf_counter()
     for label, ctrl, path, gains in sets:
         row = dict(label=label, controller=ctrl, gains_file=path, families={})
@@ -144,8 +170,15 @@ def main(argv=None):
     p.add_argument("--dt", type=float, default=1e-3, help="step, s (default 1e-3)")
     p.add_argument("--duration", type=float, default=None,
                    help="seconds for every family (default: each family's own, 20-26 s)")
+    p.add_argument("--name", default="crash_check.json",
+                   help="the results file's name in --out (default crash_check.json; docs/crash_check_seed3.json "
+                        "holds seed 3's)")
+    p.add_argument("--update", action="store_true",
+                   help="fly only the --sets given and put their rows into the crash_check.json in --out")
     add_precision_arg(p, "float64")
     args = p.parse_args(argv)
+    if args.update and not args.sets:
+        p.error("--update needs --sets: the sets to fly again or add")
     if args.samples < 1 or args.samples_case2 < 1 or args.seed < 0 or not 0 < args.dt <= 0.01:
         p.error("--samples and --samples-case2 must be >= 1, --seed >= 0, --dt in (0, 0.01] s")
     if args.duration is not None and not 0 < args.duration <= 3600:
@@ -157,18 +190,31 @@ def main(argv=None):
     if not sets:
         p.error("--sets: no gains files found (docs/tuned/*.json)")
     families = FAMILIES if args.duration is None else tuple((f, s, r, args.duration) for f, s, r, _ in FAMILIES)
-    prepare_out(p, args.out, files=("crash_check.json",))
+    if os.sep in args.name or not args.name.endswith(".json"):
+        p.error(f"--name must be a file name ending in .json, got {args.name!r}")
+    prepare_out(p, args.out, files=(args.name,))
     dtype = setup_precision(args)
     try:
         loaded = check_sets(sets, dtype)
     except ValueError as e:
         p.error(f"--sets: {e}")
+    path = os.path.join(args.out, args.name)
+    old = None
+    if args.update:
+        try:
+            old = json.loads(open(path).read())
+            merge(old, dict(_header(families, args.samples_case2, args.samples, args.seed, args.dt, dtype), sets=[]))
+        except (OSError, ValueError) as e:
+            p.error(f"--update: {path}: {e}")
     sys.stderr.write(f"{len(loaded)} gain sets x {len(families)} families, seed {args.seed}, dt {args.dt:g} s, "
                      f"{'float32' if args.float32 else 'float64'}\n")
     res = run(loaded, families, args.samples_case2, args.samples, args.seed, args.dt, dtype,
-              out_path=os.path.join(args.out, "crash_check.json"))
+              out_path=None if old else path)
+    if old:
+        res = merge(old, res)
+        write_json(path, res)
     print(render(res))
-    print(f"wrote {args.out}/crash_check.json")
+    print(f"wrote {path}")
     return 0
 
 

@@ -75,3 +75,20 @@ def test_crashes_are_counted_per_sample():
     hard, easy = strict["sets"][0]["families"]["case2"], sound["sets"][0]["families"]["case2"]
     assert hard["crashed_samples"] == [0, 1, 2] and hard["rmse_mean"] is None and strict["crash_free"] == []
     assert easy["crashed"] == 0 and easy["rmse_mean"] > 0 and sound["crash_free"] == ["paper"]
+
+
+def test_an_update_replaces_its_sets_rows_and_refuses_another_run():
+    """--update's merge: a set of the same label is replaced where it stood, a new one appended,
+    crash_free recomputed from the rows; a file of another seed (its rows would be other flights)
+    or an unfinished one is refused with the field named."""
+    head = dict(seed=2, dt=1e-3, precision="float64", families=[dict(name="case2", n=4)])
+    old = dict(head, sets=[dict(label="a", crashed=1), dict(label="b", crashed=0)], complete=True,
+               crash_free=["b"])
+    new = dict(head, sets=[dict(label="a", crashed=0), dict(label="c", crashed=2)], complete=True)
+    got = crash_check.merge(old, new)
+    assert [r["label"] for r in got["sets"]] == ["a", "b", "c"] and got["sets"][0]["crashed"] == 0
+    assert got["crash_free"] == ["a", "b"] and got["complete"]
+    with pytest.raises(ValueError, match="another seed"):
+        crash_check.merge(old, dict(new, seed=3))
+    with pytest.raises(ValueError, match="not complete"):
+        crash_check.merge(dict(old, complete=False), new)
