@@ -17,22 +17,25 @@ import numpy as np
 __all__ = ["atomic_path", "write_json", "write_text", "save_npz", "save_figure", "temporary_name"]
 
 
-def temporary_name(path: str) -> str:
+def temporary_name(path: str, per_process: bool = False) -> str:
     """The temporary that ``atomic_path`` writes ``path`` through: ``.NAME.tmp.EXT`` beside it
-    (the extension kept last, as ``np.savez`` requires)."""
+    (the extension kept last, as ``np.savez`` requires); ``.NAME.PID.tmp.EXT`` with
+    ``per_process``."""
     folder, name = os.path.split(path)
     stem, ext = os.path.splitext(name)
-    return os.path.join(folder, f".{stem}.tmp{ext}")
+    return os.path.join(folder, f".{stem}.{os.getpid()}.tmp{ext}" if per_process else f".{stem}.tmp{ext}")
 
 
 @contextlib.contextmanager
-def atomic_path(path: str, make_folder: bool = True):
+def atomic_path(path: str, make_folder: bool = True, per_process: bool = False):
     """Yield a temporary path to write; on a clean exit it replaces ``path``, on any exception
-    (KeyboardInterrupt included) it is removed and the exception re-raised."""
+    (KeyboardInterrupt included) it is removed and the exception re-raised. ``per_process``: a
+    temporary of this process's own, for a file that several processes may write at once (each
+    renames a whole file into place, so a reader still sees no part)."""
     folder = os.path.dirname(path)
     if make_folder and folder:
         os.makedirs(folder, exist_ok=True)
-    tmp = temporary_name(path)
+    tmp = temporary_name(path, per_process)
     try:
         yield tmp
         os.replace(tmp, path)

@@ -44,6 +44,7 @@ import sys
 import jax
 
 from . import compile_cache
+from .files import atomic_path
 
 __all__ = ["program", "trust", "trusted_packages", "folder", "stats", "disabled_by_env", "Program", "ENV_OFF"]
 
@@ -341,20 +342,13 @@ class Program:
             _warn("traced programs are not kept between runs: jax.export's serializer needs the flatbuffers "
                   "package (pip install flatbuffers)")
             return
-        # A temporary of this process's own (several processes may write the same entry at once:
-        # the test workers, a sweep's hosts), renamed into place whole: a reader sees no part.
-        tmp = f"{path}.{os.getpid()}.tmp"
+        # several processes may write the same entry at once (the test workers, a sweep's hosts)
         try:
             os.makedirs(where, mode=0o700, exist_ok=True)
-            with open(tmp, "wb") as fh:
+            with atomic_path(path, make_folder=False, per_process=True) as tmp, open(tmp, "wb") as fh:
                 fh.write(blob)
-            os.replace(tmp, path)
         except OSError as e:
             _warn(f"traced programs cannot be kept in {where} ({e.strerror or e}); the run goes on")
-            try:
-                os.remove(tmp)
-            except OSError:
-                pass
 
 
 def program(fun=None, *, static_argnums=(), canonical=None, key=None):
