@@ -48,17 +48,12 @@ def parse_stages(text: str):
 
 
 def _finished(folder: str):
-    """The chosen record of the finished run in ``folder``, or None."""
+    """The history of the finished run in ``folder`` (its last record ``chosen``), or None."""
     path = os.path.join(folder, "history.json")
     if not (os.path.isfile(path) and os.path.isfile(os.path.join(folder, "best_gains.json"))):
         return None
     hist = json.loads(open(path).read())
-    return hist[-1] if hist and hist[-1].get("phase") == "chosen" else None
-
-
-def _start_record(folder: str):
-    hist = json.loads(open(os.path.join(folder, "history.json")).read())
-    return next((h for h in hist if h.get("phase") == "start"), {})
+    return hist if hist and hist[-1].get("phase") == "chosen" else None
 
 
 def run(start: str, stages, out: str, tune_args, progress=True):
@@ -66,7 +61,8 @@ def run(start: str, stages, out: str, tune_args, progress=True):
     rows, prev = [], start
     for k, bounds in enumerate(stages):
         folder = os.path.join(out, f"{k}_{bounds}")
-        if _finished(folder) is None:
+        hist = _finished(folder)
+        if hist is None:
             if progress:
                 sys.stderr.write(f"stage {k + 1}/{len(stages)}: {bounds}, from {prev}\n")
             if os.path.isfile(os.path.join(folder, "checkpoint.npz")):     # an interrupted stage
@@ -76,9 +72,12 @@ def run(start: str, stages, out: str, tune_args, progress=True):
                                                   "--overwrite"])
             if rc not in (0, None):
                 raise RuntimeError(f"stage {bounds}: tuning.tune exited with status {rc}")
-        chosen = _finished(folder)
+            hist = _finished(folder)
+            if hist is None:
+                raise RuntimeError(f"stage {bounds}: tuning.tune ended without a chosen iterate in {folder}")
+        chosen = hist[-1]
         best = os.path.join(folder, "best_gains.json")
-        st = _start_record(folder)
+        st = next((h for h in hist if h.get("phase") == "start"), {})
         rows.append(dict(stage=k, bounds=bounds, start_file=prev, folder=folder, best_gains=best,
                          restored=st.get("restored"), restore_distance=st.get("restore_distance"),
                          start_smallest=st.get("smallest"),

@@ -103,16 +103,21 @@ def _header(families, n_first, n_other, seed, dt, dtype):
                           for i, (f, spec, r, d) in enumerate(families)])
 
 
-def merge(old: dict, new: dict) -> dict:
-    """``old`` (a finished crash_check.json's content) with ``new``'s rows put in: a row of the same
-    label replaced where it stood, a new label appended. ValueError if the two runs differ in
-    seed, dt, precision or families (their rows would not be comparable)."""
+def check_mergeable(old: dict, header: dict):
+    """ValueError unless ``old`` (a crash_check.json's content) is finished and was made with
+    ``header``'s seed, dt, precision and families (else their rows would not be comparable)."""
     for k in ("seed", "dt", "precision", "families"):
-        if old.get(k) != new.get(k):
-            raise ValueError(f"the file there was made with another {k} ({old.get(k)!r}, this run {new.get(k)!r}); "
-                             "run the whole check instead of --update")
+        if old.get(k) != header.get(k):
+            raise ValueError(f"the file there was made with another {k} ({old.get(k)!r}, this run "
+                             f"{header.get(k)!r}); run the whole check instead of --update")
     if not old.get("complete"):
         raise ValueError("the file there is not complete; run the whole check instead of --update")
+
+
+def merge(old: dict, new: dict) -> dict:
+    """``old`` (a finished crash_check.json's content) with ``new``'s rows put in: a row of the same
+    label replaced where it stood, a new label appended (``check_mergeable`` first)."""
+    check_mergeable(old, new)
     rows = {r["label"]: r for r in new["sets"]}
     sets = [rows.pop(r["label"], r) for r in old["sets"]] + list(rows.values())
     return dict(old, sets=sets, complete=True, crash_free=[r["label"] for r in sets if r["crashed"] == 0])
@@ -203,7 +208,7 @@ def main(argv=None):
     if args.update:
         try:
             old = json.loads(open(path).read())
-            merge(old, dict(_header(families, args.samples_case2, args.samples, args.seed, args.dt, dtype), sets=[]))
+            check_mergeable(old, _header(families, args.samples_case2, args.samples, args.seed, args.dt, dtype))
         except (OSError, ValueError) as e:
             p.error(f"--update: {path}: {e}")
     sys.stderr.write(f"{len(loaded)} gain sets x {len(families)} families, seed {args.seed}, dt {args.dt:g} s, "
