@@ -17,7 +17,7 @@ from ftcjax.cli import (
     command_parser,
     scenario_help,
 )
-from ftcjax.stability import STATES
+from ftcjax.stability import BOUND_SETS_HELP, STATES
 from tuning.checkpoint import (
     CheckpointError,
     read_checkpoint,
@@ -49,8 +49,7 @@ _HELP = dict(
     w_headroom="weight of the thrust-headroom term: the time the applied thrust spends in the top of its range "
                "(0: off, the default)",
     headroom="the fraction of the thrust range above which the headroom term counts (default 0.9)",
-    bounds="bound set of the stability constraint: full_envelope, near_hover, band10, band20, band40 or any "
-           "bandNN (+-NN %% of hover thrust, NN in 1..99) (default near_hover)",
+    bounds="bound set of the stability constraint: " + BOUND_SETS_HELP.replace("%", "%%") + " (default near_hover)",
     state="anti-windup state of the constraint (default unsaturated)",
     margin_floor="every iterate keeps every constraint >= this relative margin (default 0.01)",
     projection_iters="Gauss-Newton steps of the projection (default 8)",
