@@ -14,7 +14,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from . import trace_cache
 from .closed_loop import rollout_impl
 from .memory import check_log_memory
-from .scenarios import Scenario, batch_size
+from .scenarios import Scenario, batch_size, first_rows, pad_rows
 from .soa import soa_vmap
 from .types import Log, SimConfig, is_concrete
 from .validation import canonical, resolved, validate_config, validate_gains
@@ -92,15 +92,6 @@ def shard_samples(tree, mesh: Mesh | None = None):
         return jax.make_array_from_callback(x.shape, sh, lambda idx: x[idx])
 
     return jax.tree_util.tree_map(put, tree)
-
-
-def _pad(tree, n_to):
-    def pad(x):
-        x = jnp.asarray(x)
-        extra = n_to - x.shape[0]
-        return x if extra == 0 else jnp.concatenate([x, jnp.repeat(x[-1:], extra, 0)], 0)
-
-    return jax.tree_util.tree_map(pad, tree)
 
 
 def _to_host(tree):
@@ -194,8 +185,8 @@ def rollout_batch(cfg: SimConfig, gains, scenarios: Scenario, *, gains_batched: 
     unit = n_dev * (micro_batch or 1)
     Bp = -(-B // unit) * unit
     if Bp != B:
-        scenarios = _pad(scenarios, Bp)
-        gains = _pad(gains, Bp) if gains_batched else gains
+        scenarios = pad_rows(scenarios, Bp)
+        gains = pad_rows(gains, Bp) if gains_batched else gains
     # The same per-device program runs on one device or many (shard_map over a 1-device mesh
     # too), so that results do not depend on the device count.
     # Without micro-batching on one device: a plain vmap, which also lets jit partition the batch
@@ -217,7 +208,7 @@ def rollout_batch(cfg: SimConfig, gains, scenarios: Scenario, *, gains_batched: 
             # second multi-device program (an all-gather), and XLA's CPU collectives can deadlock
             # when the host's threads are oversubscribed (seen: a sweep hung at 0 % CPU).
             return jax.tree_util.tree_map(lambda a: jnp.asarray(np.asarray(a)[:B]), out)
-    return jax.tree_util.tree_map(lambda a: a[:B], out) if Bp != B else out
+    return first_rows(out, B) if Bp != B else out
 
 
 def lower_rollout_batch(cfg: SimConfig, gains, scenarios: Scenario, micro_batch: int = 0, devices=None,

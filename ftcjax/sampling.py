@@ -20,7 +20,7 @@ import numpy as np
 
 from . import quaternion as quat
 from .faults import FaultParams
-from .scenarios import Scenario
+from .scenarios import Scenario, first_rows
 from .sensors import SensorParams
 from .turbulence import dryden_components, low_altitude
 
@@ -256,6 +256,18 @@ def _sample_impl(keys, base, r):
 _sample_jit = jax.jit(_sample_impl, static_argnums=2)
 
 
+def draw_size(n: int) -> int:
+    """How many samples one draw of ``n`` computes: the next power of two from 8 to 4,096, above
+    that the next multiple of 4,096. Sample i depends only on (seed, base, ranges, i), so drawing
+    a few more and keeping the first n changes nothing; it lets every n of a bucket share one
+    compiled program (each batch size would otherwise compile its own, ~2 s on a CPU)."""
+    if n <= 8:
+        return 8
+    if n <= 4096:
+        return 1 << (n - 1).bit_length()
+    return -(-n // 4096) * 4096
+
+
 def sample_scenarios(seed: int, n: int, base: Scenario | None = None, ranges: ScenarioRanges | None = None,
                      start: int = 0):
     """Samples ``start .. start+n-1`` of the stream (seed, base, ranges).
@@ -276,5 +288,7 @@ def sample_scenarios(seed: int, n: int, base: Scenario | None = None, ranges: Sc
         raise TypeError(f"ranges must be ScenarioRanges, got {type(ranges).__name__}")
     ranges.validate()
     base.validate()
-    keys = _indices_keys(int(seed), jnp.arange(start, start + n, dtype=jnp.uint32))
-    return _sample_jit(keys, base, ranges)
+    m = draw_size(int(n))
+    keys = _indices_keys(int(seed), jnp.arange(start, start + m, dtype=jnp.uint32))
+    out = _sample_jit(keys, base, ranges)
+    return out if m == n else first_rows(out, int(n))

@@ -7,6 +7,7 @@ are the paper's settings. ``stack`` turns a list of scenarios into a batch (lead
 
 from __future__ import annotations
 
+import functools
 import json
 from typing import Any
 
@@ -21,7 +22,8 @@ from .types import PlantState, is_concrete, pytree
 
 QUAT_NORM_TOL = 1e-6   # |norm - 1| accepted for x0.quat (from_euler gives ~1e-16)
 
-__all__ = ["Scenario", "stack", "batch_size", "index", "read_waypoints", "SCENARIO_NAMES", "DURATIONS"]
+__all__ = ["Scenario", "stack", "batch_size", "index", "first_rows", "pad_rows", "read_waypoints", "SCENARIO_NAMES",
+           "DURATIONS"]
 
 SCENARIO_NAMES = ("case1", "case2", "circle", "slalom")
 # How long each named scenario is flown to reproduce it (s; docs/readings.md, Durations): Case 2
@@ -223,3 +225,22 @@ def batch_size(tree) -> int:
 def index(tree, i):
     """The i-th sample of a batched pytree."""
     return jax.tree_util.tree_map(lambda l: l[i], tree)
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def first_rows(tree, n: int):
+    """The first ``n`` samples of every leaf of a batched pytree, as one compiled program per
+    (structure, shapes, n): a slice per leaf run op by op would compile a small program for each
+    leaf shape instead."""
+    return jax.tree_util.tree_map(lambda l: l[:n], tree)
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def pad_rows(tree, n: int):
+    """Every leaf of a batched pytree extended to ``n`` samples with copies of its last one (one
+    compiled program per structure, shapes and n)."""
+    def pad(l):
+        extra = n - l.shape[0]
+        return l if extra == 0 else jnp.concatenate([l, jnp.repeat(l[-1:], extra, 0)], 0)
+
+    return jax.tree_util.tree_map(pad, tree)

@@ -29,6 +29,8 @@ import pytest
 
 from ftcjax import compile_cache
 
+pytest_plugins = ("compile_report",)     # --compile-report FILE: where each test's seconds go
+
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
 # The same folder keeps traced programs too (ftcjax.trace_cache), for this process and the others.

@@ -97,6 +97,22 @@ def test_sampler_reproducible_and_sliceable():
     np.testing.assert_allclose(np.linalg.norm(np.asarray(a.x0.quat), axis=-1), 1.0, rtol=1e-12)
 
 
+def test_draws_of_any_size_in_a_bucket_are_one_program_and_the_same_samples():
+    """Sample i depends only on (seed, base, ranges, i): draws of 3, 5 and 7 (one bucket,
+    ``draw_size`` 8) hold bitwise the first samples of a draw of 16 on every leaf, and the three
+    share one compiled sampling program (its cache grows by one entry at most, not three:
+    none when an earlier test compiled that bucket)."""
+    from ftcjax import sampling  # noqa: PLC0415
+    assert [sampling.draw_size(n) for n in (1, 8, 9, 4096, 4097)] == [8, 8, 16, 4096, 8192]
+    big = jax.tree_util.tree_leaves(sample_scenarios(11, 16))
+    before = sampling._sample_jit._cache_size()
+    for n in (3, 5, 7):
+        leaves = jax.tree_util.tree_leaves(sample_scenarios(11, n))
+        assert all(np.array_equal(np.asarray(x), np.asarray(y)[:n]) for x, y in zip(leaves, big, strict=True))
+        assert all(np.shape(x)[:1] == (n,) for x in leaves)
+    assert sampling._sample_jit._cache_size() - before <= 1
+
+
 def test_sampler_none_is_the_base():
     """Collapsed ranges: the base plant, reference, coefficients and initial state exactly; the
     sampled disturbances (wind, CoM offset) are zero, as documented."""

@@ -51,7 +51,9 @@ from .costs import (  # noqa: F401  (the costs the step runs; public names re-ex
     Bound,
     _bound,
     _programs_tuner,
+    _projection,
     _smallest_constraint,
+    _soft_smallest,
     loss_fn,
     parametrization,
     sample_costs,
@@ -60,7 +62,7 @@ from .costs import (  # noqa: F401  (the costs the step runs; public names re-ex
 )
 from .estimators import Estimate
 from .mixture import Mixture
-from .projection import accept, initial_state, project, restore, unprojected
+from .projection import accept, initial_state, restore, unprojected
 from .tuner import TRAIN_SIM, TRAIN_SURROGATE, Constraint, Descent, Tuner, adam  # noqa: F401  (the static description)
 
 __all__ = [
@@ -197,8 +199,11 @@ def init(tuner: Tuner, gains0, batch, seed: int = 0) -> TuneState:
     bound = _bound(tuner, gains0)
     smallest = float("inf")
     if bound is not None:
-        cmin = functools.partial(_smallest_constraint, tuner.spec, tuner.active_constraint, gains0)
-        theta, smallest, _ = restore(bound.values, theta, bound.floor, cmin=cmin)
+        programs = [functools.partial(f, tuner.spec, tuner.active_constraint, gains0)
+                    for f in (_smallest_constraint, _projection, _soft_smallest)]
+        theta, smallest, _ = restore(bound.values, theta, bound.floor, cmin=programs[0],
+                                     proj=lambda x, n: programs[1](x, jnp.asarray(n, jnp.int32))[:2],
+                                     ascent=programs[2])
     theta, gains0 = _placed_like((jnp.asarray(theta), gains0), batch)
     loss = train_loss(tuner, gains0, theta, batch)
     return _init_state(tuner, gains0, theta, loss, jnp.asarray(seed, jnp.uint32), jnp.asarray(smallest, theta.dtype))
@@ -236,12 +241,11 @@ def _inner_update(tuner: Tuner, state: TuneState, est: Estimate):
     return grad, u, inner_new, state.theta + u
 
 
-@functools.partial(trace_cache.program, static_argnums=0, canonical=_programs_tuner)
 def _project_point(tuner: Tuner, base, x):
-    """``projection.project`` of x onto {constraint >= floor}: one compiled program for the
-    proposal and every descent trial. (point, constraint values there, updates used)."""
-    bound = _bound(tuner, base)
-    return project(bound.values, x, bound.floor, bound.iters)
+    """``projection.project`` of x onto {constraint >= floor} (``costs._projection``, the one
+    program of the proposal, every descent trial and ``restore``). (point, values, updates used)."""
+    c = tuner.active_constraint
+    return _projection(tuner.spec, c, base, x, jnp.asarray(c.iters, jnp.int32))
 
 
 @functools.partial(jax.jit, static_argnums=0)

@@ -17,11 +17,13 @@ import ftcjax
 from ftcjax import trace_cache
 from ftcjax.soa import soa_vmap
 from ftcjax.stability import StabilityBounds
+from ftcjax.stability.solver import softmin
 
 from .estimators import _mean_ok
 from .mixture import Mixture
 from .objective import SampleCosts, sample_cost
 from .parametrize import Parametrization
+from .projection import project
 from .tuner import Tuner
 
 __all__ = ["Bound", "parametrization", "stability_constraint", "sample_costs", "loss_fn", "train_loss"]
@@ -61,6 +63,22 @@ def _smallest_constraint(spec, constraint, base, theta):
     (controller, constraint) and process, whatever the base gains and the rest of the tuner (a
     closure jitted afresh in each run traced and compiled it again every time)."""
     return jnp.min(_constraint_values(spec, constraint, base, theta))
+
+
+@functools.partial(trace_cache.program, static_argnums=(0, 1))
+def _projection(spec, constraint, base, x, iters):
+    """``projection.project`` of x onto {constraint >= floor} in at most ``iters`` (a traced
+    int) Gauss-Newton updates, (point, constraint values there, updates used): one program per
+    (controller, constraint) and process for the step's proposal, every descent trial and
+    ``restore``'s projection, whatever the rest of the tuner."""
+    return project(functools.partial(_constraint_values, spec, constraint, base), x, constraint.floor, iters)
+
+
+@functools.partial(trace_cache.program, static_argnums=(0, 1))
+def _soft_smallest(spec, constraint, base, x):
+    """Value and gradient of the soft minimum (temperature 0.01) of the constraint values at x:
+    the objective of ``restore``'s ascent, compiled once per (controller, constraint)."""
+    return jax.value_and_grad(lambda t: softmin(_constraint_values(spec, constraint, base, t), 0.01))(x)
 
 
 def _bound(tuner, base):

@@ -189,7 +189,8 @@ class RestoreError(ValueError):
 
 
 def restore(constraint: Callable, theta, floor: float = 0.01, iters: int = 400, step: float = 0.05,
-            projection_iters: int = 60, cmin: Optional[Callable] = None):
+            projection_iters: int = 60, cmin: Optional[Callable] = None, proj: Optional[Callable] = None,
+            ascent: Optional[Callable] = None):
     """A feasible start near ``theta``: (theta', smallest constraint there, how: "unchanged",
     "projected" or "ascent"). Runs eagerly (it loops on the host).
 
@@ -202,7 +203,9 @@ def restore(constraint: Callable, theta, floor: float = 0.01, iters: int = 400, 
        >= floor + 2 BUFFER.
     ``cmin``: a compiled theta -> min(constraint(theta)) to use for the tests of steps 1 and 3
     (default: ``constraint``'s minimum, jitted here), so that a caller that restores often can
-    compile it once (``tuning.init`` does).
+    compile it once (``tuning.init`` does); likewise ``proj``, a compiled (theta, iterations) ->
+    ``project(constraint, theta, floor, iterations)[:2]``, and ``ascent``, a compiled theta ->
+    value and gradient of ``softmin(constraint(theta), 0.01)``.
     Raises RestoreError if none reaches the set."""
     theta = jnp.asarray(theta)
     if cmin is None:
@@ -210,11 +213,12 @@ def restore(constraint: Callable, theta, floor: float = 0.01, iters: int = 400, 
     c0 = float(cmin(theta))
     if c0 >= floor:
         return theta, c0, "unchanged"
-    proj = jax.jit(lambda x: project(constraint, x, floor, projection_iters)[:2])
-    x, c = proj(theta)
+    if proj is None:
+        proj = jax.jit(lambda x, n: project(constraint, x, floor, n)[:2])
+    x, c = proj(theta, projection_iters)
     if bool(jnp.all(jnp.isfinite(x))) and float(jnp.min(c)) >= floor:
         return x, float(jnp.min(c)), "projected"
-    vg = jax.jit(jax.value_and_grad(lambda x: softmin(constraint(x), 0.01)))
+    vg = ascent or jax.jit(jax.value_and_grad(lambda x: softmin(constraint(x), 0.01)))
     x, history = ascend_then_pull_back(vg, cmin, theta, floor + 2 * BUFFER, iters, step, bisections=30)
     if history[-1] < floor:
         raise RestoreError(
