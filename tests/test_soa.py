@@ -9,6 +9,7 @@ observers amplify round-off (docs/performance.md, "The fused step"), so rollouts
 to 1e-8 over a few hundred steps.
 """
 
+import functools
 import os
 import subprocess
 import sys
@@ -45,10 +46,17 @@ def _close(a, b, rtol):
             np.testing.assert_array_equal(x, y)
 
 
+@functools.partial(jax.jit, static_argnums=0)
+def _reference_step(cfg, gains, scs, carry, k):
+    """The reference: jax.vmap of one closed-loop step, with the gains and the step index k as
+    arguments, so that one compiled program per controller advances the warm-up
+    (``_random_carries``) and gives the reference step."""
+    return jax.vmap(lambda sc, c: closed_loop_step(cfg, gains, sc, c, k))(scs, carry)
+
+
 def _random_carries(cfg, gains, scs):
     """One loop carry per sample, at the sampled (random) initial states, advanced 7 steps by the
-    reference (one traced step in a loop) so that the controllers' observers and filters hold
-    nonzero states."""
+    reference so that the controllers' observers and filters hold nonzero states."""
     spec = controller_spec(cfg)
 
     def init(sc):
@@ -57,28 +65,29 @@ def _random_carries(cfg, gains, scs):
             lambda b: b[0], ftcjax.sensors.sensor_init(sc.sensors, sc.x0))
         cs = spec.init(cfg, gains, ControllerInfo.from_scenario(sc), x_meas, exo[1])
         buf = None if sc.sensors is None else ftcjax.sensors.sensor_init(sc.sensors, sc.x0)
-        c = LoopCarry(plant=sc.x0, ctrl=cs, diverged=jnp.asarray(False), sensor=buf, invalid=jnp.asarray(False))
-        return jax.lax.fori_loop(0, 7, lambda k, c: closed_loop_step(cfg, gains, sc, c, k)[0], c)
+        return LoopCarry(plant=sc.x0, ctrl=cs, diverged=jnp.asarray(False), sensor=buf, invalid=jnp.asarray(False))
 
-    return jax.jit(jax.vmap(init))(scs)
+    c = jax.jit(jax.vmap(init))(scs)
+    for k in range(7):
+        c = _reference_step(cfg, gains, scs, c, jnp.asarray(k, jnp.int32))[0]
+    return c
+
+
+# Random initial errors, wind, turbulence, CoM offsets, plant multipliers and sensor noise and delay
+# (the sensor buffer's delayed read is a gather at a run-time index: the one operation of the step
+# that the fused path applies whole, by vmap).
+SENSING = ScenarioRanges.sensing(noise=1.0, delay=(0, 2))
 
 
 @pytest.mark.parametrize("name", list(CONTROLLERS))
 def test_one_step_of_every_controller_equals_vmap_on_random_states(name):
-    # Random initial errors, wind, turbulence, CoM offsets, plant multipliers and sensor noise
-    # and delay (the sensor buffer's delayed read is a gather at a run-time index: the one
-    # operation of the step that the fused path applies whole, by vmap).
     cfg = resolved(ftcjax.SimConfig(dt=1e-3, duration=0.01, controller=name))
     gains = CONTROLLERS[name].default_gains(jnp.float64)
-    scs, _ = sample_scenarios(3, 4, ranges=ScenarioRanges.sensing(noise=1.0, delay=(0, 2)))
+    scs, _ = sample_scenarios(3, 4, ranges=SENSING)
     carry = _random_carries(cfg, gains, scs)
     k = jnp.asarray(7, jnp.int32)
-
-    def step(sc, c):
-        return closed_loop_step(cfg, gains, sc, c, k)
-
-    ref = jax.jit(jax.vmap(step))(scs, carry)
-    got = jax.jit(soa_vmap(step))(scs, carry)
+    ref = _reference_step(cfg, gains, scs, carry, k)
+    got = jax.jit(soa_vmap(lambda sc, c: closed_loop_step(cfg, gains, sc, c, k)))(scs, carry)
     _close(got, ref, 1e-12)
 
 

@@ -39,6 +39,7 @@ device per CPU core (``ftcjax.devices.use_all_cores``) unless XLA_FLAGS already 
 
 from __future__ import annotations
 
+import functools
 import os
 import sys
 import time
@@ -122,10 +123,10 @@ class Run:
 
     def _validate_one(self, gains, val):
         log = ftcjax.rollout_batch(self.val_cfg, gains, val)
-        sc, _ = per_sample_cost(log, val, self.val_cfg, self.tuner.objective)
+        sc, loss = _scored(self.tuner.objective, self.val_cfg, log, val)
         J, crashed, rmse = (np.asarray(x) for x in sc)
         ok = ~crashed
-        out = dict(val_loss=float(np.asarray(self.tuner.objective.aggregate(sc.J))), val_diverged=int(crashed.sum()))
+        out = dict(val_loss=float(loss), val_diverged=int(crashed.sum()))
         if not ok.any():
             return dict(out, val_rmse=None, val_cvar95=None)
         return dict(out, val_rmse=float(rmse[ok].mean()), val_cvar95=float(ftcjax.metrics.cvar(rmse[ok], 0.95)))
@@ -293,6 +294,14 @@ class Run:
                          f"rejected {rec['rejected_total']} elapsed {rec['elapsed']:6.0f}s ETA "
                          + (f"{eta:6.0f}s   " if np.isfinite(eta) else "     - s   "))
         sys.stderr.flush()
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1))
+def _scored(objective, cfg, log, scenarios):
+    """A validation log's per-sample costs and the objective's aggregate of them, as one compiled
+    program (op by op, each of the metrics' operations compiled a small program of its own)."""
+    sc, _ = per_sample_cost(log, scenarios, cfg, objective)
+    return sc, objective.aggregate(sc.J)
 
 
 class RunStopped(RuntimeError):
