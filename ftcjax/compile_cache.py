@@ -42,10 +42,11 @@ __all__ = ["ENV_DIR", "ENV_OFF", "MIN_COMPILE_SECS", "default_dir", "configured_
 
 ENV_DIR = "FTCJAX_CACHE_DIR"
 ENV_OFF = "FTCJAX_NO_CACHE"
-# Programs that compile faster than this are not written (JAX's default is 1 s). The rollouts,
-# gradients and validations this project compiles all take longer; the many small eager
-# programs would only fill the folder.
-MIN_COMPILE_SECS = 0.5
+# Programs that compile faster than this are not written (JAX's default is 1 s). 0: every
+# program is kept, the small ones of eager operations too (a command's setup compiles 70-180 of
+# them, ~30 ms each; loading one takes about half that): a warm tiny tune then started in 8.3-10 s
+# against 10.3-12.3 s with 0.5 (three runs each, 2 cores). They add a few MB to the folder.
+MIN_COMPILE_SECS = 0.0
 
 _state = dict(dir=None, warned=False, hooked=False)
 

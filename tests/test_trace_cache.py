@@ -167,8 +167,9 @@ cfg = validation.resolved(ftcjax.SimConfig(dt=2.5e-3, duration=0.5, log_every=10
 keys = dict(estimate=disk_key(core._estimate, t, g0, theta, key, train),
             train_loss=disk_key(core.train_loss, t, g0, theta, train),
             other_lr=disk_key(core._estimate, s.replace(lr=0.5).tuner(), g0, theta, key, train),
-            project=disk_key(core._project_point, t, g0, theta),
+            project=disk_key(core._projection, t.spec, t.active_constraint, g0, theta, jnp.asarray(8, jnp.int32)),
             smallest=disk_key(core._smallest_constraint, t.spec, t.active_constraint, g0, theta),
+            ascent=disk_key(core._soft_smallest, t.spec, t.active_constraint, g0, theta),
             validation=disk_key(batching._rollout_batch_jit, cfg, g0, train, False, 64, None, "fused"))
 print(json.dumps(keys))
 '''
