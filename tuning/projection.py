@@ -70,7 +70,8 @@ def _linearize(cons, x, eye):
 
 def project(cons, theta_c, floor, iters):
     """The point nearest ``theta_c`` with every ``cons >= floor`` (Gauss-Newton on the linearised
-    problem, at most ``iters`` updates). A feasible ``theta_c`` is returned unchanged; otherwise
+    problem, at most ``iters`` updates: an int, or a traced integer scalar, so that one compiled
+    program serves several counts). A feasible ``theta_c`` is returned unchanged; otherwise
     the iteration runs until it is feasible and its step has converged (quadratic convergence: one
     or two steps after feasibility). Returns (theta, constraint values there, updates used).
 
