@@ -148,8 +148,9 @@ def test_gradients_through_the_fused_engine_equal_the_vmap_engine():
         log = ftcjax.rollout_batch(cfg, g, scs, engine=engine, micro_batch=2)
         return jnp.mean(jnp.sum((log.state.pos_w - log.ref_pos) ** 2, -1))
 
-    a = jax.grad(loss)(gains, "fused")
-    b = jax.grad(loss)(gains, "vmap")
+    grad = jax.jit(jax.grad(loss), static_argnums=1)     # one program per engine, forward and reverse
+    a = grad(gains, "fused")
+    b = grad(gains, "vmap")
     _close(a, b, 1e-8)
     assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree_util.tree_leaves(a))
 

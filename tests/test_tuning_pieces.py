@@ -259,7 +259,7 @@ def test_a_user_objective_and_a_user_estimator_run_through_the_tuner():
     theta = tuning.parametrization(tuner, g).to_theta(g)
     est = _CentralDifferences()(lambda th, b, m=None: tuning.sample_costs(tuner, g, th, b, m), theta, sc,
                                 None, obj)
-    exact = jax.jacfwd(lambda th: obj.aggregate(tuning.sample_costs(tuner, g, th, sc).J))(theta)
+    exact = jax.jit(jax.jacfwd(lambda th: obj.aggregate(tuning.sample_costs(tuner, g, th, sc).J)))(theta)
     np.testing.assert_allclose(np.asarray(est.grad), np.asarray(exact), rtol=1e-5, atol=1e-12)
     new2, info2 = tuning.step(new, sc)
     for i in (info, info2):
