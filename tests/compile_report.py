@@ -8,6 +8,7 @@ into FILE, tests sorted by wall time. Read it with ``python -m json.tool FILE | 
 """
 from __future__ import annotations
 
+import glob
 import json
 import logging
 import os
@@ -89,12 +90,10 @@ def pytest_unconfigure(config):
             json.dump(state["tests"], fh)
         return
     tests = dict(state["tests"])
-    for i in range(64):
-        part = f"{state['path']}.gw{i}"
-        if os.path.exists(part):
-            with open(part) as fh:
-                tests.update(json.load(fh))
-            os.remove(part)
+    for part in glob.glob(f"{glob.escape(state['path'])}.gw*"):
+        with open(part) as fh:
+            tests.update(json.load(fh))
+        os.remove(part)
     order = sorted(tests.items(), key=lambda kv: -kv[1]["wall_s"])
     total = {k: round(sum(v[k] for _, v in order), 1) for k in ("wall_s", "trace_s", "lower_s", "compile_s")}
     with open(state["path"], "w") as fh:

@@ -199,11 +199,11 @@ def init(tuner: Tuner, gains0, batch, seed: int = 0) -> TuneState:
     bound = _bound(tuner, gains0)
     smallest = float("inf")
     if bound is not None:
-        programs = [functools.partial(f, tuner.spec, tuner.active_constraint, gains0)
-                    for f in (_smallest_constraint, _projection, _soft_smallest)]
-        theta, smallest, _ = restore(bound.values, theta, bound.floor, cmin=programs[0],
-                                     proj=lambda x, n: programs[1](x, jnp.asarray(n, jnp.int32))[:2],
-                                     ascent=programs[2])
+        spec, c = tuner.spec, tuner.active_constraint
+        theta, smallest, _ = restore(
+            bound.values, theta, bound.floor, cmin=functools.partial(_smallest_constraint, spec, c, gains0),
+            proj=lambda x, n: _projection(spec, c, gains0, x, jnp.asarray(n, jnp.int32))[:2],
+            ascent=functools.partial(_soft_smallest, spec, c, gains0))
     theta, gains0 = _placed_like((jnp.asarray(theta), gains0), batch)
     loss = train_loss(tuner, gains0, theta, batch)
     return _init_state(tuner, gains0, theta, loss, jnp.asarray(seed, jnp.uint32), jnp.asarray(smallest, theta.dtype))
