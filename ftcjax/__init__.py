@@ -10,7 +10,10 @@ Quick use::
 
 from . import devices as _devices
 
-_devices.multi_output_fusion()        # before JAX's backend starts (ftcjax.devices.multi_output_fusion)
+# Before JAX's backend starts, in every process alike (ftcjax.devices: the compile cache's keys
+# hash XLA_FLAGS, so a command and a script that differ there share no compiled program).
+_devices.multi_output_fusion()
+_devices.patient_cpu_collectives()
 
 from . import (
     compile_cache,

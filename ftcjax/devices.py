@@ -5,6 +5,12 @@ over several host devices to use every core (``XLA_FLAGS=--xla_force_host_platfo
 ``use_all_cores()`` sets that up before JAX starts, unless the user already chose (the flag is
 set, or ``JAX_PLATFORMS`` names an accelerator), and turns on the persistent compilation cache
 (``ftcjax.compile_cache``). The command-line tools call it first.
+
+``import ftcjax`` sets the other flags this project relies on (multi-output fusion, patient CPU
+collectives), before JAX's backend starts and never after: every process that imports ftcjax,
+a command or a user's script, then compiles under the same ``XLA_FLAGS``, which JAX's
+persistent compilation cache hashes into its keys (the device count excepted), so a program
+one of them compiled is found by the others.
 """
 
 from __future__ import annotations
@@ -83,14 +89,19 @@ def multi_output_fusion() -> bool:
 
 
 def patient_cpu_collectives():
-    """Lift XLA's CPU collective timeouts (40 s by default) before the backend starts.
+    """Lift XLA's CPU collective timeouts (40 s by default) before the backend starts;
+    ``import ftcjax`` calls it.
 
     With several host devices on few cores, one device's thread can reach a cross-device
     collective long after the other (it was descheduled, or its chunk is long); XLA then aborts
     the process ("Termination timeout for all gather"). A flag already in XLA_FLAGS is kept.
-    With a jaxlib older than 0.8.2 (no such flags, no such timeouts) nothing is set."""
+    With a jaxlib older than 0.8.2 (no such flags, no such timeouts) nothing is set. Once the
+    backend has started, XLA_FLAGS is left alone: the flags could no longer act, and JAX's
+    persistent compilation cache hashes XLA_FLAGS into every key, so a change then would only
+    make the process's later programs miss the entries that every other process finds (a
+    command run in a process that had compiled before, as tests do)."""
     v = _jaxlib_version()
-    if v and v < _COLLECTIVE_FLAGS_SINCE:
+    if (v and v < _COLLECTIVE_FLAGS_SINCE) or _backend_started():
         return
     flags = os.environ.get("XLA_FLAGS", "")
     for f in CPU_COLLECTIVE_FLAGS:

@@ -9,6 +9,7 @@ import socket
 import subprocess
 import sys
 
+import jax
 import numpy as np
 
 import ftcjax
@@ -51,8 +52,15 @@ def test_two_processes_equal_one(tmp_path):
 
 def test_collective_flags_only_for_a_jaxlib_that_knows_them(monkeypatch):
     """XLA aborts at start-up on a flag it does not know: the collective timeout flags (jaxlib
-    >= 0.8.2) are added for a new jaxlib and not for an old one; a user's own setting is kept."""
+    >= 0.8.2) are added for a new jaxlib and not for an old one; a user's own setting is kept.
+    Once the backend has started, XLA_FLAGS is left as it is: the compile cache hashes it into
+    every key, so a change would only make the process's later programs miss the cache."""
     monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
+    jax.devices()                                     # the backend has started
+    assert devices._backend_started()
+    devices.patient_cpu_collectives()
+    assert os.environ["XLA_FLAGS"] == "--xla_force_host_platform_device_count=2"
+    monkeypatch.setattr(devices, "_backend_started", lambda: False)   # as before JAX's start
     monkeypatch.setattr(devices, "_jaxlib_version", lambda: (0, 8, 1))
     devices.patient_cpu_collectives()
     assert os.environ["XLA_FLAGS"] == "--xla_force_host_platform_device_count=2"

@@ -23,7 +23,7 @@ import ftcjax
 from ftcjax import CONTROLLERS
 from ftcjax.closed_loop import LoopCarry, closed_loop_step, exogenous
 from ftcjax.controllers import ControllerInfo
-from ftcjax.devices import MULTI_OUTPUT_FUSION_FLAG
+from ftcjax.devices import CPU_COLLECTIVE_FLAGS, MULTI_OUTPUT_FUSION_FLAG
 from ftcjax.numerics import vsig
 from ftcjax.sampling import ScenarioRanges, sample_scenarios
 from ftcjax.soa import soa_vmap
@@ -235,7 +235,10 @@ def test_the_fusion_flag_is_set_at_import_and_can_be_refused():
         e.update(env)
         out = subprocess.run([sys.executable, "-c", "import os, ftcjax; print(os.environ.get('XLA_FLAGS', ''))"],
                              env=e, capture_output=True, text=True, check=True)
-        return out.stdout.strip()
+        flags = out.stdout.split()
+        # the patient collectives are set at import too, whatever the fusion flag does
+        assert all(f in flags for f in CPU_COLLECTIVE_FLAGS), flags
+        return " ".join(f for f in flags if f not in CPU_COLLECTIVE_FLAGS)
 
     assert MULTI_OUTPUT_FUSION_FLAG in flags_after_import()
     assert flags_after_import(FTCJAX_NO_FUSION_FLAG="1", XLA_FLAGS=f"--x=1 {MULTI_OUTPUT_FUSION_FLAG}") == "--x=1"

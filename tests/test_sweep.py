@@ -248,8 +248,9 @@ MC = ["--controllers", "proposed", "--samples", "5", "--chunk", "2", "--duration
       "--log-every", "10", "--keep-worst", "0", "--no-turbulence"]
 
 
-def _mc(args, **kw):
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1", JAX_ENABLE_X64="1")
+def _mc(args, env=None, **kw):
+    env = dict(os.environ if env is None else env, XLA_FLAGS="--xla_force_host_platform_device_count=1",
+               JAX_ENABLE_X64="1")
     return subprocess.Popen([sys.executable, "-m", "experiments.monte_carlo", *args], env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
 
@@ -258,10 +259,13 @@ def test_sweep_survives_sigkill_and_resumes(tmp_path):
     """A sweep killed with SIGKILL after two of its three chunks (the third, of another size,
     compiles anew: the kill lands there), resumed with --resume: the per-sample results equal an
     uninterrupted run's bitwise (same device count, same chunks), and the finished chunks were
-    reused, not recomputed."""
+    reused, not recomputed. The killed sweep and its resume compile into a cache of their own, so
+    that the kill finds the third chunk compiling; the uninterrupted run is the same command run
+    in this process (one device too), on the suite's cache, so the comparison also holds across
+    processes."""
     full, cut = tmp_path / "full", tmp_path / "cut"
-    a = _mc(MC + ["--out", str(full)])
-    b = _mc(MC + ["--out", str(cut)])
+    own = dict(env=dict(os.environ, JAX_COMPILATION_CACHE_DIR=str(tmp_path / "cache")))
+    b = _mc(MC + ["--out", str(cut)], **own)
     chunks = cut / "chunks" / "proposed"
     t0 = time.time()
     while not (chunks.is_dir() and len([f for f in os.listdir(chunks) if f.endswith(".npz") and f[0] != "."]) >= 2):
@@ -270,10 +274,11 @@ def test_sweep_survives_sigkill_and_resumes(tmp_path):
     b.send_signal(signal.SIGKILL)
     b.wait()
     assert not (cut / "summary.json").exists()
-    c = _mc(["--resume", str(cut)])
+    c = _mc(["--resume", str(cut)], **own)
     out, err = c.communicate(timeout=300)
     assert c.returncode == 0, err[-2000:]
-    assert a.wait(timeout=300) == 0
+    assert len(jax.devices()) == 1
+    assert monte_carlo.main(MC + ["--out", str(full)]) == 0
     s = json.loads((cut / "summary.json").read_text())
     assert s["complete"] and s["controllers"]["proposed"]["resumed_chunks"] == 2
     assert s["controllers"]["proposed"]["micro_batch"] in ftcjax.simulate.MICRO_BATCH_SIZES   # "auto", resolved
