@@ -9,6 +9,7 @@ import numpy as np
 import ftcjax
 from ftcjax.faults import FaultParams, effective_throttles
 from ftcjax.sampling import ScenarioRanges, sample_scenarios
+from ftcjax.scenarios import pad_rows
 from ftcjax.sensors import SensorParams, measure, sensor_init, sensor_update
 
 CFG = ftcjax.SimConfig(dt=2e-3, duration=1.0, log_every=25)
@@ -79,7 +80,9 @@ def test_sampled_sensors_reproducible_per_sample_and_faults_act():
     alone, P2 = sample_scenarios(5, 1, ftcjax.Scenario.case1(), r, start=2)
     np.testing.assert_array_equal(np.asarray(P[2]), np.asarray(P2[0]))
     logs = ftcjax.rollout_batch(CFG, ftcjax.Gains.paper(), batch, micro_batch=1)
-    one = ftcjax.rollout_batch(CFG, ftcjax.Gains.paper(), alone, micro_batch=1)
+    # the lone sample padded with copies of itself to the batch's size: with groups of one sample
+    # its flight cannot depend on the others, and it runs the batch's compiled program
+    one = ftcjax.rollout_batch(CFG, ftcjax.Gains.paper(), pad_rows(alone, 4), micro_batch=1)
     np.testing.assert_array_equal(np.asarray(logs.state.pos_w[2]), np.asarray(one.state.pos_w[0]))
     assert np.all(np.isfinite(np.asarray(logs.state.pos_w)))
     f = FaultParams.motor(0, 0.5, 0.5)
