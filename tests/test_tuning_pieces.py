@@ -4,6 +4,7 @@ leaves both states unchanged), an infeasible start is restored (or refused in on
 gradient check separates a wrong gradient from a rough loss."""
 
 import dataclasses
+import functools
 import json
 
 import jax
@@ -25,6 +26,14 @@ jax.config.update("jax_enable_x64", True)
 PD_SIM = ftcjax.SimConfig(dt=2.5e-3, duration=0.25, log_every=10, diverge_pos_error=3.0)
 
 
+@functools.partial(jax.jit, static_argnums=0)
+def _reverse_costs(tuner, gains, theta, batch):
+    """Per-sample costs and reverse-mode gradients (tuning.sample_costs), one compiled program per
+    tuner and batch shape that every test here shares (a lambda closing over its batch is one
+    program per test)."""
+    return tuning.sample_costs(tuner, gains, theta, batch, "reverse")
+
+
 def _pd_batch():
     """Two Case 1 hover scenarios: one starts on the reference, one 5 m off it (beyond the 3 m
     divergence threshold of PD_SIM, so it crashes at the first step)."""
@@ -44,7 +53,7 @@ def test_a_crash_raises_the_objective_above_any_flight():
     g = PDGains.default(jnp.float64)
     batch = _pd_batch()
     theta = tuning.parametrization(tuner, g).to_theta(g)
-    sc, G = jax.jit(lambda th: tuning.sample_costs(tuner, g, th, batch, "reverse"))(theta)
+    sc, G = _reverse_costs(tuner, g, theta, batch)
     crashed, J, G = np.asarray(sc.crashed), np.asarray(sc.J), np.asarray(G)
     assert crashed.tolist() == [False, True]
     D2T = PD_SIM.diverge_pos_error ** 2 * PD_SIM.duration
@@ -86,7 +95,7 @@ def test_the_near_crash_term_adds_its_bounded_soft_maximum_and_a_gradient():
     for obj in (tuning.Objective(), on):
         tuner = tuning.Tuner(controller="pd_example", sim=PD_SIM, constraint=None, objective=obj)
         theta = tuning.parametrization(tuner, g).to_theta(g)
-        grads.append(np.asarray(jax.jit(lambda th, t=tuner: tuning.sample_costs(t, g, th, batch, "reverse"))(theta)[1]))
+        grads.append(np.asarray(_reverse_costs(tuner, g, theta, batch)[1]))
     assert np.all(np.isfinite(grads[1])) and not np.allclose(grads[0][1], grads[1][1])
     np.testing.assert_array_equal(grads[0][0], grads[1][0])          # on its reference: the term is 0
     with pytest.raises(ValueError, match="near_tilt"):
@@ -287,8 +296,7 @@ def test_a_mixture_is_the_weighted_sum_of_its_families():
     loss = jax.jit(lambda th, bt: tuning.train_loss(tuner, g, th, bt))
     la, lb, lm = float(loss(theta, a)), float(loss(theta, b)), float(loss(theta, mix))
     np.testing.assert_allclose(lm, 0.25 * la + 0.75 * lb, rtol=1e-12)
-    grad = jax.jit(lambda th, bt: tuning.sample_costs(tuner, g, th, bt, "reverse"))
-    (sa, Ga), (sb, Gb), (sm, Gm) = grad(theta, a), grad(theta, b), grad(theta, mix)
+    (sa, Ga), (sb, Gb), (sm, Gm) = (_reverse_costs(tuner, g, theta, bt) for bt in (a, b, mix))
     w = np.asarray(tuner.objective.weights(sm.J))
     np.testing.assert_allclose(w @ np.asarray(Gm), 0.25 * np.asarray(Ga).mean(0) + 0.75 * np.asarray(Gb).mean(0),
                                rtol=1e-12, atol=1e-14)
