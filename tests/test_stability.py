@@ -97,6 +97,17 @@ def test_each_condition_can_fail(thresholds, name, condition):
     assert named, (name, r)
 
 
+def test_intervals_run_one_program_whatever_the_crossing_count():
+    """The scan, the value at the gains and every bisection (one row per crossing, a count that
+    differs from gain to gain) are padded to one row count, so a call compiles one program:
+    counted in the jitted margin scan's own cache, not timed."""
+    from ftcjax.stability import search  # noqa: PLC0415  (the module's private program)
+    before = search._scan_margins._cache_size()
+    r = st.feasible_intervals(feasible(), "K_q", "inner", HOVER, span=1e4, n=5, bisect=3)["K_q"]
+    assert r["thresholds"] and r["feasible_at_value"], r        # bisections ran, at the value it holds
+    assert search._scan_margins._cache_size() - before <= 1
+
+
 def test_observer_and_exponent_conditions_can_fail():
     r = st.check(feasible(), st.StabilityBounds.near_hover(c_dF=5.0))  # K_2d = 8 < 2 c_dF
     assert "obs_F_k2" in r.failing and "obs_M_k2" not in r.failing

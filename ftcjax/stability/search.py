@@ -139,13 +139,20 @@ def feasible_intervals(gains, names, what="inner", bounds=None, state="unsaturat
         raise ValueError(f"gains {zero} are 0: scanned ranges are multiples of the gain, so it must be > 0")
     dtype = jnp.result_type(gains.alpha1)
     k = len(names)
-    f = functools.partial(_scan_margins, gains, b0, names, _key(what), state, bounds is None)
+    scan = functools.partial(_scan_margins, gains, b0, names, _key(what), state, bounds is None)
+
+    def f(X):
+        # rows padded (on the host) to a multiple of 8 with the base point: the value at the gains
+        # and every bisection (a row per crossing) run one compiled program, whatever the count
+        m = X.shape[0]
+        return np.asarray(scan(jnp.asarray(np.concatenate([X, np.zeros((-m % 8, k))]), dtype)))[:m]
+
     t = np.linspace(-np.log(span), np.log(span), n)
     X = np.zeros((k, n, k))
     for i in range(k):
         X[i, :, i] = t
-    ys = np.asarray(f(jnp.asarray(X.reshape(k * n, k), dtype))).reshape(k, n)
-    at = np.asarray(f(jnp.zeros((1, k), dtype)))[0]
+    ys = f(X.reshape(k * n, k)).reshape(k, n)
+    at = f(np.zeros((1, k)))[0]
     out = {}
     for i, nm in enumerate(names):
         pos = ys[i] > 0
@@ -155,7 +162,7 @@ def feasible_intervals(gains, names, what="inner", bounds=None, state="unsaturat
             mid = 0.5 * (lo + hi)
             Xm = np.zeros((mid.size, k))
             Xm[:, i] = mid
-            pm = np.asarray(f(jnp.asarray(Xm, dtype))) > 0
+            pm = f(Xm) > 0
             move_lo = pm == sign_lo
             lo, hi = np.where(move_lo, mid, lo), np.where(move_lo, hi, mid)
         v0 = float(getattr(gains, nm))
