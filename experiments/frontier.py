@@ -39,7 +39,7 @@ from ftcjax.cli import (
     write_json,
 )
 from ftcjax.sampling import ScenarioRanges
-from ftcjax.stability import StabilityBounds
+from ftcjax.stability import margin_bounds
 
 # The certified sets, narrowest band first: (bound set, its half-width as a fraction of hover
 # thrust; None for the full envelope, gains file).
@@ -52,8 +52,7 @@ LABEL = {"near_hover": "near hover", "band10": "±10 %", "band20": "±20 %", "ba
 
 def margin_on(gains, bounds: str) -> float:
     """The smallest relative margin of Eq. 17/52/62 (unsaturated state) of ``gains`` under ``bounds``."""
-    b = None if bounds == "full_envelope" else StabilityBounds.named(bounds, gains)
-    return float(ftcjax.stability.smallest_margin(gains, b))
+    return float(ftcjax.stability.smallest_margin(gains, margin_bounds(bounds, gains)))
 
 
 def _score(cfg, gains, n, seed, chunk):

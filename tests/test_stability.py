@@ -279,3 +279,16 @@ def test_any_whole_percent_band_is_a_named_bound_set_and_the_bands_nest():
             with pytest.raises(ValueError, match="bandNN"):
                 st.StabilityBounds.named(bad, g)
     assert all(st.is_bound_set(n) for n in st.BOUND_SETS)
+
+
+def test_margin_bounds_is_the_named_set_or_the_gains_own_full_envelope():
+    """``margin_bounds``: a band is ``StabilityBounds.named``; the full envelope is None, so that
+    the margins read T_bar from the gains they evaluate: at gains whose T_bar differs from the
+    paper's, it gives the margins of ``StabilityBounds.full_envelope`` of those gains, not of the
+    paper's (exact: the same arithmetic on the same numbers)."""
+    g = ftcjax.Gains.paper().replace(T_bar=jnp.asarray(2.0))
+    assert st.margin_bounds("band20", g).to_dict() == st.StabilityBounds.named("band20", g).to_dict()
+    assert st.margin_bounds("full_envelope", g) is None
+    own = float(st.smallest_margin(g, st.StabilityBounds.full_envelope(g)))
+    assert float(st.smallest_margin(g, st.margin_bounds("full_envelope", g))) == own
+    assert own != float(st.smallest_margin(g, st.StabilityBounds.full_envelope()))

@@ -16,7 +16,7 @@ from jax.sharding import PartitionSpec
 import ftcjax
 from ftcjax import trace_cache
 from ftcjax.soa import soa_vmap
-from ftcjax.stability import StabilityBounds
+from ftcjax.stability import margin_bounds
 from ftcjax.stability.solver import softmin
 
 from .estimators import _mean_ok
@@ -53,8 +53,7 @@ def stability_constraint(tuner: Tuner, base):
 
 def _constraint_values(spec, constraint, base, theta):
     g = Parametrization(base, spec.tunable).to_gains(theta)
-    b = StabilityBounds.named(constraint.bounds, g) if constraint.bounds != "full_envelope" else None
-    return spec.constraint(g, b, constraint.state)
+    return spec.constraint(g, margin_bounds(constraint.bounds, g), constraint.state)
 
 
 @functools.partial(trace_cache.program, static_argnums=(0, 1))

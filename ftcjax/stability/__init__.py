@@ -28,7 +28,7 @@ Conventions (docs/stability.md):
   verdict of ``check``) and ``"saturating"`` (an input clipped; reported beside the verdict).
 """
 
-from .bounds import BOUND_SETS, BOUND_SETS_HELP, StabilityBounds, band_fraction, is_bound_set
+from .bounds import BOUND_SETS, BOUND_SETS_HELP, StabilityBounds, band_fraction, is_bound_set, margin_bounds
 from .margins import EXPONENT, GAIN_OF, OBSERVER, STATES, margin_fn, margins, smallest_margin
 from .report import StabilityReport, check
 from .search import TUNABLE, ascend_then_pull_back, feasible_intervals, nearest_feasible, sensitivity
@@ -38,4 +38,4 @@ from .terms import INNER, LOOPS, OUTER
 __all__ = ["StabilityBounds", "StabilityReport", "margins", "margin_fn", "check", "smallest_margin",
            "nearest_feasible", "ascend_then_pull_back", "feasible_intervals", "sensitivity", "INNER", "OUTER",
            "OBSERVER", "EXPONENT", "STATES", "TAU", "TUNABLE", "GAIN_OF", "LOOPS", "BOUND_SETS",
-           "BOUND_SETS_HELP", "band_fraction", "is_bound_set"]
+           "BOUND_SETS_HELP", "band_fraction", "is_bound_set", "margin_bounds"]

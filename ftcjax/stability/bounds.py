@@ -106,6 +106,13 @@ def band_fraction(name) -> float | None:
     return int(m.group(1)) / 100 if m else None
 
 
+def margin_bounds(name, gains):
+    """The ``bounds`` argument of the margin functions (``margins``, ``smallest_margin``) for the
+    bound set ``name``: None for ``full_envelope``, so that the margins take the envelope from the
+    gains they evaluate (T_bar included, and differentiably), else ``StabilityBounds.named(name, gains)``."""
+    return None if name == "full_envelope" else StabilityBounds.named(name, gains)
+
+
 def is_bound_set(name) -> bool:
     """Whether ``StabilityBounds.named`` takes ``name``."""
     return name in BOUND_SETS or band_fraction(name) is not None
