@@ -42,6 +42,19 @@ def test_the_table_is_the_committed_json_and_covers_every_committed_set(seed):
     assert res["crash_free"] == [s["label"] for s in res["sets"] if s["crashed"] == 0]
 
 
+def test_the_mixture_table_is_the_seed_2_means():
+    """docs/tuning.md's table of the proposed law's mixture sets: each row's five means are the
+    committed seed-2 crash check's, rounded as printed (4 decimals, Case 1 3); a row per set."""
+    res = {s["label"]: s["families"] for s in json.load(open(RESULTS[2]))["sets"]}
+    doc = open(os.path.join(ROOT, "docs", "tuning.md")).read()
+    cols = ("case2", "circle", "slalom", "waypoints+sensing", "case1")
+    for label in ("proposed_mix", "proposed", "proposed_band20_mix", "proposed_band20"):
+        f = res[label]
+        cells = [f"{f[c]['rmse_mean']:.{3 if c == 'case1' else 4}f}" for c in cols]
+        assert any(line.startswith(f"| `{label}` (") and line.endswith(" | " + " | ".join(cells) + " |")
+                   for line in doc.splitlines()), (label, cells)
+
+
 @pytest.mark.parametrize("sets, want", [
     ("bs", "must be LABEL=CONTROLLER:FILE"),
     ("x=nosuch:docs/tuned/bs.json", "controller 'nosuch' is not one of"),

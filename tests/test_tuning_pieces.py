@@ -293,7 +293,7 @@ def test_a_mixture_is_the_weighted_sum_of_its_families():
     theta = tuning.parametrization(tuner, g).to_theta(g)
     mix = tuning.Mixture([a, b], weights=(1.0, 3.0), names=("hover", "steps"))
     assert mix.weights == (0.25, 0.75) and mix.scales() == (0.25 * 5 / 2, 0.75 * 5 / 3)
-    loss = jax.jit(lambda th, bt: tuning.train_loss(tuner, g, th, bt))
+    loss = functools.partial(tuning.train_loss, tuner, g)       # the program init and the descent check run
     la, lb, lm = float(loss(theta, a)), float(loss(theta, b)), float(loss(theta, mix))
     np.testing.assert_allclose(lm, 0.25 * la + 0.75 * lb, rtol=1e-12)
     (sa, Ga), (sb, Gb), (sm, Gm) = (_reverse_costs(tuner, g, theta, bt) for bt in (a, b, mix))
