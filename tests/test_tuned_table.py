@@ -68,3 +68,20 @@ def test_the_mixture_table_is_the_comparison():
             assert f"| {e['rmse_mean']:.4f} | {e['rmse_cvar95']:.4f} | {e['n_diverged']} |" in doc, (s, lb)
     assert c["scenarios"]["circle"]["entries"]["apm_mix"]["n_diverged"] == 0
     assert os.path.isfile(os.path.join(ROOT, "docs", "tuned", "apm_mix.json"))
+
+
+def test_the_mixture_pairs_table_is_the_comparison():
+    """docs/tuning.md's paired table of the mixture sets against their Case-2-only sets holds the
+    committed comparison's paired differences and intervals (docs/compare/mixtures.json, printed
+    to 4 decimals), and every set it scores is a committed gains file."""
+    c = json.load(open(os.path.join(ROOT, "docs", "compare", "mixtures.json")))
+    doc = open(os.path.join(ROOT, "docs", "tuning.md")).read()
+    f = lambda x: f"{x:+.4f}"  # noqa: E731
+    for sc, blk in c["scenarios"].items():
+        for a, b in (("proposed_mix", "proposed"), ("proposed_band20_mix", "proposed_band20"), ("se3_mix", "se3")):
+            m, cv = blk["pairs"][f"{a} - {b}"]["rmse_mean"], blk["pairs"][f"{a} - {b}"]["rmse_cvar95"]
+            row = (f"| {sc} ({blk['n']}) | `{a}` − `{b}` | {f(m['diff'])} [{f(m['ci95'][0])}, {f(m['ci95'][1])}] | "
+                   f"{f(cv['diff'])} [{f(cv['ci95'][0])}, {f(cv['ci95'][1])}] |")
+            assert row in doc, row
+    for e in c["settings"]["entries"]:
+        assert os.path.isfile(os.path.join(ROOT, e["gains_file"])), e
