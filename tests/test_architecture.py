@@ -37,9 +37,7 @@ def test_the_check_sees_imports():
 
 
 # Modules over 400 lines and functions over 80, each with the reason it stays whole.
-LONG_MODULES = {
-    "ftcjax/soa.py": "one jaxpr interpreter: its evaluator dispatches to rules and control flow that call it back",
-}
+LONG_MODULES = {}
 LONG_FUNCTIONS = {}
 
 
