@@ -31,9 +31,8 @@ import numpy as np
 
 import ftcjax
 from experiments.crash_check import FAMILIES, fly, parse_sets
-from experiments.frontier import margin_on
 from ftcjax.cli import add_precision_arg, command_parser, file_system_errors, prepare_out, setup_precision, write_json
-from ftcjax.stability import BOUND_SETS
+from ftcjax.stability import BOUND_SETS, margin_on
 from tuning.parametrize import Parametrization
 
 ALPHAS = tuple(round(1.0 - 0.1 * i, 1) for i in range(11))          # 1.0, 0.9, ..., 0.0

@@ -16,7 +16,7 @@ run again, and an interrupted stage is resumed (``--resume``), so an interrupted
 continued by the same command. Writes
 DIR/continuation.json: per stage its bound set, start file, the restore (moved or not, smallest
 margin), the chosen iterate's held-out validation, and the chosen gains' smallest margin on the
-stage's band (``experiments.frontier.margin_on``).
+stage's band (``ftcjax.stability.margin_on``).
 """
 
 from __future__ import annotations
@@ -26,9 +26,8 @@ import os
 import sys
 
 import ftcjax
-from experiments.frontier import margin_on
 from ftcjax.cli import command_parser, file_system_errors, prepare_out, write_json
-from ftcjax.stability import BOUND_SETS_HELP, is_bound_set
+from ftcjax.stability import BOUND_SETS_HELP, is_bound_set, margin_on
 from tuning.tune import main as tune_main
 
 _OWN = ("--bounds", "--gains", "--out", "--resume")

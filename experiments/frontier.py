@@ -39,7 +39,7 @@ from ftcjax.cli import (
     write_json,
 )
 from ftcjax.sampling import ScenarioRanges
-from ftcjax.stability import margin_bounds
+from ftcjax.stability import margin_on
 
 # The certified sets, narrowest band first: (bound set, its half-width as a fraction of hover
 # thrust; None for the full envelope, gains file).
@@ -48,11 +48,6 @@ SETS = (("near_hover", 0.0, "docs/tuned/proposed.json"), ("band10", 0.1, "docs/t
         ("full_envelope", None, "docs/tuned/proposed_full_envelope.json"))
 LABEL = {"near_hover": "near hover", "band10": "±10 %", "band20": "±20 %", "band40": "±40 %",
          "full_envelope": "full envelope"}
-
-
-def margin_on(gains, bounds: str) -> float:
-    """The smallest relative margin of Eq. 17/52/62 (unsaturated state) of ``gains`` under ``bounds``."""
-    return float(ftcjax.stability.smallest_margin(gains, margin_bounds(bounds, gains)))
 
 
 def _score(cfg, gains, n, seed, chunk):

@@ -22,7 +22,7 @@ import jax
 
 import ftcjax
 from ftcjax.cli import atomic_path, prepare_out, write_json
-from ftcjax.stability import BOUND_SETS, margin_bounds
+from ftcjax.stability import BOUND_SETS, margin_on
 
 CERTIFIED = ("proposed", "proposed_band20", "proposed_full_envelope")     # the paper's law, one per bound set
 BOUND_OF = {"proposed": "near_hover", "proposed_band20": "band20", "proposed_full_envelope": "full_envelope"}
@@ -34,8 +34,7 @@ def margins_of(controller, path):
     if spec.constraint is None:
         return None
     g = spec.gains_cls.from_json(path) if path else spec.default_gains()
-    return {b: float(ftcjax.stability.smallest_margin(g, margin_bounds(b, g)))
-            for b in BOUND_SETS}
+    return {b: margin_on(g, b) for b in BOUND_SETS}
 
 
 def summarise(comparison):

@@ -9,7 +9,7 @@ import pytest
 
 import ftcjax
 from experiments import continuation
-from experiments.frontier import margin_on
+from ftcjax.stability import margin_on
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 BAND40 = os.path.join(ROOT, "docs", "tuned", "proposed_band40.json")

@@ -25,7 +25,7 @@ def test_readme_holds_the_frontier_of_frontier_json_and_every_point_is_certified
     assert [r["bounds"] for r in rows] == [b for b, _, _ in frontier.SETS]
     for r in rows:
         g = ftcjax.Gains.from_json(os.path.join(ROOT, r["gains_file"]))
-        m = frontier.margin_on(g, r["bounds"])
+        m = ftcjax.stability.margin_on(g, r["bounds"])
         assert m > 0 and m == pytest.approx(r["margin_on_band"], rel=1e-9, abs=1e-12)
         lo, hi = r["diff_ci95"]
         assert lo <= r["diff_vs_paper"] <= hi

@@ -281,7 +281,7 @@ def test_any_whole_percent_band_is_a_named_bound_set_and_the_bands_nest():
     assert all(st.is_bound_set(n) for n in st.BOUND_SETS)
 
 
-def test_margin_bounds_is_the_named_set_or_the_gains_own_full_envelope():
+def test_margin_bounds_and_margin_on_are_the_named_set_or_the_gains_own_full_envelope():
     """``margin_bounds``: a band is ``StabilityBounds.named``; the full envelope is None, so that
     the margins read T_bar from the gains they evaluate: at gains whose T_bar differs from the
     paper's, it gives the margins of ``StabilityBounds.full_envelope`` of those gains, not of the
@@ -292,3 +292,6 @@ def test_margin_bounds_is_the_named_set_or_the_gains_own_full_envelope():
     own = float(st.smallest_margin(g, st.StabilityBounds.full_envelope(g)))
     assert float(st.smallest_margin(g, st.margin_bounds("full_envelope", g))) == own
     assert own != float(st.smallest_margin(g, st.StabilityBounds.full_envelope()))
+    # margin_on(gains, name) is that margin as a float, for a band and for the full envelope
+    assert st.margin_on(g, "full_envelope") == own
+    assert st.margin_on(g, "band20") == float(st.smallest_margin(g, st.StabilityBounds.named("band20", g)))

@@ -9,8 +9,8 @@ evaluates them:
 * ``terms``: the tables (Lyapunov parts with their free weights, conditions, cross terms and the
   derivative bounds that give their coefficients);
 * ``solver``: the max-min over the log-weights (a concave problem, damped Newton);
-* ``margins``: ``margins``, ``smallest_margin`` and ``margin_fn`` (the traceable core for your own
-  jit/vmap/grad);
+* ``margins``: ``margins``, ``smallest_margin``, ``margin_on`` (on a named bound set) and
+  ``margin_fn`` (the traceable core for your own jit/vmap/grad);
 * ``report``: ``check`` and ``StabilityReport``;
 * ``search``: ``nearest_feasible``, ``feasible_intervals`` (the range of one gain over which a
   loop holds), ``sensitivity``;
@@ -29,7 +29,7 @@ Conventions (docs/stability.md):
 """
 
 from .bounds import BOUND_SETS, BOUND_SETS_HELP, StabilityBounds, band_fraction, is_bound_set, margin_bounds
-from .margins import EXPONENT, GAIN_OF, OBSERVER, STATES, margin_fn, margins, smallest_margin
+from .margins import EXPONENT, GAIN_OF, OBSERVER, STATES, margin_fn, margin_on, margins, smallest_margin
 from .report import StabilityReport, check
 from .search import TUNABLE, ascend_then_pull_back, feasible_intervals, nearest_feasible, sensitivity
 from .solver import TAU
@@ -38,4 +38,4 @@ from .terms import INNER, LOOPS, OUTER
 __all__ = ["StabilityBounds", "StabilityReport", "margins", "margin_fn", "check", "smallest_margin",
            "nearest_feasible", "ascend_then_pull_back", "feasible_intervals", "sensitivity", "INNER", "OUTER",
            "OBSERVER", "EXPONENT", "STATES", "TAU", "TUNABLE", "GAIN_OF", "LOOPS", "BOUND_SETS",
-           "BOUND_SETS_HELP", "band_fraction", "is_bound_set", "margin_bounds"]
+           "BOUND_SETS_HELP", "band_fraction", "is_bound_set", "margin_bounds", "margin_on"]

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 
 from ..params import Gains
 from ..types import is_concrete, tree_cast
-from .bounds import StabilityBounds
+from .bounds import StabilityBounds, margin_bounds
 from .solver import relative, softmin, solve_weights
 from .terms import INNER, LOOPS, OUTER, loop_margins
 
@@ -123,6 +123,12 @@ def margins(gains, bounds=None, state="unsaturated"):
 def smallest_margin(gains, bounds=None, state="unsaturated"):
     """The smooth max-min relative margin (differentiable; > 0 implies every condition holds)."""
     return margins(gains, bounds, state)["smallest"]
+
+
+def margin_on(gains, name, state="unsaturated") -> float:
+    """The smallest relative margin of Eq. 17/52/62 of ``gains`` on the bound set ``name``
+    (``margin_bounds``: the full envelope reads T_bar from the gains), as a Python float."""
+    return float(smallest_margin(gains, margin_bounds(name, gains), state))
 
 
 __all__ += ["INNER", "OUTER"]
