@@ -110,8 +110,24 @@ def test_short_adam_run_keeps_every_iterate_feasible(adam_runs):
     assert tune[-1]["train_loss"] < tune[0]["train_loss"]
     g = ftcjax.Gains.from_json(os.path.join(full.out, "tuned_gains.json"))
     assert float(ftcjax.stability.smallest_margin(g, ftcjax.stability.StabilityBounds.near_hover())) > 0
-    for f in ("best_gains.json", "history.json", "checkpoint.npz"):
+    for f in ("best_gains.json", "last_gains.json", "history.json", "checkpoint.npz"):
         assert os.path.isfile(os.path.join(full.out, f))
+
+
+@pytest.mark.xdist_group("adam_runs")  # one worker builds the module fixture
+def test_the_tuned_gains_file_is_the_chosen_iterate(adam_runs):
+    """tuned_gains.json is the result the summary reports: the chosen iterate, whose held-out
+    validation, flown again from the file, is the history's ``chosen`` record exactly (the same
+    program on the same flights); last_gains.json is the last iterate (the state's gains)."""
+    full, hist, st, _, _ = adam_runs
+    read = lambda f: open(os.path.join(full.out, f), "rb").read()  # noqa: E731
+    assert read("tuned_gains.json") == read("best_gains.json")
+    chosen = hist[-1]
+    assert chosen["phase"] == "chosen"
+    again = full.validate(ftcjax.Gains.from_json(os.path.join(full.out, "tuned_gains.json"), jnp.float64))
+    assert again["val_loss"] == chosen["val_loss"] and again["val_diverged"] == chosen["val_diverged"]
+    last = ftcjax.Gains.from_json(os.path.join(full.out, "last_gains.json"), jnp.float64)
+    assert last.to_dict() == core.gains_of(st).to_dict()
 
 
 @pytest.mark.xdist_group("adam_runs")  # one worker builds the module fixture

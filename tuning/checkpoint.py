@@ -31,7 +31,9 @@ KIND = "tuning.tune"
 FORMAT = 2
 CHECKPOINT, PREVIOUS = "checkpoint.npz", "checkpoint.prev.npz"
 # The files a tuning run leaves in its folder (a fresh run refuses a folder holding any of them).
-RUN_FILES = ("settings.json", CHECKPOINT, PREVIOUS, "history.json", "tuned_gains.json", "best_gains.json")
+RUN_FILES = (
+    "settings.json", CHECKPOINT, PREVIOUS, "history.json", "tuned_gains.json", "best_gains.json", "last_gains.json",
+)
 
 
 class CheckpointError(ValueError):

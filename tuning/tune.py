@@ -30,8 +30,10 @@ any other flag is refused. A damaged checkpoint is named and the one before it
 a fresh run into a folder holding another is refused unless ``--overwrite``. Ctrl-C and SIGTERM
 write the last finished step's checkpoint and the history (marked incomplete) and exit 130 / 143.
 
-Writes DIR/tuned_gains.json (the last iterate), DIR/best_gains.json (lowest held-out objective so
-far, marked ``best`` in the history; its validation in ``history.json``'s last record as ``chosen``),
+Writes DIR/tuned_gains.json (the result: the chosen iterate, lowest held-out objective; its
+validation in ``history.json``'s last record as ``chosen``), DIR/best_gains.json (the same iterate,
+kept up to date during the run, so an interrupted run has it too), DIR/last_gains.json (the last
+iterate, whatever its held-out objective),
 DIR/history.json, DIR/settings.json, DIR/checkpoint.npz (and checkpoint.prev.npz),
 DIR/tune_loss.png, DIR/tune_gains.png, DIR/tune_tracking.png. Before starting it uses one XLA
 device per CPU core (``ftcjax.devices.use_all_cores``) unless XLA_FLAGS already sets a count.
@@ -60,6 +62,7 @@ from ftcjax.cli import (
     refuse_other_run,
 )
 from ftcjax.devices import device_summary, use_all_cores
+from ftcjax.files import atomic_path
 from ftcjax.sampling import sample_scenarios
 from tuning import core
 from tuning.checkpoint import (
@@ -184,6 +187,9 @@ class Run:
         return state, history
 
     def run(self, resume=False):
+        """Tune to the budget (or continue a saved run). Returns (the last iterate's gains, the history,
+        the last state); the files hold the chosen gains (``tuned_gains.json``) and the last
+        (``last_gains.json``)."""
         s = self.s
         if resume:
             state, history = self.load()
@@ -242,7 +248,12 @@ class Run:
         if self.progress:
             sys.stderr.write("\n")
         gains = core.gains_of(state)
-        gains.to_json(os.path.join(self.out, "tuned_gains.json"))
+        gains.to_json(os.path.join(self.out, "last_gains.json"))
+        # the result is the chosen iterate (best held-out objective), not the last one
+        with open(os.path.join(self.out, "best_gains.json"), "rb") as fh:
+            chosen = fh.read()
+        with atomic_path(os.path.join(self.out, "tuned_gains.json")) as tmp, open(tmp, "wb") as fh:
+            fh.write(chosen)
         history = [h for h in history if h["phase"] != "chosen"] + [self.chosen(history)]
         self.save(state, history)
         return gains, history, state
@@ -355,7 +366,8 @@ def main(argv=None):
     finally:
         restore_sigterm()
     figures(run, history, out)
-    print(f"wrote {out}/tuned_gains.json, best_gains.json, history.json, checkpoint.npz, tune_*.png")
+    print(f"wrote {out}/tuned_gains.json (the chosen gains, step {history[-1]['step']}), last_gains.json, "
+          "best_gains.json, history.json, checkpoint.npz, tune_*.png")
     print(summary_line(history, s, state))     # its last line: the chosen gains' held-out crashes
     return 0
 
