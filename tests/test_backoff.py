@@ -88,7 +88,7 @@ def test_the_command_writes_the_gains_and_its_report(tmp_path, capsys):
         assert e.value.code == 2 and word in capsys.readouterr().err.strip().splitlines()[-1]
 
 
-@pytest.mark.parametrize("label", ["px4", "apm"])
+@pytest.mark.parametrize("label", ["px4", "apm", "px4_mix"])
 def test_the_committed_backed_off_sets_are_their_reports_choice(label):
     """docs/tuned/LABEL.json is the blend its report chose, from the tuned set the report holds;
     every family flown at that alpha crashed nothing, and every alpha above it crashed a flight (or,

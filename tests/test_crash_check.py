@@ -43,12 +43,13 @@ def test_the_table_is_the_committed_json_and_covers_every_committed_set(seed):
 
 
 def test_the_mixture_table_is_the_seed_2_means():
-    """docs/tuning.md's table of the proposed law's mixture sets: each row's five means are the
+    """docs/tuning.md's table of the mixture sets and their Case-2-only pairs: each row's five means are the
     committed seed-2 crash check's, rounded as printed (4 decimals, Case 1 3); a row per set."""
     res = {s["label"]: s["families"] for s in json.load(open(RESULTS[2]))["sets"]}
     doc = open(os.path.join(ROOT, "docs", "tuning.md")).read()
     cols = ("case2", "circle", "slalom", "waypoints+sensing", "case1")
-    for label in ("proposed_mix", "proposed", "proposed_band20_mix", "proposed_band20"):
+    for label in ("proposed_mix", "proposed", "proposed_band20_mix", "proposed_band20", "proposed_full_envelope_mix",
+                  "proposed_full_envelope", "px4_mix", "px4"):
         f = res[label]
         cells = [f"{f[c]['rmse_mean']:.{3 if c == 'case1' else 4}f}" for c in cols]
         assert any(line.startswith(f"| `{label}` (") and line.endswith(" | " + " | ".join(cells) + " |")

@@ -70,15 +70,19 @@ def test_the_mixture_table_is_the_comparison():
     assert os.path.isfile(os.path.join(ROOT, "docs", "tuned", "apm_mix.json"))
 
 
-def test_the_mixture_pairs_table_is_the_comparison():
-    """docs/tuning.md's paired table of the mixture sets against their Case-2-only sets holds the
-    committed comparison's paired differences and intervals (docs/compare/mixtures.json, printed
-    to 4 decimals), and every set it scores is a committed gains file."""
-    c = json.load(open(os.path.join(ROOT, "docs", "compare", "mixtures.json")))
+@pytest.mark.parametrize("name, pairs", [
+    ("mixtures.json", (("proposed_mix", "proposed"), ("proposed_band20_mix", "proposed_band20"), ("se3_mix", "se3"))),
+    ("mixtures_px4_full_envelope.json", (("px4_mix", "px4"), ("proposed_full_envelope_mix", "proposed_full_envelope"))),
+])
+def test_the_mixture_pairs_table_is_the_comparison(name, pairs):
+    """docs/tuning.md's paired tables of the mixture sets against their Case-2-only sets hold the
+    committed comparisons' paired differences and intervals (docs/compare/NAME, printed to 4
+    decimals), and every set they score is a committed gains file."""
+    c = json.load(open(os.path.join(ROOT, "docs", "compare", name)))
     doc = open(os.path.join(ROOT, "docs", "tuning.md")).read()
     f = lambda x: f"{x:+.4f}"  # noqa: E731
     for sc, blk in c["scenarios"].items():
-        for a, b in (("proposed_mix", "proposed"), ("proposed_band20_mix", "proposed_band20"), ("se3_mix", "se3")):
+        for a, b in pairs:
             m, cv = blk["pairs"][f"{a} - {b}"]["rmse_mean"], blk["pairs"][f"{a} - {b}"]["rmse_cvar95"]
             row = (f"| {sc} ({blk['n']}) | `{a}` − `{b}` | {f(m['diff'])} [{f(m['ci95'][0])}, {f(m['ci95'][1])}] | "
                    f"{f(cv['diff'])} [{f(cv['ci95'][0])}, {f(cv['ci95'][1])}] |")
