@@ -60,9 +60,9 @@ from ftcjax.cli import (
     prepare_out,
     raise_if_interrupted,
     refuse_other_run,
+    write_text,
 )
 from ftcjax.devices import device_summary, use_all_cores
-from ftcjax.files import atomic_path
 from ftcjax.sampling import sample_scenarios
 from tuning import core
 from tuning.checkpoint import (
@@ -250,10 +250,8 @@ class Run:
         gains = core.gains_of(state)
         gains.to_json(os.path.join(self.out, "last_gains.json"))
         # the result is the chosen iterate (best held-out objective), not the last one
-        with open(os.path.join(self.out, "best_gains.json"), "rb") as fh:
-            chosen = fh.read()
-        with atomic_path(os.path.join(self.out, "tuned_gains.json")) as tmp, open(tmp, "wb") as fh:
-            fh.write(chosen)
+        with open(os.path.join(self.out, "best_gains.json")) as fh:
+            write_text(os.path.join(self.out, "tuned_gains.json"), fh.read())
         history = [h for h in history if h["phase"] != "chosen"] + [self.chosen(history)]
         self.save(state, history)
         return gains, history, state
