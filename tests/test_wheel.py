@@ -1,6 +1,6 @@
 """The project as a user installs it: a wheel built from the tree, installed into a fresh virtual
-environment (its dependencies taken from this one), runs every console script from a folder
-outside the checkout, and a small sweep writes its results there."""
+environment (its dependencies taken from this one), runs every console script's main from a folder
+outside the checkout, and a small sweep, run by its console script, writes its results there."""
 
 import glob
 import json
@@ -26,6 +26,26 @@ def _build_wheel(dist):
     pytest.skip(f"no wheel could be built here (pip wheel: {r.stderr.strip().splitlines()[-1:]})")
 
 
+HELP_PROBE = r"""
+import contextlib, io, json
+from importlib.metadata import entry_points
+import ftcjax
+helps = {}
+for e in entry_points(group="console_scripts"):
+    if not e.value.startswith(("experiments", "tuning")):
+        continue
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        try:
+            e.load()(["--help"])
+            code = None
+        except SystemExit as stop:
+            code = stop.code
+    helps[e.name] = (code, out.getvalue())
+print(json.dumps({"file": ftcjax.__file__, "help": helps}))
+"""
+
+
 @pytest.mark.xdist_group("wheel")
 def test_a_wheel_runs_every_console_script_from_a_foreign_folder(tmp_path):
     wheel = _build_wheel(str(tmp_path / "dist"))
@@ -37,24 +57,30 @@ def test_a_wheel_runs_every_console_script_from_a_foreign_folder(tmp_path):
     foreign = tmp_path / "elsewhere"
     foreign.mkdir()
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH",)}
-    env.update(XLA_FLAGS="--xla_force_host_platform_device_count=1", FTCJAX_NO_CACHE="1")
-    where = subprocess.run([py, "-c", "import ftcjax, tuning, experiments; print(ftcjax.__file__)"], cwd=foreign,
-                           env=env, capture_output=True, text=True, timeout=300)
-    assert where.returncode == 0 and where.stdout.startswith(str(venv)), (where.stdout, where.stderr[-500:])
-    # the scripts the wheel declares, and those pyproject.toml names
-    ep = subprocess.run([py, "-c", "from importlib.metadata import entry_points; print(' '.join(sorted(e.name for e in "
-                         "entry_points(group='console_scripts') if e.value.startswith(('experiments', 'tuning')))))"],
-                        cwd=foreign, env=env, capture_output=True, text=True, timeout=300)
-    scripts = ep.stdout.split()
+    # The suite's compilation cache (JAX_COMPILATION_CACHE_DIR, inherited): the installed copy's
+    # source is the tree's, so the sweep below finds the programs tests/test_sweep.py's sweeps of
+    # the same settings compiled (or compiles them for those).
+    env["XLA_FLAGS"] = "--xla_force_host_platform_device_count=1"
+    # One fresh Python from the foreign folder: where ftcjax is imported from, the console scripts
+    # the wheel declares, and each one's main with --help (what the script file pip wrote runs:
+    # ``from <module> import main; sys.exit(main())``), so that the seven parsers cost one start of
+    # JAX, not seven; the script files themselves are checked below and one is run as a program.
+    probe = subprocess.run([py, "-c", HELP_PROBE], cwd=foreign, env=env, capture_output=True, text=True, timeout=600)
+    assert probe.returncode == 0, probe.stderr[-2000:]
+    found = json.loads(probe.stdout.strip().splitlines()[-1])
+    assert found["file"].startswith(str(venv)), found["file"]
+    scripts = sorted(found["help"])
     toml = open(os.path.join(ROOT, "pyproject.toml")).read()
     declared = re.findall(r"^(ftcjax-[\w-]+) = ", toml.split("[project.scripts]")[1].split("\n[")[0], re.M)
     assert scripts == sorted(declared) and len(scripts) >= 7, (scripts, declared)
     for name in scripts:
-        r = subprocess.run([str(venv / "bin" / name), "--help"], cwd=foreign, env=env, capture_output=True,
-                           text=True, timeout=300)
-        assert r.returncode == 0 and "usage" in r.stdout, (name, r.stderr[-1000:])
+        code, out = found["help"][name]
+        assert code == 0 and "usage" in out, (name, code, out[-1000:])
+        exe = venv / "bin" / name
+        assert os.access(exe, os.X_OK), exe
+        assert exe.read_text().splitlines()[0] == f"#!{py}", (name, exe.read_text()[:200])
     r = subprocess.run([str(venv / "bin" / "ftcjax-mc"), "--controllers", "proposed", "--samples", "2", "--chunk", "2",
-                        "--duration", "0.2", "--dt", "2e-3", "--log-every", "10", "--keep-worst", "0",
+                        "--duration", "0.5", "--dt", "2.5e-3", "--log-every", "10", "--keep-worst", "0",
                         "--no-turbulence", "--out", "mc"], cwd=foreign, env=env, capture_output=True, text=True,
                        timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
