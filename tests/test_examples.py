@@ -68,8 +68,9 @@ def test_command_line_tools_take_a_plugin_controller(tmp_path, capsys):
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1", JAX_ENABLE_X64="1")
     out = tmp_path / "mc"
     r = subprocess.run([sys.executable, "-m", "experiments.monte_carlo", "--plugin", "examples.pd_controller",
-                        "--controllers", "pd_example", "--samples", "2", "--chunk", "2", "--duration", "0.2",
-                        "--dt", "2e-3", "--log-every", "10", "--keep-worst", "0", "--no-turbulence", "--out", str(out)],
+                        "--controllers", "pd_example", "--samples", "2", "--chunk", "2", "--duration", "0.5",
+                        "--dt", "2.5e-3", "--log-every", "10", "--keep-worst", "0", "--no-turbulence",
+                        "--out", str(out)],
                        cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     s = json.loads((out / "summary.json").read_text())

@@ -228,7 +228,7 @@ def test_sweep_metrics_are_ftcjax_metrics():
     """The sweep's per-sample metrics are computed by ftcjax.metrics: equal on the same logs to the
     metrics functions called directly, and to plain numpy formulas (RMSE of the error norm, the
     any-channel saturation fraction)."""
-    cfg = dataclasses.replace(CFG, duration=0.5)
+    cfg = CFG                # the program of the other tests' 3-sample chunks (groups of 3)
     res = sweep.run_sweep(cfg, ftcjax.Gains.paper(), 3, seed=4, chunk=3, micro_batch=3)
     scs, _ = sample_scenarios(4, 3, ftcjax.Scenario.case2())
     log = ftcjax.rollout_batch(cfg, ftcjax.Gains.paper(), scs, micro_batch=3)
@@ -313,12 +313,12 @@ def test_interrupted_sweep_writes_a_partial_summary(tmp_path, monkeypatch):
 
 
 def test_sweep_refuses_chunks_of_another_sweep(tmp_path):
-    cfg = dataclasses.replace(CFG, duration=0.2)
-    sweep.run_sweep(cfg, ftcjax.Gains.paper(), 2, seed=1, chunk=2, micro_batch=1, out_dir=str(tmp_path))
+    cfg = dataclasses.replace(CFG, duration=0.2)   # the corrupt-chunk test's program (chunks of 2, groups of 2)
+    sweep.run_sweep(cfg, ftcjax.Gains.paper(), 2, seed=1, chunk=2, micro_batch=2, out_dir=str(tmp_path))
     with pytest.raises(ValueError, match="already holds"):
-        sweep.run_sweep(cfg, ftcjax.Gains.paper(), 2, seed=1, chunk=2, micro_batch=1, out_dir=str(tmp_path))
+        sweep.run_sweep(cfg, ftcjax.Gains.paper(), 2, seed=1, chunk=2, micro_batch=2, out_dir=str(tmp_path))
     with pytest.raises(ValueError, match="other settings"):
-        sweep.run_sweep(cfg, ftcjax.Gains.paper(), 2, seed=9, chunk=2, micro_batch=1, out_dir=str(tmp_path),
+        sweep.run_sweep(cfg, ftcjax.Gains.paper(), 2, seed=9, chunk=2, micro_batch=2, out_dir=str(tmp_path),
                         resume=True)
 
 
