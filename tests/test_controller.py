@@ -161,12 +161,13 @@ def test_bs_is_proposed_with_alpha1_one():
 
 
 def test_variants_leave_their_states_at_zero():
-    sc = ftcjax.Scenario.case1()
-    nd = ftcjax.rollout(SHORT.replace(controller="no_do"), Gains.paper(), sc)
+    # 5 s flights: the programs of the hover test below (no_do, proposed)
+    sc, cfg = ftcjax.Scenario.case1(), SHORT.replace(duration=5.0)
+    nd = ftcjax.rollout(cfg.replace(controller="no_do"), Gains.paper(), sc)
     assert np.all(np.asarray(nd.ctrl["Delta_F_hat"]) == 0) and np.all(np.asarray(nd.ctrl["Delta_M_hat"]) == 0)
-    na = ftcjax.rollout(SHORT.replace(controller="no_aux"), Gains.paper(), sc)
+    na = ftcjax.rollout(cfg.replace(controller="no_aux"), Gains.paper(), sc)
     assert np.all(np.asarray(na.ctrl["xi_t"]) == 0) and np.all(np.asarray(na.ctrl["xi_M"]) == 0)
-    pr = ftcjax.rollout(SHORT, Gains.paper(), sc)
+    pr = ftcjax.rollout(cfg, Gains.paper(), sc)
     assert np.abs(np.asarray(pr.ctrl["Delta_F_hat"])).max() > 0.1
     assert np.abs(np.asarray(pr.ctrl["xi_t"])).max() > 0.1   # the anti-windup acts during saturation
 
