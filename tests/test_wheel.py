@@ -78,7 +78,10 @@ def test_a_wheel_runs_every_console_script_from_a_foreign_folder(tmp_path):
         assert code == 0 and "usage" in out, (name, code, out[-1000:])
         exe = venv / "bin" / name
         assert os.access(exe, os.X_OK), exe
-        assert exe.read_text().splitlines()[0] == f"#!{py}", (name, exe.read_text()[:200])
+        # the venv's Python, on the shebang line (or, for a path too long for one, pip's /bin/sh
+        # trampoline just below it)
+        head = "\n".join(exe.read_text().splitlines()[:3])
+        assert head.startswith("#!") and py in head, (name, head)
     r = subprocess.run([str(venv / "bin" / "ftcjax-mc"), "--controllers", "proposed", "--samples", "2", "--chunk", "2",
                         "--duration", "0.5", "--dt", "2.5e-3", "--log-every", "10", "--keep-worst", "0",
                         "--no-turbulence", "--out", "mc"], cwd=foreign, env=env, capture_output=True, text=True,
