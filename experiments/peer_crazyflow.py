@@ -30,22 +30,43 @@ import time
 import jax
 import numpy as np
 
+# ``ftcjax.devices.MULTI_OUTPUT_FUSION_FLAG`` (tests/test_benchmark_report.py checks they agree).
+# Not imported: this file also runs as the worker in the peer's own environment, where importing
+# ftcjax would put the flag back into XLA_FLAGS before Crazyflow's backend starts.
+MULTI_OUTPUT_FUSION_FLAG = "--xla_backend_extra_options=xla_cpu_use_multi_output_fusion"
+
 STEP = ("Mellinger state controller (position/velocity PID to thrust and attitude, attitude PID to "
         "torques, motor mixing) at every step + first-principles rigid body with rotor-speed dynamics, "
         "RK4; no observers, filters, anti-windup, wind, drag or CoM offset")
 
 
+def peer_xla_flags(flags, devices):
+    """The ``XLA_FLAGS`` the peer runs under: this process's, without the CPU multi-output fusion
+    flag that ``import ftcjax`` adds (``ftcjax.devices.MULTI_OUTPUT_FUSION_FLAG``) and with
+    ``devices`` host devices. The flag is ftcjax's own choice for its step: measured on
+    Crazyflow's (two fresh processes each, B = 1024, 2 devices, float32), it ran 5.2-6.0e5
+    world-steps/s with the flag against 1.31-1.32e6 without, so the peer runs under its own
+    defaults. Other flags the user set are kept (the collective timeouts did not move it:
+    1.25-1.29e6)."""
+    kept = [f for f in flags.split() if f != MULTI_OUTPUT_FUSION_FLAG
+            and not f.startswith("--xla_force_host_platform_device_count")]
+    return " ".join(kept + [f"--xla_force_host_platform_device_count={devices}"])
+
+
 def spawn(python, devices, B, steps, repeats, float64=False):
-    """This script's row for one B, run by ``python`` on ``devices`` XLA host devices."""
+    """This script's row for one B, run by ``python`` on ``devices`` XLA host devices under
+    ``peer_xla_flags`` (recorded in the row as ``xla_flags``)."""
     env = dict(os.environ)
-    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={devices}").strip()
+    env["XLA_FLAGS"] = peer_xla_flags(env.get("XLA_FLAGS", ""), devices)
     cmd = [python, "-m", "experiments.peer_crazyflow", "--batches", str(B), "--steps", str(steps),
            "--repeats", str(repeats)] + (["--float64"] if float64 else [])
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     res = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd=root)
     if res.returncode != 0:
         raise RuntimeError(f"crazyflow worker failed ({python}):\n{res.stderr[-3000:]}")
-    return json.loads(res.stdout.strip().splitlines()[-1])[0]
+    row = json.loads(res.stdout.strip().splitlines()[-1])[0]
+    row["xla_flags"] = env["XLA_FLAGS"]
+    return row
 
 
 OURS_STEP = ("the paper's proposed controller (two disturbance observers, finite-time command filters, "

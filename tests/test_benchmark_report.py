@@ -9,7 +9,8 @@ import sys
 
 import pytest
 
-from experiments import bench_sweep, bench_tuning, benchmark
+import ftcjax.devices
+from experiments import bench_sweep, bench_tuning, benchmark, peer_crazyflow
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 BENCH = os.path.join(ROOT, "docs", "bench_2core_float32.json")
@@ -83,6 +84,19 @@ def test_peer_worker_without_crazyflow_names_the_fix():
                        cwd=ROOT, capture_output=True, text=True)
     assert r.returncode == 1
     assert "--peer-python" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_the_peer_runs_under_its_own_xla_defaults():
+    """The peer's XLA_FLAGS drop the fusion flag that ``import ftcjax`` puts into this process's
+    (it slowed Crazyflow's step 2.2-2.5x, experiments/peer_crazyflow.py), keep the user's other
+    flags and set the device count once, whatever count was inherited."""
+    assert peer_crazyflow.MULTI_OUTPUT_FUSION_FLAG == ftcjax.devices.MULTI_OUTPUT_FUSION_FLAG
+    inherited = (f"--xla_force_host_platform_device_count=8 {ftcjax.devices.MULTI_OUTPUT_FUSION_FLAG} "
+                 "--xla_cpu_collective_timeout_seconds=86400 --xla_dump_to=/tmp/d")
+    got = peer_crazyflow.peer_xla_flags(inherited, 2).split()
+    assert got == ["--xla_cpu_collective_timeout_seconds=86400", "--xla_dump_to=/tmp/d",
+                   "--xla_force_host_platform_device_count=2"]
+    assert peer_crazyflow.peer_xla_flags("", 1) == "--xla_force_host_platform_device_count=1"
 
 
 def test_the_sweep_table_is_the_committed_run():
