@@ -94,6 +94,22 @@ def measure(args, res, ours_forward, steps_for):
                                     for B in args.peer_batches}}
 
 
+def table(peer, target=4.0, target_B=4096) -> str:
+    """docs/guide/benchmark.md's peer table (markdown) from a ``bench.json``'s ``peer``: per B, the
+    median of each side's rounds, the median and range of the per-round ratios, and the verdict
+    against ``target`` at ``target_B``."""
+    lines = ["| B | ftcjax sample-steps/s | Crazyflow world-steps/s | ftcjax / Crazyflow, median [range] | target |",
+             "|---|---|---|---|---|"]
+    for B, med in peer["ratio_median"].items():
+        rs = [x for x in peer["rounds"] if str(x["B"]) == B]
+        ours = float(np.median([x["ftcjax_sample_steps_per_s"] for x in rs]))
+        theirs = float(np.median([x["peer_world_steps_per_s"] for x in rs]))
+        lo, hi = min(x["ratio"] for x in rs), max(x["ratio"] for x in rs)
+        verdict = (f">= {target:g}x: {'met' if med >= target else 'missed'}" if int(B) == target_B else "")
+        lines.append(f"| {B} | {ours:.3g} | {theirs:.3g} | {med:.2f}x [{lo:.2f}, {hi:.2f}] | {verdict} |")
+    return "\n".join(lines)
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--batches", default="1024,4096")

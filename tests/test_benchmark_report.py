@@ -7,6 +7,7 @@ import os
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 import ftcjax.devices
@@ -84,6 +85,23 @@ def test_peer_worker_without_crazyflow_names_the_fix():
                        cwd=ROOT, capture_output=True, text=True)
     assert r.returncode == 1
     assert "--peer-python" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_the_peer_table_is_the_committed_run():
+    """docs/guide/benchmark.md's Crazyflow table is rendered from docs/bench_peer_crazyflow.json,
+    whose ratios are each round's two rates and whose peer ran without ftcjax's fusion flag."""
+    with open(os.path.join(ROOT, "docs", "bench_peer_crazyflow.json")) as f:
+        peer = json.load(f)["peer"]
+    with open(os.path.join(ROOT, "docs", "guide", "benchmark.md")) as f:
+        assert peer_crazyflow.table(peer) in f.read()
+    for r in peer["rounds"]:
+        assert abs(r["ratio"] - r["ftcjax_sample_steps_per_s"] / r["peer_world_steps_per_s"]) < 1e-9 * r["ratio"]
+        assert r["peer"]["finite"] and r["peer"]["steps"] == r["steps"]
+        assert ftcjax.devices.MULTI_OUTPUT_FUSION_FLAG not in r["peer"]["xla_flags"]
+    for B, med in peer["ratio_median"].items():
+        assert med == float(np.median([r["ratio"] for r in peer["rounds"] if str(r["B"]) == B]))
+    with open(os.path.join(ROOT, "README.md")) as f:
+        assert f"**{peer['ratio_median']['4096']:.2f}x** at B = 4096" in f.read()
 
 
 def test_the_peer_runs_under_its_own_xla_defaults():
