@@ -20,7 +20,7 @@ from .types import Log, SimConfig, is_concrete
 from .validation import canonical, resolved, validate_config, validate_gains
 
 __all__ = ["rollout_batch", "lower_rollout_batch", "sample_mesh", "shard_samples", "resolve_micro_batch",
-           "MICRO_BATCH_SIZES", "DEFAULT_MICRO_BATCH", "ENGINES", "DEFAULT_ENGINE"]
+           "MICRO_BATCH_SIZES", "SMALL_MICRO_BATCH_SIZES", "DEFAULT_MICRO_BATCH", "ENGINES", "DEFAULT_ENGINE"]
 
 ENGINES = ("fused", "vmap")
 DEFAULT_ENGINE = "fused"
@@ -102,6 +102,7 @@ def _to_host(tree):
 
 DEFAULT_MICRO_BATCH = "auto"
 MICRO_BATCH_SIZES = (512, 256, 128, 64)   # "auto" on a CPU: the largest that pads by <= 1/8
+SMALL_MICRO_BATCH_SIZES = (8, 16, 32)     # "auto" on a CPU for fewer than 64 samples per device
 _AUTO_MAX_PADDING = 0.125
 
 
@@ -112,9 +113,11 @@ def resolve_micro_batch(micro_batch, batch: int, devices: int, platform: str | N
     An int is returned as given (checked); ``None`` means 0. ``"auto"``: 0 on an accelerator
     (one vmap keeps a GPU busy; groups run one after another); on a CPU the largest of
     ``MICRO_BATCH_SIZES`` whose padding of the batch (to a multiple of size x devices) adds at
-    most 1/8 of it, else 64. Larger groups amortise XLA's per-kernel cost (~170 kernels per step):
-    on 2 CPU devices, B = 4096, groups of 512 ran ~1.4x faster than groups of 64
-    (docs/performance.md)."""
+    most 1/8 of it, else 64, or for a batch of fewer than 64 samples per device the smallest of
+    8, 16, 32 that holds its share in one group (so 64 flights on 2 devices run as 2 x 32, not
+    as 2 x 64 with half of them padding; batches of up to 8 per device share one program). Larger
+    groups amortise XLA's per-kernel cost (~170 kernels per step): on 2 CPU devices, B = 4096,
+    groups of 512 ran ~1.4x faster than groups of 64 (docs/performance.md)."""
     if micro_batch is None:
         return 0
     if isinstance(micro_batch, str):
@@ -128,7 +131,8 @@ def resolve_micro_batch(micro_batch, batch: int, devices: int, platform: str | N
             padded = -(-batch // unit) * unit
             if padded - batch <= _AUTO_MAX_PADDING * batch:
                 return size
-        return MICRO_BATCH_SIZES[-1]
+        share = -(-batch // devices)
+        return next((s for s in SMALL_MICRO_BATCH_SIZES if share <= s), MICRO_BATCH_SIZES[-1])
     if isinstance(micro_batch, bool) or not (isinstance(micro_batch, int) and micro_batch >= 0):
         raise ValueError(f"micro_batch must be an int >= 0, None or 'auto', got {micro_batch!r}")
     return int(micro_batch)

@@ -8,6 +8,7 @@ from __future__ import annotations
 from .batching import (
     DEFAULT_MICRO_BATCH,
     MICRO_BATCH_SIZES,
+    SMALL_MICRO_BATCH_SIZES,
     lower_rollout_batch,
     resolve_micro_batch,
     rollout_batch,
@@ -31,4 +32,5 @@ _all_finite, _rollout_jit = all_finite, rollout_jit          # the names the tes
 __all__ = ["rollout", "rollout_batch", "rollout_impl", "lower_rollout_batch", "validate_config", "validate_gains",
            "canonical", "controller_spec", "resolved", "integrate", "Integrator", "get_integrator",
            "closed_loop_step", "LoopCarry", "stage_winds", "exogenous", "all_finite", "sample_mesh",
-           "shard_samples", "INTEGRATORS", "resolve_micro_batch", "MICRO_BATCH_SIZES", "DEFAULT_MICRO_BATCH"]
+           "shard_samples", "INTEGRATORS", "resolve_micro_batch", "MICRO_BATCH_SIZES",
+           "SMALL_MICRO_BATCH_SIZES", "DEFAULT_MICRO_BATCH"]

@@ -46,14 +46,22 @@ def test_batch_results_independent_of_batch_size_and_position():
 @pytest.mark.parametrize("devices", [1, 2, 4])
 def test_auto_micro_batch_pads_by_at_most_an_eighth(devices):
     # The rule, checked over every batch size up to 20,000: "auto" is the largest listed size
-    # whose padding is <= B/8, and 64 only where none of them qualifies.
+    # whose padding is <= B/8; where none qualifies, 64, or for fewer than 64 samples per device
+    # the smallest of 8, 16, 32 that holds a device's share in one group (less padding than 64).
     sizes = simulate.MICRO_BATCH_SIZES
     for B in range(1, 20001):
         mb = ftcjax.resolve_micro_batch("auto", B, devices, "cpu")
         pad = lambda s, B=B: -(-B // (s * devices)) * s * devices - B  # noqa: E731
         ok = [s for s in sizes if pad(s) <= B / 8]
-        assert mb == (max(ok) if ok else 64), (B, mb)
+        share = -(-B // devices)
+        small = min((s for s in simulate.SMALL_MICRO_BATCH_SIZES if share <= s), default=64)
+        assert mb == (max(ok) if ok else small), (B, mb)
+        if not ok:
+            # one group holds a device's share, with no more padding than 64, and less at <= 32
+            assert pad(mb) <= pad(64) and (share > 32 or (mb >= share and pad(mb) < pad(64))), (B, mb)
     assert ftcjax.resolve_micro_batch("auto", 4096, 2, "cpu") == 512
+    assert ftcjax.resolve_micro_batch("auto", 64, 2, "cpu") == 32        # 2 x 32, not 2 x 64 (half padding)
+    assert ftcjax.resolve_micro_batch("auto", 3, 1, "cpu") == 8
     # On an accelerator groups would run one after another: one vmap instead.
     assert ftcjax.resolve_micro_batch("auto", 10 ** 6, 1, "gpu") == 0
     assert ftcjax.resolve_micro_batch(None, 100, 2) == 0

@@ -281,7 +281,8 @@ def test_sweep_survives_sigkill_and_resumes(tmp_path):
     assert monte_carlo.main(MC + ["--out", str(full)]) == 0
     s = json.loads((cut / "summary.json").read_text())
     assert s["complete"] and s["controllers"]["proposed"]["resumed_chunks"] == 2
-    assert s["controllers"]["proposed"]["micro_batch"] in ftcjax.simulate.MICRO_BATCH_SIZES   # "auto", resolved
+    sizes = ftcjax.simulate.MICRO_BATCH_SIZES + ftcjax.simulate.SMALL_MICRO_BATCH_SIZES
+    assert s["controllers"]["proposed"]["micro_batch"] in sizes                             # "auto", resolved
     fa, fc = np.load(full / "samples.npz"), np.load(cut / "samples.npz")
     for k in fa.files:
         np.testing.assert_array_equal(fa[k], fc[k])

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import os
 
+import jax
 import numpy as np
 
 import ftcjax
@@ -114,9 +115,11 @@ def figures(run, history, out):
     ax.set_xticks(range(len(names)), names, rotation=60), ax.set_ylabel("tuned / initial"), ax.set_yscale("log")
     fig.tight_layout(), save_figure(fig, os.path.join(out, "tune_gains.png"), dpi=130), plt.close(fig)
     sub = ftcjax.stack([ftcjax.index(run.val, i) for i in range(min(3, run.s.val_samples))])
-    # padded as the validation's batch is, so that it runs the validation's program
-    before = ftcjax.rollout_batch(run.val_cfg, run.g0, sub)
-    after = ftcjax.rollout_batch(run.val_cfg, g1, sub)
+    # in the validation's groups: padded to one group per device, which is the validation's
+    # padded batch wherever the validation fits one group per device, so it runs that program
+    mb = ftcjax.resolve_micro_batch("auto", ftcjax.batch_size(run.val), jax.device_count())
+    before = ftcjax.rollout_batch(run.val_cfg, run.g0, sub, micro_batch=mb)
+    after = ftcjax.rollout_batch(run.val_cfg, g1, sub, micro_batch=mb)
     n = ftcjax.batch_size(sub)
     fig, ax = plt.subplots(1, n, figsize=(4.4 * n, 4), squeeze=False)
     for i in range(n):
