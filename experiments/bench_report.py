@@ -93,7 +93,7 @@ def table(res) -> str:
         (
             "NumPy reference ratio, B = 64 / 4096",
             f"{d['speedup_vs_numpy_B64']:.0f}x / {d['speedup_vs_numpy_B4096']:.1f}x",
-            ">= 50x / >= 10x",
+            ">= 150x / >= 10x",
         ),
         ("gradient peak RSS, 1,024 x 20 s", f"{res['grad_memory']['peak_rss_GiB']:.2f} GiB", "<= 4 GB")
         if "grad_memory" in res
@@ -122,6 +122,11 @@ def table(res) -> str:
         )
         if "grad_over_previous_engine_grad" in d
         else None,
+        (
+            "fraction of the matmul rate reached (XLA's flops per sample-step x the best forward rate)",
+            f"{100 * d['fraction_of_matmul_peak']:.1f} %",
+            ">= 15 %",
+        ),
         (
             "float32 2048^2 matmul rate per device (the machine's hour)",
             f"{res['flops']['matmul_flops_per_s']:.3g} flop/s",
@@ -219,10 +224,11 @@ def derive(args, res):
     res["targets"] = {
         "forward_B4096_all_devices >= 6.5e6": by_b.get(4096, {}).get("sample_steps_per_s"),
         "numpy_speedup_B4096 >= 10": res["derived"]["speedup_vs_numpy_B4096"],
-        "numpy_speedup_B64 >= 50": res["derived"]["speedup_vs_numpy_B64"],
+        "numpy_speedup_B64 >= 150": res["derived"]["speedup_vs_numpy_B64"],
         "grad / forward at B1024 >= 0.25": res["derived"]["grad_over_forward_B1024_all_devices"],
         "grad_memory_GiB <= 3.73 (4 GB)": res.get("grad_memory", {}).get("peak_rss_GiB"),
         "first_compile_s <= 10": res["derived"]["first_compile_s_B1024"],
         "kernels per step, forward loop <= 40": fwd_k,
         "kernels per step, all gradient loops <= 4x the forward's": d["gradient_kernels_over_forward"],
+        "fraction of the matmul rate, best B >= 0.15": res["derived"]["fraction_of_matmul_peak"],
     }
