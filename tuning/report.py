@@ -115,9 +115,12 @@ def figures(run, history, out):
     ax.set_xticks(range(len(names)), names, rotation=60), ax.set_ylabel("tuned / initial"), ax.set_yscale("log")
     fig.tight_layout(), save_figure(fig, os.path.join(out, "tune_gains.png"), dpi=130), plt.close(fig)
     sub = ftcjax.stack([ftcjax.index(run.val, i) for i in range(min(3, run.s.val_samples))])
-    # in the validation's groups: padded to one group per device, which is the validation's
-    # padded batch wherever the validation fits one group per device, so it runs that program
-    mb = ftcjax.resolve_micro_batch("auto", ftcjax.batch_size(run.val), jax.device_count())
+    # a validation that fits one group per device: its groups, so that the three flights, padded to
+    # one group per device, run the validation's program; a larger one: groups of their own (a
+    # program of their own either way, and one group of 8 pads less than one of the validation's)
+    n_val, n_dev = ftcjax.batch_size(run.val), jax.device_count()
+    mb = ftcjax.resolve_micro_batch("auto", n_val, n_dev)
+    mb = mb if n_val <= mb * n_dev else "auto"
     before = ftcjax.rollout_batch(run.val_cfg, run.g0, sub, micro_batch=mb)
     after = ftcjax.rollout_batch(run.val_cfg, g1, sub, micro_batch=mb)
     n = ftcjax.batch_size(sub)
