@@ -7,7 +7,13 @@ Each claim is a signed margin (> 0 when the claim holds) and a floor measured in
   the observers' chatter), or its change from dt to dt/2 where the run has both, whichever is
   larger;
 * an RMSE's floor is its change from dt to dt/2 (0 without the rerun);
-* a time read off the log has the log's time step as its floor (or its dt to dt/2 change).
+* a time read off the log has the log's time step as its floor (or its dt to dt/2 change);
+* every floor is at least the quantity's change in a *round-off twin* where the run has one: the
+  same flight at the same dt with the plant's mass moved by a few units in the last place
+  (``TWIN_ULPS``). The closed loop amplifies round-off (the observers' sign and the fractional
+  powers switch on it), so any difference of the last bit (another CPU's vector width, another
+  XLA version, an algebraically equal rewrite) moves the numbers by about as much as the twin
+  does; a margin inside that cannot be told from round-off.
 
 A comparison of two quantities uses the larger of their floors. ``verdict``: "holds" (margin >
 floor), "fails" (margin < -floor) or "not separable" (|margin| <= floor: the run cannot tell). A
@@ -18,10 +24,11 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["VERDICTS", "PAPER", "verdict", "combine", "claims", "table"]
+__all__ = ["VERDICTS", "PAPER", "TWIN_ULPS", "verdict", "combine", "claims", "table"]
 
 VERDICTS = ("holds", "fails", "not separable")
 PAPER = ("proposed", "no_do", "bs", "no_aux")
+TWIN_ULPS = 4      # the round-off twin's mass is m (1 + TWIN_ULPS eps), eps of the run's precision
 
 
 def verdict(margin: float, floor: float) -> str:
@@ -43,13 +50,15 @@ def combine(verdicts) -> str:
 class _Floors:
     """The floor of each quantity of one run, from its own spread and (if given) the other dt."""
 
-    def __init__(self, r, other, t_log):
-        self.r, self.other, self.t_log = r, other, t_log
+    def __init__(self, r, other, t_log, twin=None):
+        self.r, self.other, self.t_log, self.twin = r, other, t_log, twin
 
     def _change(self, case, c, get):
-        if self.other is None or c not in self.other.get(case, {}):
-            return 0.0
-        return abs(float(get(self.r[case][c])) - float(get(self.other[case][c])))
+        ch = 0.0
+        for o in (self.other, self.twin):
+            if o is not None and c in o.get(case, {}):
+                ch = max(ch, abs(float(get(self.r[case][c])) - float(get(o[case][c]))))
+        return ch
 
     def steady(self, case, c, i):
         s = self.r[case][c]
@@ -71,6 +80,8 @@ class _Floors:
         parts = ["steady errors: their fluctuation over the last 5 s"]
         if self.other is not None:
             parts.append("every quantity: its change from dt to the other dt")
+        if self.twin is not None:
+            parts.append(f"every quantity: its change in the round-off twin (mass x (1 + {TWIN_ULPS} eps))")
         if self.t_log:
             parts.append(f"times: the log step {self.t_log:g} s")
         return "; ".join(parts)
@@ -86,12 +97,13 @@ def _all(parts, **values):
     return dict(verdict=v, holds=v == "holds", parts=parts, **values)
 
 
-def claims(r, other=None, t_log: float = 0.0) -> dict:
+def claims(r, other=None, t_log: float = 0.0, twin=None) -> dict:
     """The paper's claims on run ``r`` ({case: {controller: metrics.summary + rmse_norm_after_10s}}),
     with floors from its own spread, from ``other`` (the same cases at the other dt) when given,
-    and from the log's time step ``t_log`` (s). Only the paper's variants are judged."""
+    from ``twin`` (the same cases and dt, round-off twin: module docstring) when given, and from
+    the log's time step ``t_log`` (s). Only the paper's variants are judged."""
     r = {case: {k: v for k, v in res.items() if k in PAPER} for case, res in r.items()}
-    F = _Floors(r, other, t_log)
+    F = _Floors(r, other, t_log, twin)
     c1, c2 = r["case1"], r["case2"]
     out = {}
     for c in ("proposed", "bs"):

@@ -5,9 +5,13 @@ import copy
 import json
 import os
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
-from experiments.claims import baselines_table, claims, combine, table, verdict
+import ftcjax
+from experiments.claims import TWIN_ULPS, baselines_table, claims, combine, table, verdict
+from experiments.paper import twin_scenario
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 RESULTS = os.path.join(ROOT, "docs", "paper_results.json")
@@ -59,6 +63,42 @@ def test_the_other_dt_widens_the_floor():
     assert claims(r, other=half)[name]["verdict"] == "not separable"
 
 
+def test_the_roundoff_twin_widens_every_floor():
+    """A quantity's change in the round-off twin counts like its change to the other dt: a Case 2
+    ordering whose gap is inside the twin's change is not separable, and a steady error's floor
+    grows to the twin's change when that exceeds its chatter. Without a twin, the run's own
+    numbers decide."""
+    r = _runs()
+    twin = copy.deepcopy(r)
+    gap = r["case2"]["bs"]["rmse_norm"] - r["case2"]["proposed"]["rmse_norm"]
+    twin["case2"]["proposed"]["rmse_norm"] += 2 * gap
+    name = "case2_rmse_norm_proposed_lt_bs_lt_no_do"
+    assert claims(r)[name]["verdict"] == "holds"
+    assert claims(r, twin=twin)[name]["verdict"] == "not separable"
+    assert "round-off twin" in claims(r, twin=twin)[name]["floor_basis"]
+    z = "case1_proposed_steady_z_below_1cm"
+    twin = copy.deepcopy(r)
+    twin["case1"]["proposed"]["steady_abs_error"][2] += 0.5
+    assert claims(r, twin=twin)[z]["floor"] == 0.5 + r["case1"]["proposed"]["steady_abs_error"][2] - \
+        r["case1"]["proposed"]["steady_abs_error"][2]
+    assert claims(r, twin=twin)[z]["verdict"] == "not separable"
+
+
+def test_the_twin_moves_only_the_mass_by_its_ulps():
+    """experiments.paper's round-off twin: the plant's mass times (1 + TWIN_ULPS eps) in the
+    scenario's own precision, every other leaf bitwise the same."""
+    for dtype in (jnp.float32, jnp.float64):
+        sc = ftcjax.Scenario.named("circle", dtype)
+        tw = twin_scenario(sc)
+        m, mt = np.asarray(sc.plant.m), np.asarray(tw.plant.m)
+        assert mt.dtype == m.dtype == np.dtype(dtype)
+        eps = np.finfo(m.dtype).eps
+        assert mt != m and abs(float(mt) / float(m) - 1 - TWIN_ULPS * eps) <= eps, (float(mt), float(m))
+        a = jax.tree_util.tree_leaves(sc.replace(plant=sc.plant.replace(m=sc.plant.m)))
+        b = jax.tree_util.tree_leaves(tw.replace(plant=tw.plant.replace(m=sc.plant.m)))
+        assert all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
+
+
 def test_every_claim_has_a_verdict_and_the_readme_tables_are_the_committed_run():
     with open(RESULTS) as f:
         res = json.load(f)
@@ -69,8 +109,9 @@ def test_every_claim_has_a_verdict_and_the_readme_tables_are_the_committed_run()
     # recomputing the verdicts from the stored per-case numbers gives the stored verdicts
     half = {**{k: res["dt_check"][k] for k in ("case1", "case2")}, "circle": res["circle"]}
     t_log = res["settings"]["dt"] * res["settings"]["log_every"]
-    again = claims(_runs(), other=half, t_log=t_log)
-    assert {k: v["verdict"] for k, v in again.items()} == {k: v["verdict"] for k, v in res["claims"].items()}
+    twin = {k: res["roundoff_check"][k] for k in ("case1", "case2", "circle")}
+    again = claims(_runs(), other=half, t_log=t_log, twin=twin)
+    assert again == res["claims"]           # verdicts, margins and floors, recomputed from the stored numbers
     with open(os.path.join(ROOT, "README.md")) as f:
         readme = f.read()
     assert table(res) in readme
