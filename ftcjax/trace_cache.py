@@ -29,10 +29,18 @@ package), traced arguments (a call inside another ``jit`` or ``grad``), several 
 entry is reported in one line and traced afresh; an unwritable folder costs one line and the run
 goes on. Off with the compilation cache (``FTCJAX_NO_CACHE=1``, ``--no-compile-cache``), or alone
 with ``FTCJAX_NO_TRACE_CACHE=1``; ``python -m ftcjax.compile_cache --clear`` removes both.
+
+``Program.warm(*args)`` compiles a program for the arguments a later call will pass in a
+background thread (``WARM_THREADS`` at once) and returns; that call waits for it and runs what was
+compiled. XLA's compilation releases Python's lock, so it overlaps with the caller's own work:
+``tuning.init`` warms the first step's gradient and projection while it computes the starting
+loss. The same programs are compiled either way. Off with ``FTCJAX_NO_BACKGROUND_COMPILE=1`` and
+in runs of several processes.
 """
 
 from __future__ import annotations
 
+import concurrent.futures
 import functools
 import hashlib
 import importlib.util
@@ -40,13 +48,15 @@ import io
 import os
 import pickle
 import sys
+import threading
 
 import jax
 
 from . import compile_cache
 from .files import atomic_path
 
-__all__ = ["program", "trust", "trusted_packages", "folder", "stats", "disabled_by_env", "Program", "ENV_OFF"]
+__all__ = ["program", "trust", "trusted_packages", "folder", "stats", "disabled_by_env", "Program", "ENV_OFF",
+           "ENV_NO_WARM", "warming_enabled"]
 
 FORMAT = 1
 SUBFOLDER = "traced"
@@ -58,6 +68,24 @@ _warned: set = set()
 _MISSING = object()
 _stats = dict(loaded=0, exported=0, plain=0)
 ENV_OFF = "FTCJAX_NO_TRACE_CACHE"
+ENV_NO_WARM = "FTCJAX_NO_BACKGROUND_COMPILE"
+WARM_THREADS = 2            # programs compiled at once in the background (``Program.warm``)
+_pool: concurrent.futures.ThreadPoolExecutor | None = None
+_pool_lock = threading.Lock()
+
+
+def warming_enabled() -> bool:
+    """Whether ``Program.warm`` compiles in the background: not with ``FTCJAX_NO_BACKGROUND_COMPILE=1``,
+    nor in a run of several processes (each must compile its programs in the same order)."""
+    return os.environ.get(ENV_NO_WARM, "").strip().lower() in ("", "0", "false", "no") and jax.process_count() == 1
+
+
+def _background() -> concurrent.futures.ThreadPoolExecutor:
+    global _pool
+    with _pool_lock:
+        if _pool is None:
+            _pool = concurrent.futures.ThreadPoolExecutor(WARM_THREADS, thread_name_prefix="ftcjax-compile")
+        return _pool
 
 
 class Uncacheable(Exception):
@@ -232,6 +260,8 @@ class Program:
         self.jitted = jax.jit(fun, static_argnums=self.static_argnums)
         self.lower = self.jitted.lower
         self._mem = {}
+        self._warming = {}                  # call key -> the background compilation's Future
+        self._lock = threading.Lock()
         functools.update_wrapper(self, fun)
 
     def _split(self, args):
@@ -245,11 +275,76 @@ class Program:
             out.append(next(s) if i in self.static_argnums else next(d))
         return out
 
+    def _call_key(self, statics, dyn):
+        """(the in-memory key of a call, its flat dynamic leaves); raises Uncacheable or TypeError."""
+        leaves, tdef = jax.tree_util.tree_flatten(dyn)
+        if any(isinstance(x, jax.core.Tracer) for x in leaves):
+            raise Uncacheable("traced arguments")
+        sig = tuple(_leaf_sig(x) for x in leaves)
+        return (statics, tdef, sig), leaves
+
+    def warm(self, *args) -> bool:
+        """Start compiling this program for ``args`` (what a later call will pass: same shapes,
+        dtypes, weak types and placement) in a background thread, and return at once. The first
+        call with such arguments waits for it and runs what it compiled: the same program as
+        without, so the results are bitwise the same. The tracing holds Python's lock, XLA's
+        compilation does not, so the compilation overlaps with the caller's own work (another
+        program's compilation, a rollout). Returns whether a compilation was started (not under
+        ``FTCJAX_NO_BACKGROUND_COMPILE=1``, in a multi-process run, for traced arguments, or
+        when this call key is compiled or warming already). An error in the background is not
+        raised there: the call then compiles as it would have."""
+        if not warming_enabled():
+            return False
+        statics, dyn = self._split(args)
+        if self.canonical is not None:
+            statics = self.canonical(*statics)
+            args = self._merge(statics, dyn)
+        try:
+            mem_key, leaves = self._call_key(statics, dyn)
+        except (Uncacheable, TypeError):
+            return False
+        with self._lock:
+            if mem_key in self._warming or mem_key in self._mem:
+                return False
+            self._warming[mem_key] = _background().submit(self._compile, statics, dyn, args, mem_key, leaves)
+        return True
+
+    def _compile(self, statics, dyn, args, mem_key, leaves):
+        where = folder()
+        entry = None
+        if where is not None:
+            try:
+                entry = self._entry(where, statics, jax.tree_util.tree_flatten(dyn)[1], leaves, mem_key[2])
+            except (Uncacheable, TypeError):
+                entry = None
+            with self._lock:
+                self._mem.setdefault(mem_key, entry)
+                entry = self._mem[mem_key]
+        if entry is None:
+            self.jitted.lower(*args).compile()
+        else:
+            entry[0].lower(*_committed(leaves)).compile()
+
+    def _wait_for_warming(self, statics, dyn):
+        try:
+            mem_key, _ = self._call_key(statics, dyn)
+        except (Uncacheable, TypeError):
+            return
+        with self._lock:
+            fut = self._warming.pop(mem_key, None)
+        if fut is not None:
+            try:
+                fut.result()
+            except Exception:  # noqa: BLE001  (the call compiles as it would have)
+                pass
+
     def __call__(self, *args):
         statics, dyn = self._split(args)
         if self.canonical is not None:
             statics = self.canonical(*statics)
             args = self._merge(statics, dyn)
+        if self._warming:
+            self._wait_for_warming(statics, dyn)
         where = folder()
         if where is None:
             return self.jitted(*args)

@@ -7,10 +7,14 @@ Each check runs in fresh processes (a process traces each program once and keeps
 on a package written for the test, so that its source can be changed."""
 
 import json
+import logging
 import os
 import subprocess
 import sys
 
+import jax
+import jax.numpy as jnp
+import numpy as np
 import optax
 import pytest
 
@@ -239,3 +243,84 @@ def test_equal_static_arguments_held_by_distinct_objects_have_one_key():
     assert a is not b
     shared, distinct = dict(x=a, y=(a, 0.5)), dict(x=a, y=(b, 0.5))
     assert trace_cache._pickled(shared)[0] == trace_cache._pickled(distinct)[0]
+
+
+def _probe(cfg, x):
+    """A kept program's function (module level, picklable by reference) for the warming tests."""
+    for _ in range(dict(cfg)["n"]):
+        x = jnp.sin(x) * 1.0001 + jnp.cos(x)
+    return x
+
+
+class _CompileCount(logging.Handler):
+    """Counts JAX's "Finished XLA compilation of jit(NAME)" records: one per program compiled or
+    loaded from the persistent cache (JAX logs both under that line)."""
+
+    def __init__(self, name):
+        super().__init__(logging.DEBUG)
+        self.name, self.n = f"jit({name})", 0
+
+    def emit(self, record):
+        if record.getMessage().startswith(f"Finished XLA compilation of {self.name} "):
+            self.n += 1
+
+
+@pytest.fixture
+def compile_count():
+    old = jax.config.jax_log_compiles
+    jax.config.update("jax_log_compiles", True)
+    lg = logging.getLogger("jax._src.dispatch")
+    handlers = []
+
+    def count(name):
+        h = _CompileCount(name)
+        lg.addHandler(h)
+        handlers.append(h)
+        return h
+    try:
+        yield count
+    finally:
+        for h in handlers:
+            lg.removeHandler(h)
+        jax.config.update("jax_log_compiles", old)
+
+
+@pytest.mark.parametrize("kept", [True, False])
+def test_warm_compiles_in_the_background_once_and_the_call_runs_it(compile_count, kept):
+    """``Program.warm`` compiles for the given arguments in a background thread; the call with
+    arguments of the same shapes and placement waits for it and runs that compilation (one
+    compile or load of the program in all, not two), with results bitwise those of plain jit.
+    ``kept``: a module-level function (the kept-program path, exported once); else a closure
+    (plain jit). Each parametrisation uses its own shape, so its programs are its own."""
+    n = 7919 if kept else 7907
+
+    def closure(cfg, x):
+        return _probe(cfg, x)
+
+    fun = _probe if kept else closure
+    if kept:
+        trace_cache.trust(_probe.__module__)
+    prog = trace_cache.program(fun, static_argnums=0)
+    cfg = (("n", 300),)                     # long enough to compile that the call arrives during it
+    x = jnp.linspace(0.0, 1.0, n)
+    c = compile_count(fun.__name__)           # a kept program's call is named after the function too
+    assert prog.warm(cfg, x)
+    assert not prog.warm(cfg, x)                        # already warming: not started twice
+    out = prog(cfg, x)
+    assert not prog._warming                            # the call took the background compilation
+    assert c.n == 1, c.n
+    np.testing.assert_array_equal(np.asarray(out), np.asarray(jax.jit(_probe, static_argnums=0)(cfg, x)))
+    assert not prog.warm(cfg, x)                        # compiled: nothing to warm
+
+
+def test_warm_is_off_by_the_variable_and_a_failure_in_the_background_surfaces_in_the_call(monkeypatch):
+    """FTCJAX_NO_BACKGROUND_COMPILE=1: warm starts nothing. A program whose trace fails in the
+    background raises its own error at the call, as it would have without warming."""
+    prog = trace_cache.program(_probe, static_argnums=0)
+    x = jnp.ones(5)
+    monkeypatch.setenv(trace_cache.ENV_NO_WARM, "1")
+    assert not trace_cache.warming_enabled() and not prog.warm((("n", 3),), x)
+    monkeypatch.delenv(trace_cache.ENV_NO_WARM)
+    assert prog.warm((("n", "three"),), x)             # range("three"): a TypeError while tracing
+    with pytest.raises(TypeError):
+        prog((("n", "three"),), x)

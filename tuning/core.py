@@ -196,6 +196,8 @@ def init(tuner: Tuner, gains0, batch, seed: int = 0) -> TuneState:
     par = _check_gains(tuner, gains0)
     _check_batch(batch)
     theta = par.to_theta(gains0)
+    # the arguments' shapes, dtypes and placement are known before the restore moves theta
+    _warm_first_step(tuner, *_placed_like((jnp.asarray(theta), gains0), batch), jnp.asarray(seed, jnp.uint32), batch)
     bound = _bound(tuner, gains0)
     smallest = float("inf")
     if bound is not None:
@@ -207,6 +209,22 @@ def init(tuner: Tuner, gains0, batch, seed: int = 0) -> TuneState:
     theta, gains0 = _placed_like((jnp.asarray(theta), gains0), batch)
     loss = train_loss(tuner, gains0, theta, batch)
     return _init_state(tuner, gains0, theta, loss, jnp.asarray(seed, jnp.uint32), jnp.asarray(smallest, theta.dtype))
+
+
+def _warm_first_step(tuner, theta, gains0, seed, batch):
+    """Start compiling the first step's two large programs, the gradient (``_estimate``) and the
+    projection, in the background (``ftcjax.trace_cache.Program.warm``) while ``init`` restores
+    theta and compiles and runs the training loss: with the arguments ``step`` will pass (the starting state, placed
+    as ``step`` places it; theta stands for the projection's candidate, whose placement it
+    shares). What a cold start pays before its first step then overlaps instead of adding up."""
+    if not trace_cache.warming_enabled():
+        return
+    zero = jnp.zeros((), theta.dtype)
+    st = _placed_like(_init_state(tuner, gains0, theta, zero, seed, zero), batch)
+    _estimate.warm(tuner, st.base, st.theta, st.key, batch)
+    c = tuner.active_constraint
+    if c is not None:
+        _projection.warm(tuner.spec, c, st.base, st.theta, jnp.asarray(c.iters, jnp.int32))
 
 
 def state_template(tuner: Tuner, gains0, batch):
