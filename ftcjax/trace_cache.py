@@ -30,17 +30,12 @@ entry is reported in one line and traced afresh; an unwritable folder costs one 
 goes on. Off with the compilation cache (``FTCJAX_NO_CACHE=1``, ``--no-compile-cache``), or alone
 with ``FTCJAX_NO_TRACE_CACHE=1``; ``python -m ftcjax.compile_cache --clear`` removes both.
 
-``Program.warm(*args)`` compiles a program for the arguments a later call will pass in a
-background thread (``WARM_THREADS`` at once) and returns; that call waits for it and runs what was
-compiled. XLA's compilation releases Python's lock, so it overlaps with the caller's own work:
-``tuning.init`` warms the first step's gradient and projection while it computes the starting
-loss. The same programs are compiled either way. Off with ``FTCJAX_NO_BACKGROUND_COMPILE=1`` and
-in runs of several processes.
+``Program.warm(*args)`` compiles a program in the background for the arguments a later call will
+pass (``ftcjax.warming``).
 """
 
 from __future__ import annotations
 
-import concurrent.futures
 import functools
 import hashlib
 import importlib.util
@@ -52,11 +47,10 @@ import threading
 
 import jax
 
-from . import compile_cache
+from . import compile_cache, warming
 from .files import atomic_path
 
-__all__ = ["program", "trust", "trusted_packages", "folder", "stats", "disabled_by_env", "Program", "ENV_OFF",
-           "ENV_NO_WARM", "warming_enabled"]
+__all__ = ["program", "trust", "trusted_packages", "folder", "stats", "disabled_by_env", "Program", "ENV_OFF"]
 
 FORMAT = 1
 SUBFOLDER = "traced"
@@ -68,25 +62,6 @@ _warned: set = set()
 _MISSING = object()
 _stats = dict(loaded=0, exported=0, plain=0)
 ENV_OFF = "FTCJAX_NO_TRACE_CACHE"
-ENV_NO_WARM = "FTCJAX_NO_BACKGROUND_COMPILE"
-WARM_THREADS = 2            # programs compiled at once in the background (``Program.warm``)
-_pool: concurrent.futures.ThreadPoolExecutor | None = None
-_pool_lock = threading.Lock()
-
-
-def warming_enabled() -> bool:
-    """Whether ``Program.warm`` compiles in the background: not with ``FTCJAX_NO_BACKGROUND_COMPILE=1``,
-    nor in a run of several processes (each must compile its programs in the same order)."""
-    return os.environ.get(ENV_NO_WARM, "").strip().lower() in ("", "0", "false", "no") and jax.process_count() == 1
-
-
-def _background() -> concurrent.futures.ThreadPoolExecutor:
-    global _pool
-    with _pool_lock:
-        if _pool is None:
-            _pool = concurrent.futures.ThreadPoolExecutor(WARM_THREADS, thread_name_prefix="ftcjax-compile")
-        return _pool
-
 
 class Uncacheable(Exception):
     """The call's key cannot cover what its trace depends on (run as plain jit)."""
@@ -284,59 +259,14 @@ class Program:
         return (statics, tdef, sig), leaves
 
     def warm(self, *args) -> bool:
-        """Start compiling this program for ``args`` (what a later call will pass: same shapes,
-        dtypes, weak types and placement) in a background thread, and return at once. The first
-        call with such arguments waits for it and runs what it compiled: the same program as
-        without, so the results are bitwise the same. The tracing holds Python's lock, XLA's
-        compilation does not, so the compilation overlaps with the caller's own work (another
-        program's compilation, a rollout). Returns whether a compilation was started (not under
-        ``FTCJAX_NO_BACKGROUND_COMPILE=1``, in a multi-process run, for traced arguments, or
-        when this call key is compiled or warming already). An error in the background is not
-        raised there: the call then compiles as it would have."""
-        if not warming_enabled():
-            return False
-        statics, dyn = self._split(args)
-        if self.canonical is not None:
-            statics = self.canonical(*statics)
-            args = self._merge(statics, dyn)
-        try:
-            mem_key, leaves = self._call_key(statics, dyn)
-        except (Uncacheable, TypeError):
-            return False
-        with self._lock:
-            if mem_key in self._warming or mem_key in self._mem:
-                return False
-            self._warming[mem_key] = _background().submit(self._compile, statics, dyn, args, mem_key, leaves)
-        return True
+        """Start compiling this program for ``args`` in the background; the first call with
+        arguments of the same shapes, dtypes and placement waits for it and runs what was compiled
+        (``ftcjax.warming.start``). Returns whether a compilation was started."""
+        return warming.start(self, *args)
 
-    def _compile(self, statics, dyn, args, mem_key, leaves):
-        where = folder()
-        entry = None
-        if where is not None:
-            try:
-                entry = self._entry(where, statics, jax.tree_util.tree_flatten(dyn)[1], leaves, mem_key[2])
-            except (Uncacheable, TypeError):
-                entry = None
-            with self._lock:
-                self._mem.setdefault(mem_key, entry)
-                entry = self._mem[mem_key]
-        if entry is None:
-            self.jitted.lower(*args).compile()
-        else:
-            entry[0].lower(*_committed(leaves)).compile()
-
-    def _wait_for_warming(self, statics, dyn):
-        try:
-            mem_key, _ = self._call_key(statics, dyn)
-        except (Uncacheable, TypeError):
-            return
-        with self._lock:
-            fut = self._warming.pop(mem_key, None)
-        if fut is not None:
-            try:
-                fut.result()
-            except Exception:  # noqa: BLE001  (the call compiles as it would have)
-                pass
+    def drop_warming(self) -> None:
+        """Forget the background compilations no call waited for (``ftcjax.warming.drop``)."""
+        warming.drop(self)
 
     def __call__(self, *args):
         statics, dyn = self._split(args)
@@ -344,7 +274,7 @@ class Program:
             statics = self.canonical(*statics)
             args = self._merge(statics, dyn)
         if self._warming:
-            self._wait_for_warming(statics, dyn)
+            warming.wait(self, statics, dyn)
         where = folder()
         if where is None:
             return self.jitted(*args)

@@ -19,7 +19,7 @@ import optax
 import pytest
 
 import tuning
-from ftcjax import trace_cache
+from ftcjax import trace_cache, warming
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -318,9 +318,38 @@ def test_warm_is_off_by_the_variable_and_a_failure_in_the_background_surfaces_in
     background raises its own error at the call, as it would have without warming."""
     prog = trace_cache.program(_probe, static_argnums=0)
     x = jnp.ones(5)
-    monkeypatch.setenv(trace_cache.ENV_NO_WARM, "1")
-    assert not trace_cache.warming_enabled() and not prog.warm((("n", 3),), x)
-    monkeypatch.delenv(trace_cache.ENV_NO_WARM)
+    monkeypatch.setenv(warming.ENV_OFF, "1")
+    assert not warming.enabled() and not prog.warm((("n", 3),), x)
+    monkeypatch.delenv(warming.ENV_OFF)
     assert prog.warm((("n", "three"),), x)             # range("three"): a TypeError while tracing
     with pytest.raises(TypeError):
         prog((("n", "three"),), x)
+    # warmed, then dropped (a caller that will not make the call): forgotten, and a later call
+    # still compiles and runs
+    assert prog.warm((("n", 4),), x)
+    prog.drop_warming()
+    assert not prog._warming
+    np.testing.assert_array_equal(np.asarray(prog((("n", 4),), x)),
+                                  np.asarray(jax.jit(_probe, static_argnums=0)((("n", 4),), x)))
+
+
+def _default_dtype_probe(cfg, x):
+    """Adds a zero of JAX's default float type: float64 with x64 on, float32 with it off."""
+    return x + jnp.zeros(x.shape).sum()
+
+
+def test_warm_inside_a_thread_local_setting_leaves_the_call_to_compile_under_it():
+    """``with jax.enable_x64(False)`` holds for the calling thread only; a background thread
+    would trace under the process's x64 and keep a float64 program for a float32 call. The
+    background compilation sees that the settings differ and does nothing, so the call traces
+    under its own: float32, as plain jit gives there."""
+    trace_cache.trust(_default_dtype_probe.__module__)
+    prog = trace_cache.program(_default_dtype_probe, static_argnums=0)
+    with jax.enable_x64(False):
+        x = jnp.linspace(0.0, 1.0, 7883, dtype=jnp.float32)
+        assert prog.warm((("k", 1),), x)
+        out = prog((("k", 1),), x)
+        plain = jax.jit(_default_dtype_probe, static_argnums=0)((("k", 1),), x)
+    assert jax.config.jax_enable_x64                     # the process's setting (conftest)
+    assert out.dtype == plain.dtype == jnp.float32
+    np.testing.assert_array_equal(np.asarray(out), np.asarray(plain))

@@ -44,7 +44,7 @@ import jax.numpy as jnp
 from jax.sharding import NamedSharding, PartitionSpec
 
 import ftcjax
-from ftcjax import trace_cache
+from ftcjax import trace_cache, warming
 from ftcjax.types import pytree, static_field
 
 from .costs import (  # noqa: F401  (the costs the step runs; public names re-exported)
@@ -195,29 +195,30 @@ def init(tuner: Tuner, gains0, batch, seed: int = 0) -> TuneState:
         raise ValueError(f"seed must be an int in [0, 2**31 - 8), got {seed!r}")
     par = _check_gains(tuner, gains0)
     _check_batch(batch)
-    theta = par.to_theta(gains0)
-    # the arguments' shapes, dtypes and placement are known before the restore moves theta
+    theta = par.to_theta(gains0)            # its shape and placement: known before the restore moves it
     _warm_first_step(tuner, *_placed_like((jnp.asarray(theta), gains0), batch), jnp.asarray(seed, jnp.uint32), batch)
-    bound = _bound(tuner, gains0)
-    smallest = float("inf")
-    if bound is not None:
-        spec, c = tuner.spec, tuner.active_constraint
-        theta, smallest, _ = restore(
-            bound.values, theta, bound.floor, cmin=functools.partial(_smallest_constraint, spec, c, gains0),
-            proj=lambda x, n: _projection(spec, c, gains0, x, jnp.asarray(n, jnp.int32))[:2],
-            ascent=functools.partial(_soft_smallest, spec, c, gains0))
-    theta, gains0 = _placed_like((jnp.asarray(theta), gains0), batch)
-    loss = train_loss(tuner, gains0, theta, batch)
+    try:
+        bound, smallest = _bound(tuner, gains0), float("inf")
+        if bound is not None:
+            spec, c = tuner.spec, tuner.active_constraint
+            theta, smallest, _ = restore(
+                bound.values, theta, bound.floor, cmin=functools.partial(_smallest_constraint, spec, c, gains0),
+                proj=lambda x, n: _projection(spec, c, gains0, x, jnp.asarray(n, jnp.int32))[:2],
+                ascent=functools.partial(_soft_smallest, spec, c, gains0))
+        theta, gains0 = _placed_like((jnp.asarray(theta), gains0), batch)
+        loss = train_loss(tuner, gains0, theta, batch)
+    except BaseException:           # no step will follow (RestoreError, an interrupt): stop what was warmed
+        for p in (_estimate, _projection):
+            p.drop_warming()
+        raise
     return _init_state(tuner, gains0, theta, loss, jnp.asarray(seed, jnp.uint32), jnp.asarray(smallest, theta.dtype))
 
 
 def _warm_first_step(tuner, theta, gains0, seed, batch):
-    """Start compiling the first step's two large programs, the gradient (``_estimate``) and the
-    projection, in the background (``ftcjax.trace_cache.Program.warm``) while ``init`` restores
-    theta and compiles and runs the training loss: with the arguments ``step`` will pass (the starting state, placed
-    as ``step`` places it; theta stands for the projection's candidate, whose placement it
-    shares). What a cold start pays before its first step then overlaps instead of adding up."""
-    if not trace_cache.warming_enabled():
+    """Start compiling the first step's gradient and projection in the background (``ftcjax.warming``)
+    while ``init`` restores theta and computes the training loss, with the arguments ``step`` will
+    pass (the starting state placed as ``step`` places it; theta stands for the candidate)."""
+    if not warming.enabled():
         return
     zero = jnp.zeros((), theta.dtype)
     st = _placed_like(_init_state(tuner, gains0, theta, zero, seed, zero), batch)
