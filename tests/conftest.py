@@ -9,6 +9,11 @@ os.environ.setdefault("JAX_ENABLE_X64", "1")
 # subprocesses trace under the same settings: their traced programs (ftcjax.trace_cache, whose
 # key holds these settings) are then the ones the workers kept, loaded instead of traced again.
 os.environ.setdefault("JAX_NUMPY_RANK_PROMOTION", "raise")
+# No background compilation (ftcjax.warming) here: many tests call tuning.init without a step, and
+# the first step's gradient it would warm (~10-40 s of compilation each) would outlive the test
+# and compete with the next ones for the two cores. tests/test_trace_cache.py tests the mechanism
+# with it on.
+os.environ.setdefault("FTCJAX_NO_BACKGROUND_COMPILE", "1")
 # Compiled programs are kept on disk for the run, the subprocesses the tests start included (they
 # inherit the variable): a program that one xdist worker or subprocess compiled is loaded, not
 # compiled again, by the others. The cache key is the program itself, so a changed program is

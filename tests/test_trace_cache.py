@@ -286,12 +286,13 @@ def compile_count():
 
 
 @pytest.mark.parametrize("kept", [True, False])
-def test_warm_compiles_in_the_background_once_and_the_call_runs_it(compile_count, kept):
+def test_warm_compiles_in_the_background_once_and_the_call_runs_it(compile_count, kept, monkeypatch):
     """``Program.warm`` compiles for the given arguments in a background thread; the call with
     arguments of the same shapes and placement waits for it and runs that compilation (one
     compile or load of the program in all, not two), with results bitwise those of plain jit.
     ``kept``: a module-level function (the kept-program path, exported once); else a closure
     (plain jit). Each parametrisation uses its own shape, so its programs are its own."""
+    monkeypatch.delenv(warming.ENV_OFF, raising=False)      # tests/conftest.py turns it off for the rest
     n = 7919 if kept else 7907
 
     def closure(cfg, x):
@@ -338,11 +339,12 @@ def _default_dtype_probe(cfg, x):
     return x + jnp.zeros(x.shape).sum()
 
 
-def test_warm_inside_a_thread_local_setting_leaves_the_call_to_compile_under_it():
+def test_warm_inside_a_thread_local_setting_leaves_the_call_to_compile_under_it(monkeypatch):
     """``with jax.enable_x64(False)`` holds for the calling thread only; a background thread
     would trace under the process's x64 and keep a float64 program for a float32 call. The
     background compilation sees that the settings differ and does nothing, so the call traces
     under its own: float32, as plain jit gives there."""
+    monkeypatch.delenv(warming.ENV_OFF, raising=False)
     trace_cache.trust(_default_dtype_probe.__module__)
     prog = trace_cache.program(_default_dtype_probe, static_argnums=0)
     with jax.enable_x64(False):
