@@ -63,6 +63,7 @@ _MISSING = object()
 _stats = dict(loaded=0, exported=0, plain=0)
 ENV_OFF = "FTCJAX_NO_TRACE_CACHE"
 
+
 class Uncacheable(Exception):
     """The call's key cannot cover what its trace depends on (run as plain jit)."""
 
@@ -250,6 +251,14 @@ class Program:
             out.append(next(s) if i in self.static_argnums else next(d))
         return out
 
+    def _canonical(self, args):
+        """(static arguments, dynamic ones, all of them) with ``canonical`` applied to the statics."""
+        statics, dyn = self._split(args)
+        if self.canonical is not None:
+            statics = self.canonical(*statics)
+            args = self._merge(statics, dyn)
+        return statics, dyn, args
+
     def _call_key(self, statics, dyn):
         """(the in-memory key of a call, its flat dynamic leaves); raises Uncacheable or TypeError."""
         leaves, tdef = jax.tree_util.tree_flatten(dyn)
@@ -269,25 +278,19 @@ class Program:
         warming.drop(self)
 
     def __call__(self, *args):
-        statics, dyn = self._split(args)
-        if self.canonical is not None:
-            statics = self.canonical(*statics)
-            args = self._merge(statics, dyn)
+        statics, dyn, args = self._canonical(args)
         if self._warming:
             warming.wait(self, statics, dyn)
         where = folder()
         if where is None:
             return self.jitted(*args)
-        leaves, tdef = jax.tree_util.tree_flatten(dyn)
-        if any(isinstance(x, jax.core.Tracer) for x in leaves):
-            return self.jitted(*args)
         try:
-            sig = tuple(_leaf_sig(x) for x in leaves)
-            mem_key = (statics, tdef, sig)
+            mem_key, leaves = self._call_key(statics, dyn)
             entry = self._mem.get(mem_key, _MISSING)
         except (Uncacheable, TypeError):
             return self.jitted(*args)
         if entry is _MISSING:
+            statics, tdef, sig = mem_key
             entry = self._entry(where, statics, tdef, leaves, sig)
             self._mem[mem_key] = entry
         if entry is None:

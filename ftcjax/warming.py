@@ -63,10 +63,7 @@ def start(prog, *args) -> bool:
 
     if not enabled():
         return False
-    statics, dyn = prog._split(args)
-    if prog.canonical is not None:
-        statics = prog.canonical(*statics)
-        args = prog._merge(statics, dyn)
+    statics, dyn, args = prog._canonical(args)
     try:
         mem_key, leaves = prog._call_key(statics, dyn)
     except (trace_cache.Uncacheable, TypeError):
@@ -74,12 +71,11 @@ def start(prog, *args) -> bool:
     with prog._lock:
         if mem_key in prog._warming or mem_key in prog._mem:
             return False
-        prog._warming[mem_key] = _background().submit(_compile, prog, statics, dyn, args, mem_key, leaves,
-                                                      _context())
+        prog._warming[mem_key] = _background().submit(_compile, prog, args, mem_key, leaves, _context())
     return True
 
 
-def _compile(prog, statics, dyn, args, mem_key, leaves, context):
+def _compile(prog, args, mem_key, leaves, context):
     """In the background: the call's entry (traced or loaded) and its compilation, as the call
     itself would make them."""
     from . import trace_cache  # noqa: PLC0415
@@ -89,10 +85,8 @@ def _compile(prog, statics, dyn, args, mem_key, leaves, context):
     where = trace_cache.folder()
     entry = None
     if where is not None:
-        try:
-            entry = prog._entry(where, statics, jax.tree_util.tree_flatten(dyn)[1], leaves, mem_key[2])
-        except (trace_cache.Uncacheable, TypeError):
-            entry = None
+        statics, tdef, sig = mem_key
+        entry = prog._entry(where, statics, tdef, leaves, sig)
         with prog._lock:
             prog._mem.setdefault(mem_key, entry)
             entry = prog._mem[mem_key]

@@ -8,6 +8,7 @@ import os
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import ftcjax
 from experiments.claims import TWIN_ULPS, baselines_table, claims, combine, table, verdict
@@ -51,37 +52,27 @@ def test_a_difference_inside_the_chatter_is_not_separable():
     assert claims(q)["case1_proposed_steady_xy_below_bs"]["verdict"] == "holds"
 
 
-def test_the_other_dt_widens_the_floor():
-    """An RMSE ordering whose gap is smaller than the RMSE's change from dt to dt/2 is not
-    separable; without the other run (floor 0) the same numbers decide."""
+@pytest.mark.parametrize("which", ["other", "twin"])
+def test_the_other_dt_and_the_roundoff_twin_widen_the_floor(which):
+    """An RMSE ordering whose gap is smaller than the RMSE's change to the other run (the same
+    cases at dt/2, or their round-off twin at dt) is not separable; without the other run (floor
+    0) the same numbers decide. A steady error's floor grows to its change in the other run when
+    that exceeds its chatter."""
     r = _runs()
-    half = copy.deepcopy(r)
+    o = copy.deepcopy(r)
     gap = r["case2"]["bs"]["rmse_norm"] - r["case2"]["proposed"]["rmse_norm"]
-    half["case2"]["bs"]["rmse_norm"] += 2 * gap
+    o["case2"]["bs"]["rmse_norm"] += 2 * gap
     name = "case2_rmse_norm_proposed_lt_bs_lt_no_do"
     assert claims(r)[name]["verdict"] == "holds"
-    assert claims(r, other=half)[name]["verdict"] == "not separable"
-
-
-def test_the_roundoff_twin_widens_every_floor():
-    """A quantity's change in the round-off twin counts like its change to the other dt: a Case 2
-    ordering whose gap is inside the twin's change is not separable, and a steady error's floor
-    grows to the twin's change when that exceeds its chatter. Without a twin, the run's own
-    numbers decide."""
-    r = _runs()
-    twin = copy.deepcopy(r)
-    gap = r["case2"]["bs"]["rmse_norm"] - r["case2"]["proposed"]["rmse_norm"]
-    twin["case2"]["proposed"]["rmse_norm"] += 2 * gap
-    name = "case2_rmse_norm_proposed_lt_bs_lt_no_do"
-    assert claims(r)[name]["verdict"] == "holds"
-    assert claims(r, twin=twin)[name]["verdict"] == "not separable"
-    assert "round-off twin" in claims(r, twin=twin)[name]["floor_basis"]
+    assert claims(r, **{which: o})[name]["verdict"] == "not separable"
+    basis = "round-off twin" if which == "twin" else "the other dt"
+    assert basis in claims(r, **{which: o})[name]["floor_basis"]
     z = "case1_proposed_steady_z_below_1cm"
-    twin = copy.deepcopy(r)
-    twin["case1"]["proposed"]["steady_abs_error"][2] += 0.5
-    assert claims(r, twin=twin)[z]["floor"] == 0.5 + r["case1"]["proposed"]["steady_abs_error"][2] - \
-        r["case1"]["proposed"]["steady_abs_error"][2]
-    assert claims(r, twin=twin)[z]["verdict"] == "not separable"
+    o = copy.deepcopy(r)
+    e = r["case1"]["proposed"]["steady_abs_error"][2]
+    o["case1"]["proposed"]["steady_abs_error"][2] = e + 0.5
+    assert claims(r, **{which: o})[z]["floor"] == abs((e + 0.5) - e)    # the change, as the floor computes it
+    assert claims(r, **{which: o})[z]["verdict"] == "not separable"
 
 
 def test_the_twin_moves_only_the_mass_by_its_ulps():
