@@ -142,11 +142,14 @@ def targets(profiles) -> dict:
                      and p["compilation_cache"] == cache and p["steps"] == 20000), None)
     p64, p1024, warm = pick(64, "float64"), pick(1024, "float64"), pick(64, "float64", "warm")
     get = lambda p, k: None if p is None else p[k]  # noqa: E731
+    # The first step's figure counts init too: init compiles the first step's programs in the
+    # background (ftcjax.warming), so the step alone would leave out compilation it waits for.
+    first = lambda p: None if p is None else p["init_s"] + p["first_step_s"]  # noqa: E731
     return {
         "tuner step 64 x 20000, float64 (s) <= 3": get(p64, "step_s"),
         "tuner step 1024 x 20 s, float64 (s) <= 30": get(p1024, "step_s"),
-        "first step 64 x 20000, float64, cold cache (s) <= 30": get(p64, "first_step_s"),
-        "first step 64 x 20000, float64, warm cache (s) <= 5": get(warm, "first_step_s"),
+        "init + first step 64 x 20000, float64, cold cache (s) <= 30": first(p64),
+        "init + first step 64 x 20000, float64, warm cache (s) <= 5": first(warm),
     }
 
 

@@ -50,15 +50,19 @@ def test_readme_tuner_profile_is_the_committed_run():
 
 def test_tuner_targets_read_the_right_profiles():
     """Verdicts from a made-up set of profiles: each target reads its own batch, precision and cache."""
-    def prof(B, precision, cache, step, first):
-        return dict(B=B, steps=20000, precision=precision, compilation_cache=cache, step_s=step, first_step_s=first)
-    ps = [prof(64, "float64", "cold", 2.0, 40.0), prof(64, "float64", "warm", 2.0, 4.0),
+    def prof(B, precision, cache, step, first, init=1.0):
+        return dict(B=B, steps=20000, precision=precision, compilation_cache=cache, step_s=step, first_step_s=first,
+                    init_s=init)
+    ps = [prof(64, "float64", "cold", 2.0, 20.0, init=15.0), prof(64, "float64", "warm", 2.0, 4.0, init=0.5),
           prof(64, "float32", "cold", 1.0, 1.0), prof(1024, "float64", "cold", 31.0, 90.0)]
     t = bench_tuning.targets(ps)
-    assert list(t.values()) == [2.0, 31.0, 40.0, 4.0]
+    # the first step's targets count init as well (it compiles the step's programs in the background)
+    assert list(t.values()) == [2.0, 31.0, 35.0, 4.5]
     table = bench_tuning.targets_table(ps)
     assert "| tuner step 64 x 20000, float64 (s) <= 3 | 2.0 s | met |" in table
     assert "| tuner step 1024 x 20 s, float64 (s) <= 30 | 31.0 s | missed |" in table
+    assert "| init + first step 64 x 20000, float64, cold cache (s) <= 30 | 35.0 s | missed |" in table
+    assert "| init + first step 64 x 20000, float64, warm cache (s) <= 5 | 4.5 s | met |" in table
     assert "not measured" in bench_tuning.targets_table(ps[:1])
 
 
