@@ -12,7 +12,9 @@ each with a fresh, empty persistent compilation cache (a cold start), it times
 * one validation (``--tune-val-samples`` held-out flights at the same dt, the exact controller, as
   ``tuning.tune`` runs every ``--val-every`` = 10 steps) and its share per step;
 * the host work of a step in ``tuning.tune``: the transfer of the state and the step's record to
-  the host, and a checkpoint (the state's arrays to ``checkpoint.npz`` and the history to JSON).
+  the host, and a checkpoint (the state's arrays to ``checkpoint.npz`` and the history to JSON);
+* the machine's speed at the worker's start and end (``experiments.gauge``, under ``gauge``), so
+  that profiles from different hours can be compared.
 
 The first batch in float64 is then run once more in a new process against the cache the cold
 run filled (a warm start): what a second identical run pays for its first step.
@@ -30,7 +32,8 @@ import time
 
 import numpy as np
 
-from experiments import benchmark  # imports this module too: its names are read at call time
+# benchmark imports this module too: its names are read at call time
+from experiments import benchmark, gauge
 from ftcjax.cli import save_npz, write_json
 from ftcjax.compile_cache import enable
 from tuning import core
@@ -51,8 +54,7 @@ def worker_tuning(args):
     t_start = time.perf_counter()
     cache = enable()          # FTCJAX_CACHE_DIR (the profile's own folder), or off by FTCJAX_NO_CACHE
     jax, jnp, ftcjax, dtype = benchmark._setup(args.float64)
-
-
+    gauge_before = gauge.reading()
     B, steps = args.grad_batch, args.grad_steps
     settings = TuneSettings(dt=1e-3, duration=steps * 1e-3, log_every=min(steps, 100), float32=not args.float64,
                             samples=B)
@@ -97,6 +99,7 @@ def worker_tuning(args):
     step_s = _median(walls)
     accounted = sum(v for k, v in med.items() if k != "descent_trials")
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 ** 2
+    machine = gauge.span(gauge_before, gauge.reading())
     print(json.dumps({
         "B": B, "steps": steps, "precision": "float64" if args.float64 else "float32", "devices": jax.device_count(),
         "init_s": init_s, "first_step_s": first, "to_first_step_s": time.perf_counter() - t_start - sum(val_s)
@@ -106,7 +109,8 @@ def worker_tuning(args):
         "validation_per_step_s": val_s[1] / VAL_EVERY, "host_per_step_s": _median(host),
         "step_with_validation_and_host_s": step_s + val_s[1] / VAL_EVERY + _median(host),
         "sample_steps_per_s": B * steps / step_s, "peak_rss_GiB": rss,
-        "finite": bool(np.isfinite(np.asarray(state.theta)).all()), "compilation_cache_dir": cache}))
+        "finite": bool(np.isfinite(np.asarray(state.theta)).all()), "compilation_cache_dir": cache,
+        "gauge": machine}))
 
 
 def measure(args, spawn):
@@ -153,11 +157,18 @@ def targets(profiles) -> dict:
     }
 
 
+def _gauge_cell(p) -> str:
+    g = p.get("gauge")
+    return "-" if g is None else f"{g['loop_us']:.2f}"
+
+
 def profile_table(profiles) -> str:
-    """Markdown: one row per profile, the step's seconds by piece (median of the timed steps)."""
+    """Markdown: one row per profile, the step's seconds by piece (median of the timed steps), and
+    the machine's gauge over the profile (``experiments.gauge``: microseconds per iteration of its
+    fixed loop; lower is a faster hour; "-" in profiles taken before the gauge existed)."""
     head = ("| flights x steps | precision | cache | init (s) | first step (s) | step (s) | gradient | proposal + "
             "projection | descent trials: projection + rollout | bookkeeping | validation per step | host per "
-            "step |\n|---|---|---|---|---|---|---|---|---|---|---|---|")
+            "step | gauge (us) |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     rows = []
     for p in profiles:
         m = p["step_pieces_s"]
@@ -166,7 +177,7 @@ def profile_table(profiles) -> str:
                     f"{p['first_step_s']:.1f} | {p['step_s']:.2f} | {m.get('estimate', 0.0):.2f} | "
                     f"{m.get('propose', 0.0) + m.get('projection', 0.0):.3f} | {descent:.2f} "
                     f"({m.get('descent_trials', 0):g} trial) | {m.get('finish', 0.0):.3f} | "
-                    f"{p['validation_per_step_s']:.2f} | {p['host_per_step_s']:.3f} |")
+                    f"{p['validation_per_step_s']:.2f} | {p['host_per_step_s']:.3f} | {_gauge_cell(p)} |")
     return "\n".join([head] + rows)
 
 

@@ -12,9 +12,10 @@ its first step can be seen from outside), each in its own process, in this order
   cold, then warm.
 
 Each run is timed from its start to the first step's checkpoint (``history.json`` holding step 1)
-and to its end. All four must write the same tuned gains, byte for byte; the script refuses to
-record figures otherwise. The figures go under ``quick_tune`` in ``--out`` (merged into the JSON
-that is there), which the README's tuner table reads.
+and to its end, with the machine's gauge (``experiments.gauge``) read before and after it, so that
+runs from different hours can be compared. All four must write the same tuned gains, byte for
+byte; the script refuses to record figures otherwise. The figures go under ``quick_tune`` in
+``--out`` (merged into the JSON that is there), which the README's tuner table reads.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ import sys
 import tempfile
 import time
 
+from experiments import gauge
 from ftcjax.files import write_json
 
 QUICK = ["--samples", "16", "--val-samples", "64", "--iters", "10", "--duration", "10"]
@@ -76,20 +78,25 @@ def measure(work: str, progress=print) -> dict:
     for label, trace in (("compiled only", False), ("compiled and traced", True)):
         cache = os.path.join(work, f"cache_{int(trace)}")
         for phase in ("cold", "warm"):
+            before = gauge.reading()
             r = timed_run(cache, os.path.join(work, f"out_{int(trace)}_{phase}"), trace)
+            r["gauge"] = gauge.span(before, gauge.reading())
             runs[(label, phase)] = r
-            progress(f"{label:>20s}, {phase}: first step {r['first_step_s']:6.1f} s, end {r['total_s']:6.1f} s")
+            progress(f"{label:>20s}, {phase}: first step {r['first_step_s']:6.1f} s, end {r['total_s']:6.1f} s "
+                     f"(gauge {r['gauge']['loop_us']:.2f} us)")
     gains = {r["gains"] for r in runs.values()}
     if len(gains) != 1:
         raise RuntimeError("the four runs wrote different tuned gains: no figures recorded")
     out = dict(command=COMMAND, precision="float64", devices=len(os.sched_getaffinity(0)),
                how="each run a fresh process, timed from its start to history.json holding step 1 (checkpoint "
                    "every step) and to its end; cold: a fresh FTCJAX_CACHE_DIR, warm: the same folder again; "
-                   "'compiled only' with FTCJAX_NO_TRACE_CACHE=1; all four wrote the same tuned gains, byte for byte")
+                   "'compiled only' with FTCJAX_NO_TRACE_CACHE=1; all four wrote the same tuned gains, byte for byte; "
+                   "*_gauge: experiments.gauge read before and after the run")
     for (label, phase), r in runs.items():
         key = "" if label == "compiled and traced" else "compiled_only_"
         out[f"{key}{phase}_s"] = r["total_s"]
         out[f"{key}{phase}_first_step_s"] = r["first_step_s"]
+        out[f"{key}{phase}_gauge"] = r["gauge"]
     out["first_step_speedup"] = round(out["cold_first_step_s"] / out["warm_first_step_s"], 2)
     out["compiled_only_first_step_speedup"] = round(out["compiled_only_cold_first_step_s"]
                                                     / out["compiled_only_warm_first_step_s"], 2)

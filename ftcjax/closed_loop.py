@@ -30,6 +30,7 @@ from .numerics import dot_last, sum_last
 from .references import ref_eval
 from .scenarios import Scenario
 from .sensors import sensor_init, sensor_update
+from .tracing import fewer_collections
 from .types import Log, PlantState, SimConfig, pytree
 from .validation import canonical, controller_spec, resolved, validate_config, validate_gains
 
@@ -211,4 +212,5 @@ def rollout(cfg: SimConfig, gains, scenario: Scenario) -> Log:
     validate_gains(cfg, gains, 0)
     scenario.validate(0)
     gains, scenario = canonical(gains, scenario)
-    return rollout_jit(resolved(cfg), gains, scenario)
+    with fewer_collections():           # a first call traces (ftcjax.tracing)
+        return rollout_jit(resolved(cfg), gains, scenario)

@@ -49,6 +49,7 @@ import jax
 
 from . import compile_cache, warming
 from .files import atomic_path
+from .tracing import fewer_collections
 
 __all__ = ["program", "trust", "trusted_packages", "folder", "stats", "disabled_by_env", "Program", "ENV_OFF"]
 
@@ -278,6 +279,10 @@ class Program:
         warming.drop(self)
 
     def __call__(self, *args):
+        with fewer_collections():           # a first call traces (ftcjax.tracing)
+            return self._call(*args)
+
+    def _call(self, *args):
         statics, dyn, args = self._canonical(args)
         if self._warming:
             warming.wait(self, statics, dyn)

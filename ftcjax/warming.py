@@ -26,6 +26,8 @@ import threading
 
 import jax
 
+from .tracing import fewer_collections
+
 __all__ = ["start", "wait", "drop", "enabled", "ENV_OFF", "WARM_THREADS"]
 
 ENV_OFF = "FTCJAX_NO_BACKGROUND_COMPILE"
@@ -78,6 +80,11 @@ def start(prog, *args) -> bool:
 def _compile(prog, args, mem_key, leaves, context):
     """In the background: the call's entry (traced or loaded) and its compilation, as the call
     itself would make them."""
+    with fewer_collections():
+        _compile_now(prog, args, mem_key, leaves, context)
+
+
+def _compile_now(prog, args, mem_key, leaves, context):
     from . import trace_cache  # noqa: PLC0415
 
     if _context() != context:       # the caller's thread-local settings: the call compiles itself

@@ -24,6 +24,7 @@ os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
 
 import contextlib
 import errno
+import gc
 import json
 import subprocess
 import sys
@@ -32,7 +33,7 @@ import jax  # noqa: E402
 import numpy as np
 import pytest
 
-from ftcjax import compile_cache
+from ftcjax import compile_cache, tracing
 
 pytest_plugins = ("compile_report",)     # --compile-report FILE: where each test's seconds go
 
@@ -40,6 +41,9 @@ jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
 # The same folder keeps traced programs too (ftcjax.trace_cache), for this process and the others.
 compile_cache.enable()
+# The library traces with the collector's young-generation threshold raised (ftcjax.tracing); the
+# tests' own jitted functions, traced outside the library's entry points, get the same here.
+gc.set_threshold(tracing.GEN0, *gc.get_threshold()[1:])
 
 
 def run_on_two_devices(script: str) -> dict:

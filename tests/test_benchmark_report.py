@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import ftcjax.devices
-from experiments import bench_sweep, bench_tuning, benchmark, peer_crazyflow
+from experiments import bench_sweep, bench_tuning, benchmark, gauge, peer_crazyflow
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 BENCH = os.path.join(ROOT, "docs", "bench_2core_float32.json")
@@ -64,6 +64,24 @@ def test_tuner_targets_read_the_right_profiles():
     assert "| init + first step 64 x 20000, float64, cold cache (s) <= 30 | 35.0 s | missed |" in table
     assert "| init + first step 64 x 20000, float64, warm cache (s) <= 5 | 4.5 s | met |" in table
     assert "not measured" in bench_tuning.targets_table(ps[:1])
+
+
+def test_gauge_reads_a_loop_of_small_kernels_and_shows_in_the_profile_table():
+    """The gauge (experiments.gauge) times a fixed launch-bound loop; its reading is positive and
+    finite, and its loop really is a chain of kernels (each stage's sum ends a fusion, so XLA
+    cannot merge the stages): the figure measures launches, as the engine's loops are bound."""
+    r = gauge.reading(repeats=1)
+    assert np.isfinite(r["loop_us"]) and r["loop_us"] > 0 and r["matmul_gflops"] > 0
+    compiled, _ = gauge._loop()
+    assert compiled.as_text().count("fusion(") >= gauge.LOOP_KERNELS
+    with pytest.raises(ValueError, match="repeats must be >= 1"):
+        gauge.reading(repeats=0)
+    s = gauge.span({"loop_us": 2.0}, {"loop_us": 4.0})
+    assert s["loop_us"] == 3.0 and s["before"]["loop_us"] == 2.0
+    p = dict(B=64, steps=20000, precision="float64", compilation_cache="cold", init_s=1.0, first_step_s=2.0,
+             step_s=3.0, step_pieces_s={"estimate": 3.0}, validation_per_step_s=0.1, host_per_step_s=0.01)
+    assert bench_tuning.profile_table([p]).splitlines()[-1].endswith("| 0.010 | - |")
+    assert bench_tuning.profile_table([p | {"gauge": s}]).splitlines()[-1].endswith("| 0.010 | 3.00 |")
 
 
 def test_peer_flags_are_checked_before_anything_runs():
