@@ -5,13 +5,16 @@ This machine's speed moves by up to ~3x from hour to hour (other work shares its
 engine's figures move with it. A timing recorded with a gauge reading beside it can be compared
 with another: divide each by its gauge, or compare only runs whose gauges agree.
 
-* ``loop_us``: microseconds per iteration of a fixed ``lax.fori_loop`` whose body is a chain of
-  small elementwise kernels split by reductions over 32 numbers, the shape of the engine's
-  launch-bound loops (a tuner flight per device is 32 samples). The best of ``repeats`` timings.
-* ``matmul_gflops``: a 512 x 512 float64 matrix product in NumPy, the best of ``repeats``, in
-  Gflop/s: the cores' arithmetic rate, which the loop does not measure.
+* ``loop_us``: microseconds per iteration of a fixed ``lax.fori_loop`` run on every device at
+  once (``shard_map``), whose body is a chain of small elementwise kernels split by reductions
+  over 32 numbers, the shape of the engine's launch-bound loops (a tuner flight per device is 32
+  samples). Each timing lasts ~0.2 s, long enough that time taken by other work on the cores
+  shows in it, and the reading is the median of ``repeats``.
+* ``matmul_gflops``: a 512 x 512 float64 matrix product in NumPy (its threads on every core),
+  the median of ``repeats``, in Gflop/s: the cores' arithmetic rate, which the loop does not
+  measure.
 
-``reading()`` takes both (~0.5 s after a ~0.1 s compilation); ``python -m experiments.gauge``
+``reading()`` takes both (~1 s after a ~0.2 s compilation); ``python -m experiments.gauge``
 prints one reading as JSON.
 """
 
@@ -24,10 +27,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-LOOP_ITERS = 4000
+import ftcjax  # noqa: F401  (its XLA flags: with multi-output fusion off the loop reads ~5x slower)
+
+LOOP_ITERS = 300_000
 LOOP_KERNELS = 8        # reduction-split stages per iteration
-LOOP_WIDTH = 32
+LOOP_WIDTH = 32         # per device
 MATMUL_N = 512
+MATMUL_REPEATS = 20     # products per timing (~0.1 s)
 
 _compiled = {}
 
@@ -39,8 +45,12 @@ def _loop():
                 x = jnp.cos(x) * (1.0 + 1e-3 * jnp.sum(x))     # the sum ends a fusion
             return x
 
-        f = jax.jit(lambda x: jax.lax.fori_loop(0, LOOP_ITERS, body, x))
-        x = jnp.linspace(0.0, 1.0, LOOP_WIDTH, dtype=jnp.float32)
+        mesh = jax.sharding.Mesh(np.array(jax.devices()), ("d",))
+        spec = jax.sharding.PartitionSpec("d")
+        f = jax.jit(jax.shard_map(lambda x: jax.lax.fori_loop(0, LOOP_ITERS, body, x), mesh=mesh, in_specs=spec,
+                                  out_specs=spec))
+        x = jax.device_put(jnp.linspace(0.0, 1.0, LOOP_WIDTH * len(jax.devices()), dtype=jnp.float32),
+                           jax.sharding.NamedSharding(mesh, spec))
         _compiled["loop"] = (f.lower(x).compile(), x)
     return _compiled["loop"]
 
@@ -61,10 +71,11 @@ def reading(repeats: int = 3) -> dict:
     mm = []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        a @ a
-        mm.append(time.perf_counter() - t0)
-    return {"loop_us": round(min(loop) / LOOP_ITERS * 1e6, 3),
-            "matmul_gflops": round(2 * MATMUL_N ** 3 / min(mm) / 1e9, 2),
+        for _ in range(MATMUL_REPEATS):
+            a @ a
+        mm.append((time.perf_counter() - t0) / MATMUL_REPEATS)
+    return {"loop_us": round(float(np.median(loop)) / LOOP_ITERS * 1e6, 3),
+            "matmul_gflops": round(2 * MATMUL_N ** 3 / float(np.median(mm)) / 1e9, 2),
             "utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
 
 

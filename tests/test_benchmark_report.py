@@ -67,9 +67,10 @@ def test_tuner_targets_read_the_right_profiles():
 
 
 def test_gauge_reads_a_loop_of_small_kernels_and_shows_in_the_profile_table():
-    """The gauge (experiments.gauge) times a fixed launch-bound loop; its reading is positive and
-    finite, and its loop really is a chain of kernels (each stage's sum ends a fusion, so XLA
-    cannot merge the stages): the figure measures launches, as the engine's loops are bound."""
+    """The gauge (experiments.gauge) times a fixed launch-bound loop on every device; its reading
+    is positive and finite, and its loop really is a chain of kernels (each stage's sum ends a
+    fusion, so XLA cannot merge the stages): the figure measures launches, as the engine's loops
+    are bound. (How it follows a slowdown is measured, not asserted: docs/performance.md.)"""
     r = gauge.reading(repeats=1)
     assert np.isfinite(r["loop_us"]) and r["loop_us"] > 0 and r["matmul_gflops"] > 0
     compiled, _ = gauge._loop()
