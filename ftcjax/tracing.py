@@ -5,16 +5,16 @@ jaxpr's equations, tracers, MLIR builders). With Python's default thresholds the
 collector runs a young-generation pass every 700 net allocations and scans the survivors again
 and again, which is ~25 % of a rollout gradient's tracing and lowering (measured: 5.5 s against
 4.2 s with a young-generation threshold of 100,000; docs/performance.md, "Tracing with fewer
-garbage collections"). Reference
-counting frees nearly all of those objects without the collector; the collector is only needed
-for cycles, which it still collects, less often.
+garbage collections"). Reference counting frees nearly all of those objects without the
+collector; the collector is only needed for cycles, which it still collects, less often.
 
 ``fewer_collections()`` raises the young generation's threshold to ``GEN0`` for as long as any
 thread is inside it (it nests, and is safe across the background compilation's threads) and
 restores the previous thresholds when the last one leaves, unless the program changed them
 meanwhile. A collector that is off, or a threshold already higher, is left alone. The library's
-compiled entry points (``ftcjax.trace_cache.Program``, the background compilation) trace inside
-it; nothing else in the process is affected.
+compiled entry points (``ftcjax.trace_cache.Program``'s calls, ``ftcjax.rollout``, the background
+compilation) run inside it. While any of them runs, the whole process has the raised threshold
+(it is one setting): a background compilation keeps it raised for its ~10-60 s.
 """
 
 from __future__ import annotations
