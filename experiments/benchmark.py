@@ -19,7 +19,9 @@ Measures (float32 unless --float64; proposed controller, RK4, motor lag, wind + 
 * with ``--peer crazyflow``: Crazyflow's closest closed loop (``experiments/peer_crazyflow.py``:
   Mellinger state control + RK4 rigid body, same B, dt, dtype and devices), interleaved round by
   round with ftcjax's forward pass; its interpreter is ``--peer-python`` (Crazyflow pins its own
-  JAX, so it lives in its own environment), and the ratio goes into bench.json.
+  JAX, so it lives in its own environment), and the ratio goes into bench.json;
+* the machine's gauge (``experiments.gauge``) on all devices at the run's start and end
+  (``settings.gauge``), so that runs from different hours can be compared.
 Writes DIR/bench.json and DIR/throughput.png, and prints a table.
 """
 
@@ -39,7 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import ftcjax
-from experiments import bench_sweep, bench_tuning, peer_crazyflow
+from experiments import bench_sweep, bench_tuning, gauge, peer_crazyflow
 from experiments.bench_report import derive, plot, report, table  # noqa: F401  (table: the user guide's, re-exported)
 from experiments.fusion_census import census, forward_hlo, gradient_hlo, loops
 from experiments.reference_numpy import NumpyClosedLoop, x0_from_ftcjax
@@ -191,6 +193,11 @@ def worker_flops(args):
     peak = 2 * n ** 3 / float(np.min(ts))
     print(json.dumps({"flops_per_sample_step": flops, "matmul_flops_per_s": peak,
                       "devices": jax.device_count(), "matmul_n": n}))
+
+
+def worker_gauge(args):
+    """The machine's speed now (``experiments.gauge``) on this worker's devices."""
+    print(json.dumps(gauge.reading()))
 
 
 def worker_numpy(args):
@@ -349,10 +356,11 @@ def main(argv=None):
     if args.worker:
         {"forward": worker_forward, "grad": worker_grad, "flops": worker_flops, "numpy": worker_numpy,
          "census": worker_census, "tuning": bench_tuning.worker_tuning,
-         "sweep": bench_sweep.worker_sweep}[args.worker](args)
+         "sweep": bench_sweep.worker_sweep, "gauge": worker_gauge}[args.worker](args)
         return
     os.makedirs(args.out, exist_ok=True)
     t0 = time.time()
+    gauge_before = _spawn("gauge", args.devices, args)
     res = {"settings": {"dtype": "float64" if args.float64 else "float32", "dt": 1e-3, "controller": "proposed",
                         "scenario": "case2 (wind, drag, CoM), RK4, motor lag", "micro_batch": args.micro_batch,
                         "cores": os.cpu_count(), "budget": args.budget, "repeats": args.repeats}}
@@ -369,6 +377,7 @@ def main(argv=None):
         sys.stderr.write(f"peer {args.peer}, interleaved with ftcjax's forward pass...\n")
         peer_crazyflow.measure(args, res, lambda B: _spawn("forward", args.devices, args, [
             "--batches", str(B), "--baseline-micro-batch", "0"])[0], _steps_for)
+    res["settings"]["gauge"] = gauge.span(gauge_before, _spawn("gauge", args.devices, args))
     res["settings"]["wall_time_s"] = round(time.time() - t0, 1)
     write_json(os.path.join(args.out, "bench.json"), res)
     full = not only
