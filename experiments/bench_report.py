@@ -132,13 +132,8 @@ def table(res) -> str:
             f"{res['flops']['matmul_flops_per_s']:.3g} flop/s",
             "",
         ),
-        (
-            "the machine's gauge over the run (`experiments.gauge`, all devices; lower is a faster hour)",
-            f"{s['gauge']['loop_us']:.2f} us per loop iteration",
-            "",
-        )
-        if "gauge" in s
-        else None,
+        ("the machine's gauge over the run (`experiments.gauge`, all devices; lower is a faster hour)",
+         f"{s['gauge']['loop_us']:.2f} us per loop iteration", "") if "gauge" in s else None,
     ]
     if "peer" in res:
         for B, r in res["peer"]["ratio_median"].items():

@@ -20,8 +20,7 @@ Measures (float32 unless --float64; proposed controller, RK4, motor lag, wind + 
   Mellinger state control + RK4 rigid body, same B, dt, dtype and devices), interleaved round by
   round with ftcjax's forward pass; its interpreter is ``--peer-python`` (Crazyflow pins its own
   JAX, so it lives in its own environment), and the ratio goes into bench.json;
-* the machine's gauge (``experiments.gauge``) on all devices at the run's start and end
-  (``settings.gauge``), so that runs from different hours can be compared.
+* the machine's gauge (``experiments.gauge``, all devices) at the run's start and end (``settings.gauge``).
 Writes DIR/bench.json and DIR/throughput.png, and prints a table.
 """
 
@@ -195,11 +194,6 @@ def worker_flops(args):
                       "devices": jax.device_count(), "matmul_n": n}))
 
 
-def worker_gauge(args):
-    """The machine's speed now (``experiments.gauge``) on this worker's devices."""
-    print(json.dumps(gauge.reading()))
-
-
 def worker_numpy(args):
     jax, jnp, ftcjax, dtype = _setup(True)
     out = []
@@ -356,7 +350,7 @@ def main(argv=None):
     if args.worker:
         {"forward": worker_forward, "grad": worker_grad, "flops": worker_flops, "numpy": worker_numpy,
          "census": worker_census, "tuning": bench_tuning.worker_tuning,
-         "sweep": bench_sweep.worker_sweep, "gauge": worker_gauge}[args.worker](args)
+         "sweep": bench_sweep.worker_sweep, "gauge": gauge.worker}[args.worker](args)
         return
     os.makedirs(args.out, exist_ok=True)
     t0 = time.time()

@@ -85,5 +85,10 @@ def span(before: dict, after: dict) -> dict:
     return {"before": before, "after": after, "loop_us": round((before["loop_us"] + after["loop_us"]) / 2, 3)}
 
 
-if __name__ == "__main__":
+def worker(args=None):
+    """Print one reading as JSON (``python -m experiments.gauge``; the benchmark's gauge worker)."""
     print(json.dumps(reading()))
+
+
+if __name__ == "__main__":
+    worker()
