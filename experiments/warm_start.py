@@ -1,7 +1,7 @@
 """The README's quick tune run twice on one fresh cache folder, with and without the traced
 programs kept: how much sooner a second identical run reaches its first step and its end.
 
-    python -m experiments.warm_start --out docs/bench_tuning.json     # ~6 min on 2 cores
+    python -m experiments.warm_start --out docs/bench_tuning.json     # 2-8 min on 2 cores, by the hour
 
 Four runs of ``python -m tuning.tune`` (the README's quick tune, checkpointing every step so that
 its first step can be seen from outside), each in its own process, in this order:
