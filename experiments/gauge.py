@@ -20,6 +20,7 @@ prints one reading as JSON.
 
 from __future__ import annotations
 
+import functools
 import json
 import time
 
@@ -35,24 +36,21 @@ LOOP_WIDTH = 32         # per device
 MATMUL_N = 512
 MATMUL_REPEATS = 20     # products per timing (~0.1 s)
 
-_compiled = {}
-
-
+@functools.cache
 def _loop():
-    if "loop" not in _compiled:
-        def body(_, x):
-            for _ in range(LOOP_KERNELS):
-                x = jnp.cos(x) * (1.0 + 1e-3 * jnp.sum(x))     # the sum ends a fusion
-            return x
+    """(the loop compiled for this process's devices, its input)."""
+    def body(_, x):
+        for _ in range(LOOP_KERNELS):
+            x = jnp.cos(x) * (1.0 + 1e-3 * jnp.sum(x))     # the sum ends a fusion
+        return x
 
-        mesh = jax.sharding.Mesh(np.array(jax.devices()), ("d",))
-        spec = jax.sharding.PartitionSpec("d")
-        f = jax.jit(jax.shard_map(lambda x: jax.lax.fori_loop(0, LOOP_ITERS, body, x), mesh=mesh, in_specs=spec,
-                                  out_specs=spec))
-        x = jax.device_put(jnp.linspace(0.0, 1.0, LOOP_WIDTH * len(jax.devices()), dtype=jnp.float32),
-                           jax.sharding.NamedSharding(mesh, spec))
-        _compiled["loop"] = (f.lower(x).compile(), x)
-    return _compiled["loop"]
+    mesh = jax.sharding.Mesh(np.array(jax.devices()), ("d",))
+    spec = jax.sharding.PartitionSpec("d")
+    f = jax.jit(jax.shard_map(lambda x: jax.lax.fori_loop(0, LOOP_ITERS, body, x), mesh=mesh, in_specs=spec,
+                              out_specs=spec))
+    x = jax.device_put(jnp.linspace(0.0, 1.0, LOOP_WIDTH * len(jax.devices()), dtype=jnp.float32),
+                       jax.sharding.NamedSharding(mesh, spec))
+    return f.lower(x).compile(), x
 
 
 def reading(repeats: int = 3) -> dict:

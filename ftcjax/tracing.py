@@ -29,22 +29,23 @@ GEN0 = 100_000
 
 _lock = threading.Lock()
 _depth = 0
-_saved: tuple | None = None      # the thresholds to restore
-_set: tuple | None = None        # the thresholds this module set
+_saved: tuple | None = None      # the thresholds to restore (None: this module changed nothing)
+
+
+def _raised(thresholds: tuple) -> tuple:
+    return (GEN0, *thresholds[1:])
 
 
 @contextlib.contextmanager
 def fewer_collections():
     """Run the body with the young generation's collection threshold raised to ``GEN0``."""
-    global _depth, _saved, _set
+    global _depth, _saved
     with _lock:
         if _depth == 0:
             now = gc.get_threshold()
-            if 0 < now[0] < GEN0:
-                _saved, _set = now, (GEN0, *now[1:])
-                gc.set_threshold(*_set)
-            else:
-                _saved = _set = None
+            _saved = now if 0 < now[0] < GEN0 else None
+            if _saved is not None:
+                gc.set_threshold(*_raised(_saved))
         _depth += 1
     try:
         yield
@@ -52,6 +53,6 @@ def fewer_collections():
         with _lock:
             _depth -= 1
             if _depth == 0 and _saved is not None:
-                if gc.get_threshold() == _set:          # not changed by the program meanwhile
+                if gc.get_threshold() == _raised(_saved):       # not changed by the program meanwhile
                     gc.set_threshold(*_saved)
-                _saved = _set = None
+                _saved = None
