@@ -90,6 +90,38 @@ def test_the_twin_moves_only_the_mass_by_its_ulps():
         assert all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
 
 
+FLOAT_ULPS = 8
+
+
+def _assert_same_claims(a, b, path="claims"):
+    """a == b, except that floats may differ by FLOAT_ULPS ulps: a steady-error norm's floor is
+    ``np.linalg.norm``, whose BLAS kernel (and so its summation order) depends on the CPU, so the
+    same stored numbers give floors that differ in the last bit on another machine. Verdicts,
+    strings and every other value must be equal."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        assert a.keys() == b.keys(), path
+        for k in a:
+            _assert_same_claims(a[k], b[k], f"{path}.{k}")
+    elif isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+        assert len(a) == len(b), path
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            _assert_same_claims(x, y, f"{path}[{i}]")
+    elif isinstance(a, float) and isinstance(b, float):
+        assert abs(a - b) <= FLOAT_ULPS * np.finfo(np.float64).eps * max(abs(a), abs(b)), (path, a, b)
+    else:
+        assert a == b, (path, a, b)
+
+
+def test_claims_comparison_tolerates_only_the_last_bits():
+    x = 9.051108884351344e-05
+    y = float(np.nextafter(x, 1.0))
+    _assert_same_claims({"f": {"floor": x, "verdict": "holds"}}, {"f": {"floor": y, "verdict": "holds"}})
+    with pytest.raises(AssertionError):
+        _assert_same_claims({"floor": x}, {"floor": x * (1 + 1e-12)})
+    with pytest.raises(AssertionError):
+        _assert_same_claims({"verdict": "holds"}, {"verdict": "fails"})
+
+
 def test_every_claim_has_a_verdict_and_the_readme_tables_are_the_committed_run():
     with open(RESULTS) as f:
         res = json.load(f)
@@ -102,7 +134,7 @@ def test_every_claim_has_a_verdict_and_the_readme_tables_are_the_committed_run()
     t_log = res["settings"]["dt"] * res["settings"]["log_every"]
     twin = {k: res["roundoff_check"][k] for k in ("case1", "case2", "circle")}
     again = claims(_runs(), other=half, t_log=t_log, twin=twin)
-    assert again == res["claims"]           # verdicts, margins and floors, recomputed from the stored numbers
+    _assert_same_claims(again, res["claims"])   # verdicts, margins and floors, recomputed from the stored numbers
     with open(os.path.join(ROOT, "README.md")) as f:
         readme = f.read()
     assert table(res) in readme
