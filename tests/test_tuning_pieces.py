@@ -71,6 +71,35 @@ def test_a_crash_raises_the_objective_above_any_flight():
         tuning.Objective(crash_weight=0.5)
 
 
+def test_the_gradient_group_keeps_a_block_of_residuals_small():
+    """``gradient_group``: the whole batch when its block of residuals is within the budget, else
+    the largest divisor in (g_max / 2, g_max], else (no such divisor) the whole batch."""
+    g = tuning.costs.gradient_group
+    assert g(32, 100, 8) == 32 and g(256, 100, 8) == 256
+    assert g(512, 100, 8) == 256 and g(512, 100, 4) == 512 and g(4096, 100, 8) == 256
+    assert g(500, 100, 8) == 250 and g(1000, 50, 8) == 500
+    assert g(509, 100, 8) == 509                                    # a prime: no group divides it
+
+
+def test_the_gradient_in_groups_is_the_gradient_of_one_vmap(monkeypatch):
+    """With a budget of one sample per group, the per-sample costs and gradients (``lax.map`` over
+    groups of 1) equal the one-vmap program's. Tolerance 1e-12 relative: a group of another size
+    is vectorised differently by XLA, so only the last bits may move (0.25 s of a PD hover, no
+    sliding-mode term to amplify them); the crashed flight's gradient stays exactly 0."""
+    tuner = tuning.Tuner(controller="pd_example", sim=PD_SIM, constraint=None)
+    g = PDGains.default(jnp.float64)
+    batch = _pd_batch()
+    theta = tuning.parametrization(tuner, g).to_theta(g)
+    sc0, G0 = _reverse_costs(tuner, g, theta, batch)
+    monkeypatch.setattr(tuning.costs, "GROUP_RESIDUAL_BYTES", PD_SIM.log_every * 8)
+    assert tuning.costs.gradient_group(2, PD_SIM.log_every, 8) == 1
+    sc1, G1 = jax.jit(lambda th, b: tuning.sample_costs(tuner, g, th, b, "reverse"))(theta, batch)
+    np.testing.assert_array_equal(sc1.crashed, sc0.crashed)
+    np.testing.assert_allclose(sc1.J, sc0.J, rtol=1e-12)
+    np.testing.assert_allclose(G1, G0, rtol=1e-12, atol=1e-12 * float(jnp.max(jnp.abs(G0))))
+    assert np.all(np.asarray(G1[1]) == 0) and np.linalg.norm(G1[0]) > 0
+
+
 def test_the_near_crash_term_adds_its_bounded_soft_maximum_and_a_gradient():
     """Objective(w_near > 0): J grows by exactly w_near x T x near_crash (ftcjax.metrics) of each
     flight: 0 for the flight that starts on its reference, positive but at most 3 T for the one

@@ -26,7 +26,8 @@ from .parametrize import Parametrization
 from .projection import project
 from .tuner import Tuner
 
-__all__ = ["Bound", "parametrization", "stability_constraint", "sample_costs", "loss_fn", "train_loss"]
+__all__ = ["Bound", "parametrization", "stability_constraint", "sample_costs", "gradient_group", "loss_fn",
+           "train_loss"]
 
 
 class Bound(NamedTuple):
@@ -108,14 +109,52 @@ def sample_costs(tuner: Tuner, base, theta, batch, mode: Optional[str] = None):
         def fn(th, sc):
             return one(th, sc)[1], jax.jacfwd(lambda t: one(t, sc)[0])(th)
     # Costs alone (the descent check, validation): the fused engine (ftcjax.soa). Gradients: vmap,
-    # which with XLA's multi-output fusion ran as fast and compiled faster (docs/performance.md).
-    local = (soa_vmap if mode is None else jax.vmap)(fn, in_axes=(None, 0))
+    # which with XLA's multi-output fusion ran as fast and compiled faster (docs/performance.md),
+    # reverse mode in groups whose residuals stay small (``gradient_group``).
+    if mode is None:
+        local = soa_vmap(fn, in_axes=(None, 0))
+    elif mode != "reverse":
+        local = jax.vmap(fn, in_axes=(None, 0))
+    else:
+        steps = cfg.log_every if cfg.remat else cfg.n_steps
+        size = jnp.dtype(batch.x0.vel_w.dtype).itemsize
+        local = functools.partial(_grouped, jax.vmap(fn, in_axes=(None, 0)), steps, size)
     n_dev = jax.device_count()
     if n_dev > 1 and ftcjax.batch_size(batch) % n_dev == 0:
         spec = PartitionSpec("samples")
         local = jax.shard_map(local, mesh=ftcjax.sample_mesh(), in_specs=(PartitionSpec(), spec), out_specs=spec,
                               check_vma=False)
     return local(theta, batch)
+
+
+GROUP_RESIDUAL_BYTES = 256 * 100 * 8
+"""A gradient's group of samples times its remat block's steps times the item size, at most: the
+block's stored residuals (~420 values per sample-step) then stay under ~90 MB. At 512 flights per
+device x blocks of 100 steps in float64 (~170 MB) the gradient ran 22 % slower than in groups of
+256 or 128 (docs/performance.md, "The gradient in groups")."""
+
+
+def gradient_group(n: int, block_steps: int, itemsize: int) -> int:
+    """The group size for the reverse-mode gradient of ``n`` samples on one device, whose remat
+    blocks are ``block_steps`` steps of ``itemsize``-byte floats: n itself when it is within
+    ``GROUP_RESIDUAL_BYTES``, else the largest divisor of n in (g_max / 2, g_max] (n when there is
+    none). Float32 at blocks of 100: groups of up to 512; float64: 256."""
+    g_max = max(1, GROUP_RESIDUAL_BYTES // (int(block_steps) * int(itemsize)))
+    if n <= g_max:
+        return n
+    return next((g for g in range(g_max, g_max // 2, -1) if n % g == 0), n)
+
+
+def _grouped(vf, block_steps, itemsize, theta, batch):
+    """``vf(theta, batch)`` (a vmapped per-sample function), in ``gradient_group``'s groups one
+    after another (``lax.map``); each sample's result as one vmap would give it up to round-off."""
+    n = ftcjax.batch_size(batch)
+    g = gradient_group(n, block_steps, itemsize)
+    if g == n:
+        return vf(theta, batch)
+    split = jax.tree_util.tree_map(lambda x: x.reshape((n // g, g) + x.shape[1:]), batch)
+    out = jax.lax.map(lambda b: vf(theta, b), split)
+    return jax.tree_util.tree_map(lambda x: x.reshape((n,) + x.shape[2:]), out)
 
 
 def _mixture_costs(tuner, base, theta, mix: Mixture, mode):
