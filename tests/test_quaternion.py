@@ -1,4 +1,5 @@
 """Quaternion functions against scipy.spatial.transform.Rotation (scalar-last, Hamilton)."""
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -103,3 +104,63 @@ def test_kinematics_matches_exponential_map():
 def test_normalize_unit_norm():
     q = jnp.asarray(np.random.default_rng(10).normal(size=(N, 4)))
     np.testing.assert_allclose(jnp.linalg.norm(Q.normalize(q), axis=-1), 1.0, atol=1e-15)
+
+
+# -- the rotation's derivative rule (custom JVP, recomputed in reverse mode) ----------------------
+
+def _rodrigues(q, l, s):
+    """The rotation written out with neither jnp.cross nor a custom derivative rule:
+    l + s 2w (v x l) + 2 v x (v x l); its autodiff is the reference for the hand-written tangent."""
+    w, v = q[..., :1], q[..., 1:]
+    c1 = jnp.stack([v[..., 1] * l[..., 2] - v[..., 2] * l[..., 1], v[..., 2] * l[..., 0] - v[..., 0] * l[..., 2],
+                    v[..., 0] * l[..., 1] - v[..., 1] * l[..., 0]], -1)
+    vv, vl = jnp.sum(v * v, -1, keepdims=True), jnp.sum(v * l, -1, keepdims=True)
+    return l + s * 2.0 * w * c1 + 2.0 * (v * vl - l * vv)
+
+
+@pytest.mark.parametrize("name, s", [("rotate", 1.0), ("rotate_inv", -1.0)])
+def test_rotation_derivatives_equal_autodiff_and_finite_differences(name, s):
+    """Forward and reverse mode of the hand-written rule equal the autodiff of the plain formula
+    (float64 round-off of ~10 products of O(1) numbers: 1e-13) and central differences (step 1e-6,
+    truncation ~1e-12 times the third derivative, O(1) here: 1e-8). q is deliberately not unit:
+    inside an RK4 stage it is not, and the rule is exact for any q."""
+    rng = np.random.default_rng(3)
+    q = jnp.asarray(rng.normal(size=(6, 4)))
+    l = jnp.asarray(rng.normal(size=(6, 3)))
+    dq, dl = jnp.asarray(rng.normal(size=(6, 4))), jnp.asarray(rng.normal(size=(6, 3)))
+    ct = jnp.asarray(rng.normal(size=(6, 3)))
+    f = getattr(Q, name)
+    ref = lambda q, l: _rodrigues(q, l, s)  # noqa: E731
+    np.testing.assert_allclose(f(q, l), ref(q, l), atol=1e-13)
+    np.testing.assert_allclose(jax.jvp(f, (q, l), (dq, dl))[1], jax.jvp(ref, (q, l), (dq, dl))[1], atol=1e-13)
+    for got, want in zip(jax.vjp(f, q, l)[1](ct), jax.vjp(ref, q, l)[1](ct), strict=True):
+        np.testing.assert_allclose(got, want, atol=1e-13)
+    h = 1e-6
+    fd = (f(q + h * dq, l + h * dl) - f(q - h * dq, l - h * dl)) / (2 * h)
+    np.testing.assert_allclose(jax.jvp(f, (q, l), (dq, dl))[1], fd, atol=1e-8)
+    # second derivatives go through the rule's own tangent
+    hq = jax.hessian(lambda q: jnp.sum(ct[0] * f(q, l[0])))(q[0])
+    np.testing.assert_allclose(hq, jax.hessian(lambda q: jnp.sum(ct[0] * ref(q, l[0])))(q[0]), atol=1e-13)
+    # one vector rotated by many quaternions (its cotangents summed) and vmap
+    many = lambda g, l: jnp.sum(g(q, jnp.broadcast_to(l, q[..., 1:].shape)) ** 2)  # noqa: E731
+    np.testing.assert_allclose(jax.grad(lambda l: many(f, l))(l[0]), jax.grad(lambda l: many(ref, l))(l[0]),
+                               atol=1e-12)
+    np.testing.assert_allclose(jax.vmap(jax.jacrev(f))(q, l), jax.vmap(jax.jacfwd(f))(q, l), atol=1e-13)
+
+
+def test_rotate_inv_undoes_rotate_and_matches_scipy():
+    r, q = _rand(7)
+    l = np.random.default_rng(7).normal(size=(N, 3))
+    np.testing.assert_allclose(Q.rotate(q, l), r.apply(l), atol=TOL)
+    np.testing.assert_allclose(Q.rotate_inv(q, l), r.inv().apply(l), atol=TOL)
+    np.testing.assert_allclose(Q.rotate_inv(q, Q.rotate(q, l)), l, atol=TOL)
+
+
+def test_kinematics_is_half_the_product_with_the_lifted_rate():
+    """Eq. (6), against scipy's quaternion product (scalar-last) of q and (0, omega)."""
+    r, q = _rand(8)
+    om = np.random.default_rng(8).normal(size=(N, 3))
+    want = 0.5 * _wxyz(r * Rotation.from_quat(np.concatenate([om, np.zeros((N, 1))], -1), scalar_first=False))
+    # scipy normalises what it is given: undo that for the non-unit (0, omega)
+    want = want * np.linalg.norm(om, axis=-1, keepdims=True)
+    np.testing.assert_allclose(Q.kinematics(q, om), want, atol=1e-12)
