@@ -5,8 +5,6 @@ All functions act on the last axis and broadcast over leading axes.
 
 from __future__ import annotations
 
-import functools
-
 import jax
 import jax.numpy as jnp
 
@@ -41,16 +39,12 @@ def lift(v):
 
 
 def mul(q1, q2):
-    """Quaternion product q1 (x) q2 (Eq. 4), written by component: the same products and sums as
-    ``w1 w2 - v1.v2, w1 v2 + w2 v1 + v1 x v2``, without the slices, concatenation and
-    ``jnp.cross`` whose transposes split a batched gradient into more kernels
-    (docs/performance.md, "Quaternion algebra by component")."""
-    a0, a1, a2, a3 = q1[..., 0], q1[..., 1], q1[..., 2], q1[..., 3]
-    b0, b1, b2, b3 = q2[..., 0], q2[..., 1], q2[..., 2], q2[..., 3]
-    return jnp.stack([a0 * b0 - (a1 * b1 + a2 * b2 + a3 * b3),
-                      a0 * b1 + b0 * a1 + (a2 * b3 - a3 * b2),
-                      a0 * b2 + b0 * a2 + (a3 * b1 - a1 * b3),
-                      a0 * b3 + b0 * a3 + (a1 * b2 - a2 * b1)], -1)
+    """Quaternion product q1 (x) q2 (Eq. 4)."""
+    w1, v1 = q1[..., :1], q1[..., 1:]
+    w2, v2 = q2[..., :1], q2[..., 1:]
+    w = w1 * w2 - dot_last(v1, v2, keepdims=True)
+    v = w1 * v2 + w2 * v1 + jnp.cross(v1, v2)
+    return jnp.concatenate([w, v], -1)
 
 
 def conj(q):
@@ -78,56 +72,48 @@ def to_rotmat(q):
     ], -2)
 
 
-def _rotate_signed(q, l, s):
-    """l + s 2 w (v x l) + 2 v x (v x l): R(q) l for s = 1, R(q)^T l for s = -1 (q unit), by
-    Rodrigues' form of Eq. (5) (the same operations as rotating by ``conj(q)`` for s = -1)."""
+def _rodrigues(q, l):
+    """l + 2 w (v x l) + 2 v x (v x l): R(q) l by Rodrigues' form of Eq. (5)."""
     w, v = q[..., :1], q[..., 1:]
     t = 2.0 * jnp.cross(v, l)
-    wt = w * t
-    return l + (wt if s > 0 else -wt) + jnp.cross(v, t)
+    return l + w * t + jnp.cross(v, t)
 
 
-def _rotate_tangent(s, q, l, dq, dl):
-    """The derivative of ``_rotate_signed`` (exact for any q, unit or not), linear in (dq, dl):
-    R_s dl + 2 s dw (v x l) + 2 s w (dv x l) + 2 (dv (v.l) + v (dv.l) - 2 l (v.dv))."""
+def _rodrigues_tangent(q, l, dq, dl):
+    """The derivative of ``_rodrigues`` (exact for any q, unit or not: inside an RK4 stage q is
+    not), linear in (dq, dl): R dl + 2 dw (v x l) + 2 w (dv x l) + 2 (dv (v.l) + v (dv.l) - 2 l (v.dv))."""
     w, v = q[..., :1], q[..., 1:]
     dw, dv = dq[..., :1], dq[..., 1:]
-    return (_rotate_signed(q, dl, s) + (2.0 * s) * (dw * jnp.cross(v, l) + w * jnp.cross(dv, l))
+    return (_rodrigues(q, dl) + 2.0 * (dw * jnp.cross(v, l) + w * jnp.cross(dv, l))
             + 2.0 * (dv * dot_last(v, l, keepdims=True) + v * dot_last(dv, l, keepdims=True)
                      - 2.0 * l * dot_last(v, dv, keepdims=True)))
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(2,))
-def _rotate(q, l, s):
-    return _rotate_signed(q, l, s)
-
-
-@_rotate.defjvp
-def _rotate_jvp(s, primals, tangents):
-    # The tangent is recomputed from (q, l) in reverse mode (jax.checkpoint): a gradient stores
-    # q and l per step instead of every product of the rotation, and its transpose is a few
-    # fused multiply-adds (docs/performance.md, "Quaternion algebra by component").
-    (q, l), (dq, dl) = primals, tangents
-    return _rotate_signed(q, l, s), jax.checkpoint(functools.partial(_rotate_tangent, s))(q, l, dq, dl)
-
-
+@jax.custom_jvp
 def rotate(q, l):
-    """R(q) l, i.e. the vector part of q (x) V(l) (x) q^-1 (Eq. 5), for unit q."""
-    return _rotate(q, l, 1)
+    """R(q) l, i.e. the vector part of q (x) V(l) (x) q^-1 (Eq. 5), for unit q.
+
+    Its derivative is written by hand and recomputed from (q, l) in reverse mode
+    (``jax.checkpoint``): a gradient stores q and l per rotation instead of its products, and its
+    transpose is a few fused multiply-adds (docs/performance.md, "The rotation's derivative").
+    Values are those of the formula itself, bit for bit."""
+    return _rodrigues(q, l)
+
+
+@rotate.defjvp
+def _rotate_jvp(primals, tangents):
+    (q, l), (dq, dl) = primals, tangents
+    return _rodrigues(q, l), jax.checkpoint(_rodrigues_tangent)(q, l, dq, dl)
 
 
 def rotate_inv(q, l):
-    """R(q)^T l for unit q (equal to ``rotate(conj(q), l)``)."""
-    return _rotate(q, l, -1)
+    """R(q)^T l for unit q."""
+    return rotate(conj(q), l)
 
 
 def kinematics(q, omega):
-    """Quaternion derivative 1/2 q (x) V(omega) for a body rate omega (Eq. 6), by component
-    (``mul`` with the lift's zero written out)."""
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    p, r, u = omega[..., 0], omega[..., 1], omega[..., 2]
-    return 0.5 * jnp.stack([-(x * p + y * r + z * u), w * p + (y * u - z * r),
-                            w * r + (z * p - x * u), w * u + (x * r - y * p)], -1)
+    """Quaternion derivative 1/2 q (x) V(omega) for a body rate omega (Eq. 6)."""
+    return 0.5 * mul(q, lift(omega))
 
 
 def normalize(q):
