@@ -19,7 +19,7 @@ from .soa import soa_vmap
 from .types import Log, SimConfig, is_concrete
 from .validation import canonical, resolved, validate_config, validate_gains
 
-__all__ = ["rollout_batch", "lower_rollout_batch", "sample_mesh", "shard_samples", "resolve_micro_batch",
+__all__ = ["rollout_batch", "lower_rollout_batch", "sample_mesh", "shard_samples", "resolve_micro_batch", "in_groups",
            "MICRO_BATCH_SIZES", "SMALL_MICRO_BATCH_SIZES", "DEFAULT_MICRO_BATCH", "ENGINES", "DEFAULT_ENGINE"]
 
 ENGINES = ("fused", "vmap")
@@ -35,21 +35,26 @@ def vmap_engine(engine: str):
     return soa_vmap if engine == "fused" else jax.vmap
 
 
+def in_groups(f, group: int, *trees):
+    """``f(*trees)`` for trees batched on their leading axis, computed ``group`` samples at a time
+    (``lax.map`` over consecutive groups, one after another) and joined again on the leading axis:
+    each sample's result as one call would give it, up to round-off. The batch must divide into
+    groups (the callers choose ``group`` so)."""
+    n = jax.tree_util.tree_leaves(trees[0])[0].shape[0]
+    split = lambda x: x.reshape((n // group, group) + x.shape[1:])  # noqa: E731
+    out = jax.lax.map(lambda ts: f(*ts), tuple(jax.tree_util.tree_map(split, t) for t in trees))
+    return jax.tree_util.tree_map(lambda x: x.reshape((n,) + x.shape[2:]), out)
+
+
 def _batch_local(cfg, gains, scenarios, gains_batched, micro_batch, engine=DEFAULT_ENGINE):
-    """vmap over samples (``vmap_engine(engine)``), in groups of ``micro_batch`` (``lax.map``
-    over groups)."""
+    """vmap over samples (``vmap_engine(engine)``), in groups of ``micro_batch`` (``in_groups``)."""
     in_axes = (0 if gains_batched else None, 0)
     f = vmap_engine(engine)(functools.partial(rollout_impl, cfg), in_axes=in_axes)
     if not micro_batch:
         return f(gains, scenarios)
-    B = batch_size(scenarios)
-    split = lambda x: x.reshape((B // micro_batch, micro_batch) + x.shape[1:])  # noqa: E731
-    s2 = jax.tree_util.tree_map(split, scenarios)
     if gains_batched:
-        out = jax.lax.map(lambda gs: f(*gs), (jax.tree_util.tree_map(split, gains), s2))
-    else:
-        out = jax.lax.map(lambda ss: f(gains, ss), s2)
-    return jax.tree_util.tree_map(lambda x: x.reshape((B,) + x.shape[2:]), out)
+        return in_groups(f, micro_batch, gains, scenarios)
+    return in_groups(lambda s: f(gains, s), micro_batch, scenarios)
 
 
 def _mesh_token(cfg, gains_batched, micro_batch, mesh, engine=DEFAULT_ENGINE):

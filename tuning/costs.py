@@ -15,6 +15,7 @@ from jax.sharding import PartitionSpec
 
 import ftcjax
 from ftcjax import trace_cache
+from ftcjax.batching import in_groups
 from ftcjax.soa import soa_vmap
 from ftcjax.stability import margin_bounds
 from ftcjax.stability.solver import softmin
@@ -147,14 +148,12 @@ def gradient_group(n: int, block_steps: int, itemsize: int) -> int:
 
 def _grouped(vf, block_steps, itemsize, theta, batch):
     """``vf(theta, batch)`` (a vmapped per-sample function), in ``gradient_group``'s groups one
-    after another (``lax.map``); each sample's result as one vmap would give it up to round-off."""
+    after another (``ftcjax.batching.in_groups``)."""
     n = ftcjax.batch_size(batch)
     g = gradient_group(n, block_steps, itemsize)
     if g == n:
         return vf(theta, batch)
-    split = jax.tree_util.tree_map(lambda x: x.reshape((n // g, g) + x.shape[1:]), batch)
-    out = jax.lax.map(lambda b: vf(theta, b), split)
-    return jax.tree_util.tree_map(lambda x: x.reshape((n,) + x.shape[2:]), out)
+    return in_groups(lambda b: vf(theta, b), g, batch)
 
 
 def _mixture_costs(tuner, base, theta, mix: Mixture, mode):
