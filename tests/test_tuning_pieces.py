@@ -204,16 +204,25 @@ def test_gradcheck_verdicts():
     """The verdict separates the three cases on known numbers."""
     fd_flat = {1e-4: 1.0, 1e-5: 1.0 + 1e-7, 1e-6: 1.0 - 1e-7}
     fd_rough = {1e-4: 1.01, 1e-5: 0.99, 1e-6: 1.003}
-    assert direction_row(0, 1.0, 1.0 + 1e-9, fd_flat, 1e-4, 1e-6)["verdict"] == "exact"
-    r = direction_row(0, 1.0, 1.0 + 1e-9, fd_rough, 1e-4, 1e-6)
+    assert direction_row(0, 1.0, 1.0 + 1e-9, fd_flat, (), 1e-4, 1e-6)["verdict"] == "exact"
+    r = direction_row(0, 1.0, 1.0 + 1e-9, fd_rough, (), 1e-4, 1e-6)
     assert r["passed"] and r["rough"] and r["verdict"].startswith("rough loss")
-    r = direction_row(0, 1.0, 1.0 + 1e-3, fd_flat, 1e-4, 1e-6)
+    r = direction_row(0, 1.0, 1.0 + 1e-3, fd_flat, (), 1e-4, 1e-6)
     assert not r["passed"] and r["verdict"].startswith("wrong gradient")
-    assert not direction_row(0, 1.1, 1.1, fd_flat, 1e-4, 1e-6)["passed"]
+    assert not direction_row(0, 1.1, 1.1, fd_flat, (), 1e-4, 1e-6)["passed"]
     # seed 9137's direction 5: differences spread 1.1e-3, reverse 2.9e-4 from their median: passes
     r = direction_row(5, -4.49472663e-01, -4.49472622e-01,
-                      {1e-4: -4.49367618e-01, 1e-5: -4.49343008e-01, 1e-6: -4.48890841e-01}, 1e-4, 1e-6)
+                      {1e-4: -4.49367618e-01, 1e-5: -4.49343008e-01, 1e-6: -4.48890841e-01}, (), 1e-4, 1e-6)
     assert r["passed"] and r["rough"] and r["fd_distance"] < r["fd_spread"]
+    # the same direction measured on later code: the central differences agree with each other to
+    # 4.8e-5 and lie 2.6e-4 from the gradient, while the one-sided ones at h = 1e-6 bracket it
+    # (the loss is rough at that scale): rough, not farther than the spread
+    fd_later = {1e-4: -4.49365766e-01, 1e-5: -4.49357178e-01, 1e-6: -4.49344071e-01}
+    r = direction_row(5, -4.49472655e-01, -4.49472644e-01, fd_later, (-4.49643889e-01, -4.49044254e-01), 1e-4, 1e-6)
+    assert r["passed"] and r["rough"] and r["one_sided"] == [-4.49643889e-01, -4.49044254e-01]
+    assert not direction_row(5, -4.49472655e-01, -4.49472644e-01, fd_later, (), 1e-4, 1e-6)["passed"]
+    # one-sided differences that agree with the central ones leave a smooth direction exact
+    assert direction_row(0, 1.0, 1.0, fd_flat, (1.0 + 2e-7, 1.0 - 2e-7), 1e-4, 1e-6)["verdict"] == "exact"
 
 
 def test_gradcheck_records_forward_mode(tmp_path):

@@ -11,7 +11,10 @@ paper's (seed ``--seed``); directions are random unit vectors in the tuner's par
 (log-gains, and the logit of alpha1). For each direction d: the reverse-mode directional
 derivative grad(L) . d, the forward-mode one (``jax.jvp``, an independent differentiation of the
 same program), and (L(theta + h d) - L(theta - h d)) / 2h for each ``--h``, with their spread
-across h.
+across h; the two one-sided differences at the smallest h count in that spread too (on a rough
+loss the central ones can agree with each other by chance, away from the slope that the
+one-sided ones bracket; on a smooth loss the one-sided ones differ from the central one by
+h |L''| / 2, negligible at the smallest h).
 
 Verdict per direction: the gradient is **wrong** if reverse and forward mode differ by more than
 ``--forward-tol`` (relative, default 1e-6: both are exact up to round-off); it agrees with the
@@ -20,8 +23,8 @@ differences if its distance to their median (relative) is at most their own spre
 themselves spread by more than ``--tol`` across h has a **rough loss** at that scale (the
 surrogate's closed loop amplifies the step), which says nothing against the gradient.
 
-Writes DIR/gradcheck.json (per direction: reverse, forward, the differences at each h, their
-spread, the relative errors and the verdict; the settings) and DIR/gradcheck.png. With
+Writes DIR/gradcheck.json (per direction: reverse, forward, the differences at each h, the
+one-sided ones, their spread, the relative errors and the verdict; the settings) and DIR/gradcheck.png. With
 ``--growth``, also the gradient norm at a list of horizons (is the surrogate's sensitivity growing
 exponentially?).
 Exits with status 1 if some direction fails (wrong gradient, or farther from the differences than
@@ -162,9 +165,10 @@ def main(argv=None):
     print(f"loss {float(value):.6g}, |grad| {np.linalg.norm(grad):.4g} ({t_grad:.0f} s, horizon {args.horizon} s, "
           f"{args.samples} samples)", flush=True)
     fwd = jax.jit(lambda th, d: jax.jvp(lambda t: loss(t, cfg), (th,), (d,))[1])
+    L0 = float(f(theta))             # the differences' own program (not the gradient's), for one-sided ones
     rows = [direction_row(i, float(grad @ d), float(fwd(theta, jnp.asarray(d))),
-                          {h: (float(f(theta + jnp.asarray(d * h))) - float(f(theta - jnp.asarray(d * h)))) / (2 * h)
-                           for h in args.hs}, args.tol, args.forward_tol) for i, d in enumerate(dirs)]
+                          *differences(lambda x: float(f(jnp.asarray(x))), np.asarray(theta), d, args.hs, L0),
+                          args.tol, args.forward_tol) for i, d in enumerate(dirs)]
     for r in rows:
         print(f"direction {r['direction']}: reverse {r['reverse']:+.8e} forward {r['forward']:+.8e} "
               f"(rel {r['forward_rel_error']:.1e}); " + "  ".join(f"fd(h={h}) {v:+.8e}" for h, v in r["fd"].items())
@@ -197,14 +201,26 @@ def result(args, par, value, grad, t_grad, theta, rows, norms):
                 passed=all(r["passed"] for r in rows) and bool(np.all(np.isfinite(grad))), growth=norms)
 
 
-def direction_row(i, rev, fwd, fds, tol, forward_tol):
+def differences(loss, theta, d, hs, L0):
+    """The central differences (L(theta + h d) - L(theta - h d)) / 2h for each h in ``hs``, and the
+    two one-sided ones at the smallest h, (L(theta + h d) - L0) / h and (L0 - L(theta - h d)) / h
+    (their truncation, h |L''| / 2, is negligible there; on a rough loss they bracket the slope
+    where the central ones can agree with each other by chance): ({h: central}, (forward, backward))."""
+    vals = {h: (loss(theta + d * h), loss(theta - d * h)) for h in hs}
+    h0 = min(hs)
+    lp, lm = vals[h0]
+    return {h: (p - m) / (2 * h) for h, (p, m) in vals.items()}, ((lp - L0) / h0, (L0 - lm) / h0)
+
+
+def direction_row(i, rev, fwd, fds, one_sided, tol, forward_tol):
     """One direction's record and verdict (module docstring): reverse ``rev``, forward ``fwd``,
-    central differences ``fds`` {h: value}."""
+    central differences ``fds`` {h: value}, the one-sided differences ``one_sided`` at the
+    smallest h (``differences``; an empty tuple: none). The spread is that of all of them."""
     vals = list(fds.values())
     med = statistics.median(vals)
     scale = max(abs(med), 1e-300)
     rel = {h: abs(rev - v) / max(abs(v), 1e-300) for h, v in fds.items()}
-    spread = (max(vals) - min(vals)) / scale
+    spread = (max(vals + list(one_sided)) - min(vals + list(one_sided))) / scale
     fwd_rel = abs(rev - fwd) / max(abs(fwd), 1e-300)
     dist = abs(rev - med) / scale          # reverse against the differences' median
     within = dist <= max(tol, spread)
@@ -219,6 +235,7 @@ def direction_row(i, rev, fwd, fds, tol, forward_tol):
         forward=fwd,
         forward_rel_error=fwd_rel,
         fd={f"{h:g}": v for h, v in fds.items()},
+        one_sided=list(one_sided),
         rel_error={f"{h:g}": v for h, v in rel.items()},
         best_rel_error=min(rel.values()),
         fd_spread=spread,
