@@ -130,9 +130,11 @@ def sample_costs(tuner: Tuner, base, theta, batch, mode: Optional[str] = None):
 
 GROUP_RESIDUAL_BYTES = 256 * 100 * 8
 """A gradient's group of samples times its remat block's steps times the item size, at most: the
-block's stored residuals (~420 values per sample-step) then stay under ~90 MB. At 512 flights per
-device x blocks of 100 steps in float64 (~170 MB in one vmap) the gradient of sampled batches ran
-19-24 % faster in groups of 256 or 128 (docs/performance.md, "The gradient in groups")."""
+block's stored residuals (~290 values per sample-step, ~420 before the rotation's hand-written
+derivative) then stay under ~60 MB. At 512 flights per device x blocks of 100 steps in float64
+(~170 MB in one vmap, then) the gradient of sampled batches ran 19-24 % faster in groups of 256
+or 128 (docs/performance.md, "The gradient in groups"); re-checked with the rule, 256 still
+holds ("The rotation's derivative")."""
 
 
 def gradient_group(n: int, block_steps: int, itemsize: int) -> int:
