@@ -130,32 +130,46 @@ def loops(txt: str, per_step_samples: int) -> list:
     return sorted(out, key=lambda c: -c["kernels_per_step"])
 
 
-def gradient_hlo(float64=False, batch=64, steps=200):
-    """The optimised HLO of the tuner's per-sample gradient (``tuning.core.sample_costs(...,
-    "reverse")``) on one device, the benchmark's case, ``steps`` steps in blocks of 100."""
+def _case(float64, batch):
+    """(the paper's gains, ``batch`` copies of Case 2) in the requested precision."""
     jax.config.update("jax_enable_x64", bool(float64))
 
     dtype = jnp.float64 if float64 else jnp.float32
+    sc = ftcjax.Scenario.case2(dtype)
+    return (ftcjax.Gains.paper(dtype),
+            jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), sc))
+
+
+def gradient_program(float64=False, batch=64, steps=200):
+    """(compiled program, its arguments): the tuner's per-sample gradient
+    (``tuning.core.sample_costs(..., "reverse")``) on one device, the benchmark's case, ``steps``
+    steps in blocks of 100."""
+    g, scs = _case(float64, batch)
     tuner = TuneSettings(dt=1e-3, duration=steps * 1e-3, log_every=min(steps, 100), float32=not float64,
                          samples=batch).tuner()
-    sc = ftcjax.Scenario.case2(dtype)
-    scs = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), sc)
-    g = ftcjax.Gains.paper(dtype)
     theta = core.parametrization(tuner, g).to_theta(g)
     f = jax.jit(lambda th, b: core.sample_costs(tuner, g, th, b, "reverse")[1])
-    return f.lower(theta, scs).compile().as_text(), batch
+    return f.lower(theta, scs).compile(), (theta, scs)
+
+
+def forward_program(float64=False, batch=64, steps=100, micro_batch=64, engine="fused"):
+    """(compiled program, its arguments): the forward rollout of ``batch`` samples of the
+    benchmark's case as ``rollout_batch`` runs it on one device in groups of ``micro_batch``."""
+    g, scs = _case(float64, batch)
+    cfg = ftcjax.SimConfig(dt=1e-3, duration=steps * 1e-3, log_every=min(steps, 100))
+    lowered = batching.lower_rollout_batch(cfg, g, scs, micro_batch, engine=engine)
+    return lowered.compile(), (g, scs)
+
+
+def gradient_hlo(float64=False, batch=64, steps=200):
+    """The optimised HLO of ``gradient_program`` and the batch."""
+    return gradient_program(float64, batch, steps)[0].as_text(), batch
 
 
 def forward_hlo(float64=False, micro_batch=64, engine="fused"):
-    jax.config.update("jax_enable_x64", bool(float64))
-
-    dtype = jnp.float64 if float64 else jnp.float32
+    """The optimised HLO of one group's forward rollout (100 steps) and the group's size."""
     B = max(micro_batch, 1)
-    sc = ftcjax.Scenario.case2(dtype)
-    scs = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (B,) + x.shape), sc)
-    cfg = ftcjax.SimConfig(dt=1e-3, duration=0.1, log_every=100)
-    lowered = batching.lower_rollout_batch(cfg, ftcjax.Gains.paper(dtype), scs, micro_batch, engine=engine)
-    return lowered.compile().as_text(), B
+    return forward_program(float64, B, 100, micro_batch, engine)[0].as_text(), B
 
 
 def main(argv=None):

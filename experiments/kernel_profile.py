@@ -31,13 +31,9 @@ import sys
 import tempfile
 
 import jax
-import jax.numpy as jnp
 
-import ftcjax
-from ftcjax import batching
+from experiments.fusion_census import _computations, _instr, forward_program, gradient_program
 from ftcjax.cli import add_precision_arg, write_json
-from tuning import core
-from tuning.settings import TuneSettings
 
 _CONTAINERS = {"while", "call", "conditional"}      # their events hold other kernels' time
 
@@ -45,20 +41,17 @@ _CONTAINERS = {"while", "call", "conditional"}      # their events hold other ke
 def hlo_index(txt: str) -> dict:
     """Per instruction of optimised HLO text: its computation, opcode and ``op_name``; and per
     while-loop body, the while instruction and that instruction's ``op_name``."""
-    instr, whiles, comp = {}, {}, None
-    for line in txt.splitlines():
-        m = re.match(r"^(?:ENTRY )?%?([\w.\-]+) .*\{$", line)
-        if m and not line.startswith(" "):
-            comp = m.group(1)
-            continue
-        m = re.match(r"^\s+(?:ROOT )?%([\w.\-]+) = .+? ([a-z][\w\-]*)\(", line)
-        if m is None:
-            continue
-        op = re.search(r'op_name="([^"]*)"', line)
-        instr[m.group(1)] = (comp, m.group(2), op.group(1) if op else "")
-        if m.group(2) == "while":
-            body = re.search(r"body=%?([\w.\-]+)", line).group(1)
-            whiles[body] = (m.group(1), op.group(1) if op else "")
+    instr, whiles = {}, {}
+    for comp, lines in _computations(txt).items():
+        for line in lines:
+            p = _instr(line)
+            if p is None:
+                continue
+            name, _, opcode, rest = p
+            op = re.search(r'op_name="([^"]*)"', rest)
+            instr[name] = (comp, opcode, op.group(1) if op else "")
+            if opcode == "while":
+                whiles[re.search(r"body=%?([\w.\-]+)", rest).group(1)] = (name, instr[name][2])
     return {"instructions": instr, "while_bodies": whiles}
 
 
@@ -118,40 +111,16 @@ def traced_events(run) -> list:
     return trace["traceEvents"] if isinstance(trace, dict) else trace
 
 
-def _case(float64, batch):
-    jax.config.update("jax_enable_x64", bool(float64))
-    dtype = jnp.float64 if float64 else jnp.float32
-    sc = ftcjax.Scenario.case2(dtype)
-    return (ftcjax.Gains.paper(dtype),
-            jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), sc))
-
-
-def gradient_program(float64, batch, steps):
-    """(compiled program, its arguments): the tuner's per-sample gradient on one device."""
-    g, scs = _case(float64, batch)
-    tuner = TuneSettings(dt=1e-3, duration=steps * 1e-3, log_every=min(steps, 100),
-                         float32=not float64, samples=batch).tuner()
-    theta = core.parametrization(tuner, g).to_theta(g)
-    f = jax.jit(lambda th, b: core.sample_costs(tuner, g, th, b, "reverse")[1])
-    return f.lower(theta, scs).compile(), (theta, scs)
-
-
-def forward_program(float64, batch, steps):
-    """(compiled program, its arguments): the fused engine's batched rollout on one device."""
-    g, scs = _case(float64, batch)
-    cfg = ftcjax.SimConfig(dt=1e-3, duration=steps * 1e-3, log_every=min(steps, 100))
-    mb = 256 if batch % 256 == 0 else 0
-    compiled = batching.lower_rollout_batch(cfg, g, scs, mb).compile()
-    return compiled, (g, scs)
-
-
 def profile(what="gradient", float64=True, batch=256, steps=500, top=25) -> dict:
     """Time one run of the program kernel by kernel (module docstring)."""
     if what not in ("gradient", "forward"):
         raise ValueError(f"what must be 'gradient' or 'forward', got {what!r}")
     if batch < 1 or steps < 100 or steps % 100:
         raise ValueError(f"batch must be >= 1 and steps a multiple of 100, got {batch} and {steps}")
-    compiled, args = (gradient_program if what == "gradient" else forward_program)(float64, batch, steps)
+    if what == "gradient":
+        compiled, args = gradient_program(float64, batch, steps)
+    else:                                       # groups of 256 where they divide the batch
+        compiled, args = forward_program(float64, batch, steps, 256 if batch % 256 == 0 else 0)
     jax.block_until_ready(compiled(*args))                       # warm: allocation, first touch
     out = kernel_times(traced_events(lambda: jax.block_until_ready(compiled(*args))),
                        hlo_index(compiled.as_text()), top)
