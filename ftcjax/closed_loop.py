@@ -47,13 +47,20 @@ def stage_winds(t, dist, dt, method: str = "rk4"):
     return tuple(steady_gust_wind(tt, dist) + turb for tt in get_integrator(method).stage_times(t, dt))
 
 
-def exogenous(cfg: SimConfig, sc: Scenario, k):
+def exogenous(cfg: SimConfig, sc: Scenario, k, after=None):
     """What step k needs from outside the loop: (t = k dt, the reference sample at t, the winds
     at the step's stage times). Independent of the state, so the rollout computes it one step
     ahead and carries it: XLA's CPU fusion otherwise copies each sine of the gust and the
-    reference into every fusion that reads it (docs/performance.md, "Why the engine is shaped so")."""
+    reference into every fusion that reads it (docs/performance.md, "Why the engine is shaped so").
+
+    after: a boolean the previous step computed last (its divergence flag), or None. t is then
+    ``t + 0 * after``, the same value, computed after it: every read of the carried inputs of step
+    k - 1 then precedes the computation of step k's, and XLA writes them into the loop state in
+    place instead of copying both (docs/performance.md, "The carried inputs written in place")."""
     dtype = sc.x0.vel_w.dtype
     t = jnp.asarray(k, dtype) * jnp.asarray(cfg.dt, dtype)
+    if after is not None:                   # t >= 0, so t + 0 is t bit for bit
+        t = t + jnp.asarray(after, dtype) * jnp.asarray(0, dtype)
     return t, ref_eval(sc.ref, t), stage_winds(t, sc.dist, jnp.asarray(cfg.dt, dtype), cfg.integrator)
 
 
@@ -155,7 +162,7 @@ def rollout_impl(cfg: SimConfig, gains, sc: Scenario) -> Log:
     def step(carry_exo, k):
         carry, exo = carry_exo
         carry, rec = closed_loop_step(cfg, gains, sc, carry, k, exo)
-        return (carry, exogenous(cfg, sc, k + 1)), rec
+        return (carry, exogenous(cfg, sc, k + 1, after=carry.diverged)), rec
 
     if not cfg.remat and L > 1:
         # Forward runs: n_blocks + 1 blocks, each the recorded first step peeled off a loop over

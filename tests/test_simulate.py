@@ -6,7 +6,9 @@ import numpy as np
 import pytest
 
 import ftcjax
+from experiments.fusion_census import census
 from ftcjax import simulate
+from ftcjax.closed_loop import exogenous
 
 CFG = ftcjax.SimConfig(dt=1e-3, duration=1.0, log_every=50)
 
@@ -275,3 +277,29 @@ def test_all_finite_is_exact(dtype):
             t = dict(tree)
             t[leaf] = tree[leaf].at[idx].set(bad)
             assert not bool(f(t)), (leaf, bad)
+
+
+def test_carried_inputs_are_written_in_place_and_unchanged():
+    # A loop shaped like the rollout's: the state reads the carried exogenous inputs of step k,
+    # then step k + 1's are computed and carried. Computed independently of the step, XLA's copy
+    # insertion cannot order every read of the old inputs before the write of the new ones and
+    # copies them (the census counts `copy` kernels); tied to the step's last value (`after`),
+    # they are written in place. t + 0 is t, so the two loops compute bitwise the same states.
+    cfg = ftcjax.SimConfig(dt=1e-3, duration=0.1)
+    scs = _batch(4)
+
+    def run(ordered):
+        def one(s):
+            def body(k, c):
+                x, (t, ref, winds) = c
+                x = x + cfg.dt * (ref.pos - x + sum(winds))
+                flag = ~jnp.all(jnp.isfinite(x))
+                return x, exogenous(cfg, s, k + 1, after=flag if ordered else None)
+            return jax.lax.fori_loop(0, 100, body, (s.x0.pos_w, exogenous(cfg, s, 0)))[0]
+        compiled = jax.jit(jax.vmap(one)).lower(scs).compile()
+        return census(compiled.as_text(), 4)["by_kind"].get("copy", 0), compiled(scs)
+
+    (copies_free, x_free), (copies_tied, x_tied) = run(False), run(True)
+    assert copies_free > 0           # the mechanism this guards against is still XLA's behaviour
+    assert copies_tied == 0
+    np.testing.assert_array_equal(x_tied, x_free)
