@@ -200,6 +200,31 @@ def test_data_movement_control_flow_and_whole_values_match_vmap_exactly():
     _close(got, ref, 1e-15)
 
 
+def test_random_draws_are_jaxs_bits_with_the_hash_written_out():
+    # jax.random on threefry keys: the fused engine evaluates fold_in and the bits with the hash
+    # written out (ftcjax.soa._threefry). uint32 arithmetic is exact, so every draw must equal
+    # jax.vmap's bit for bit: per-sample keys, a shared key folded with per-sample counters, bits,
+    # uniforms and normals; and the compiled program must hold no loop (JAX's CPU lowering of the
+    # hash is one). Another key implementation (rbg) is left to the generic rule, also exact.
+    keys = jax.random.split(jax.random.PRNGKey(3), 9)
+    ks = jnp.arange(9, dtype=jnp.int32) * 1000 + 5
+
+    def draws(key, k):
+        sub = jax.random.fold_in(key, k)
+        shared = jax.random.fold_in(jax.random.PRNGKey(7), k)
+        return (jax.random.normal(sub, (4, 3)), jax.random.uniform(shared, (5,), jnp.float32),
+                jax.random.bits(sub, (3,)), jax.random.normal(jax.random.fold_in(sub, 2), (2,)))
+
+    ref = jax.jit(jax.vmap(draws))(keys, ks)
+    fused = jax.jit(soa_vmap(draws))
+    for a, b in zip(jax.tree_util.tree_leaves(fused(keys, ks)), jax.tree_util.tree_leaves(ref), strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert " while(" not in fused.lower(keys, ks).compile().as_text()
+    rbg = jax.vmap(lambda s: jax.random.key_data(jax.random.key(s, impl="rbg")))(ks)
+    other = lambda kd: jax.random.normal(jax.random.wrap_key_data(kd, impl="rbg"), (3,))  # noqa: E731
+    np.testing.assert_array_equal(jax.jit(soa_vmap(other))(rbg), jax.jit(jax.vmap(other))(rbg))
+
+
 def test_bad_arguments_are_refused_before_tracing():
     f = soa_vmap(lambda x: x, in_axes=(1,))
     with pytest.raises(ValueError, match="in_axes entries must be 0 or None"):

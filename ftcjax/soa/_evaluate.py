@@ -21,6 +21,7 @@ from ._primitives import (
     _np_movement,
     _reduce,
 )
+from ._threefry import random_rule
 from ._values import _const_value, _Dense, _lit, _whole
 
 
@@ -63,6 +64,10 @@ def _apply(ctx, eqn, ins):
         return _scan(ctx, eqn, ins)
     if name == "cond":
         return _cond(ctx, eqn, ins)
+    if name in ("random_bits", "random_fold_in"):
+        r = random_rule(ctx, eqn, [ctx.split(a, v.aval) for a, v in zip(ins, eqn.invars, strict=True)])
+        if r is not None:
+            return r
     if any(isinstance(a, _Dense) and _whole(v.aval) for a, v in zip(ins, eqn.invars, strict=True)) or \
             any(_whole(v.aval) for v in eqn.outvars):
         return _fallback(ctx, eqn, ins)
