@@ -17,6 +17,7 @@ import ftcjax
 import tuning
 from examples.pd_controller import PDGains
 from ftcjax.controllers.open_loop import open_loop_init
+from ftcjax.soa import soa_vmap
 from tests.test_tuning import _nan_grad_step, _OneGain
 from tuning import gradcheck
 from tuning.gradcheck import direction_row
@@ -97,6 +98,31 @@ def test_the_gradient_in_groups_is_the_gradient_of_one_vmap(monkeypatch):
     np.testing.assert_array_equal(sc1.crashed, sc0.crashed)
     np.testing.assert_allclose(sc1.J, sc0.J, rtol=1e-12)
     np.testing.assert_allclose(G1, G0, rtol=1e-12, atol=1e-12 * float(jnp.max(jnp.abs(G0))))
+    assert np.all(np.asarray(G1[1]) == 0) and np.linalg.norm(G1[0]) > 0
+
+
+def test_a_large_group_takes_the_gradient_by_the_fused_engine(monkeypatch):
+    """``gradient_engine``: groups from FUSED_GRADIENT_MIN_GROUP rows are vectorised by the fused
+    engine, smaller ones by vmap. With the threshold lowered to 2 rows the PD batch's costs and
+    gradients come from the fused program and equal the vmapped ones: J to 1e-12 relative and G to
+    1e-12 of its largest entry (the two programs round differently in the last bits; a 0.25 s hover
+    with no sliding-mode term to amplify them); the crashed flight's gradient stays exactly 0."""
+    assert tuning.costs.gradient_engine(tuning.costs.FUSED_GRADIENT_MIN_GROUP) is soa_vmap
+    assert tuning.costs.gradient_engine(tuning.costs.FUSED_GRADIENT_MIN_GROUP - 1) is jax.vmap
+    tuner = tuning.Tuner(controller="pd_example", sim=PD_SIM, constraint=None)
+    g = PDGains.default(jnp.float64)
+    batch = _pd_batch()
+    theta = tuning.parametrization(tuner, g).to_theta(g)
+    sc0, G0 = _reverse_costs(tuner, g, theta, batch)
+    calls = []
+    real = tuning.costs.soa_vmap
+    monkeypatch.setattr(tuning.costs, "FUSED_GRADIENT_MIN_GROUP", 2)
+    monkeypatch.setattr(tuning.costs, "soa_vmap", lambda *a, **k: calls.append(1) or real(*a, **k))
+    sc1, G1 = jax.jit(lambda th, b: tuning.sample_costs(tuner, g, th, b, "reverse"))(theta, batch)
+    assert calls                                       # the fused engine built this program
+    np.testing.assert_array_equal(sc1.crashed, sc0.crashed)
+    np.testing.assert_allclose(sc1.J, sc0.J, rtol=1e-12)
+    np.testing.assert_allclose(G1, G0, rtol=0, atol=1e-12 * float(jnp.max(jnp.abs(G0))))
     assert np.all(np.asarray(G1[1]) == 0) and np.linalg.norm(G1[0]) > 0
 
 

@@ -109,9 +109,9 @@ def sample_costs(tuner: Tuner, base, theta, batch, mode: Optional[str] = None):
     else:
         def fn(th, sc):
             return one(th, sc)[1], jax.jacfwd(lambda t: one(t, sc)[0])(th)
-    # Costs alone (the descent check, validation): the fused engine (ftcjax.soa). Gradients: vmap,
-    # which with XLA's multi-output fusion ran as fast and compiled faster (docs/performance.md),
-    # reverse mode in groups whose residuals stay small (``gradient_group``).
+    # Costs alone (the descent check, validation): the fused engine (ftcjax.soa). Reverse mode in
+    # groups whose residuals stay small (``gradient_group``), each group by the fused engine from
+    # FUSED_GRADIENT_MIN_GROUP rows, by vmap below (docs/performance.md); forward mode by vmap.
     if mode is None:
         local = soa_vmap(fn, in_axes=(None, 0))
     elif mode != "reverse":
@@ -119,7 +119,7 @@ def sample_costs(tuner: Tuner, base, theta, batch, mode: Optional[str] = None):
     else:
         steps = cfg.log_every if cfg.remat else cfg.n_steps
         size = jnp.dtype(batch.x0.vel_w.dtype).itemsize
-        local = functools.partial(_grouped, jax.vmap(fn, in_axes=(None, 0)), steps, size)
+        local = functools.partial(_grouped, fn, steps, size)
     n_dev = jax.device_count()
     if n_dev > 1 and ftcjax.batch_size(batch) % n_dev == 0:
         spec = PartitionSpec("samples")
@@ -148,11 +148,26 @@ def gradient_group(n: int, block_steps: int, itemsize: int) -> int:
     return next((g for g in range(g_max, g_max // 2, -1) if n % g == 0), n)
 
 
-def _grouped(vf, block_steps, itemsize, theta, batch):
-    """``vf(theta, batch)`` (a vmapped per-sample function), in ``gradient_group``'s groups one
-    after another (``ftcjax.batching.in_groups``)."""
+FUSED_GRADIENT_MIN_GROUP = 64
+"""The smallest group whose reverse-mode gradient runs by the fused engine (``soa_vmap``) rather
+than ``jax.vmap``. The tuner's gradient (float64, blocks of 100 steps, one device, both programs in
+one process, alternated): the fused one took 1.05x the vmapped one's time at 32 rows, 0.93x at 64,
+0.86x at 128 and 0.76x at 256, with the same compile time (docs/performance.md, "The tuner's
+gradient by the fused engine")."""
+
+
+def gradient_engine(group: int):
+    """The vectorisation of a reverse-mode gradient group of ``group`` rows: ``soa_vmap`` from
+    ``FUSED_GRADIENT_MIN_GROUP`` rows, ``jax.vmap`` below."""
+    return soa_vmap if group >= FUSED_GRADIENT_MIN_GROUP else jax.vmap
+
+
+def _grouped(fn, block_steps, itemsize, theta, batch):
+    """``fn`` (one sample's costs and gradient) over ``batch``, vectorised by ``gradient_engine``
+    in ``gradient_group``'s groups one after another (``ftcjax.batching.in_groups``)."""
     n = ftcjax.batch_size(batch)
     g = gradient_group(n, block_steps, itemsize)
+    vf = gradient_engine(g)(fn, in_axes=(None, 0))
     if g == n:
         return vf(theta, batch)
     return in_groups(lambda b: vf(theta, b), g, batch)
