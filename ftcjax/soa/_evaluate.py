@@ -182,7 +182,10 @@ def _scan(ctx, eqn, ins):
             ys.append(jnp.asarray(x, a.dtype))
         return new, ys
 
-    flat, ys = lax.scan(step, flat0, xs_arrays, length=p["length"], reverse=p["reverse"], unroll=p["unroll"])
+    # the loop keeps the scan's place in the program's name stack (a remat's recomputation, a
+    # transpose), which profiles read off the compiled loop's op_name (experiments.kernel_profile)
+    with jax.named_scope(str(eqn.source_info.name_stack) or "scan"):
+        flat, ys = lax.scan(step, flat0, xs_arrays, length=p["length"], reverse=p["reverse"], unroll=p["unroll"])
     outs, i = [], 0
     for a, w in zip(carry_avals, carry_whole, strict=True):
         v, n = ctx.unflatten(flat[i:], a, w)
