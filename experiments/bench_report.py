@@ -62,7 +62,9 @@ def _kernel_rows(res, d, census):
         if "vmap" in res["fusion_census"]
         else None,
         (
-            "kernels per step, the gradient's loops (forward, recomputation, reverse)",
+            "kernels per step, the gradient's loops ("
+            + (", ".join(x["role"] for x in res["fusion_census"]["gradient_loops"])
+               if all("role" in x for x in res["fusion_census"]["gradient_loops"]) else "largest first") + ")",
             " + ".join(str(x["kernels_per_step"]) for x in res["fusion_census"]["gradient_loops"])
             + f" = {d['gradient_kernels_over_forward']:.1f}x the forward loop's",
             "<= 4x",

@@ -123,10 +123,26 @@ def census(txt: str, per_step_samples: int, body: str | None = None) -> dict:
             "bytes_materialised_per_sample_step": bytes_out, "by_kind": kinds}
 
 
+def loop_role(op_name: str) -> str:
+    """What a while loop of a differentiated rollout does, from its ``op_name``."""
+    if "rematted_computation" in op_name:
+        return "recomputation"
+    if "transpose(" in op_name:
+        return "reverse"
+    return "forward"
+
+
 def loops(txt: str, per_step_samples: int) -> list:
     """The census of every innermost while loop of ``txt`` (one that runs no loop inside), largest
-    first: for a gradient, the forward pass, the block's recomputation and the reverse pass."""
-    out = [census(txt, per_step_samples, body) for body in _innermost(txt)]
+    first, each with its ``role`` (``loop_role`` of the while's op_name: for a gradient, the forward
+    pass, the block's recomputation or the reverse pass)."""
+    names = {}
+    for line in re.findall(r"while\(.*", txt):
+        body, op = re.search(r"body=%?([\w.\-]+)", line), re.search(r'op_name="([^"]*)"', line)
+        if body:
+            names[body.group(1)] = op.group(1) if op else ""
+    out = [census(txt, per_step_samples, body) | {"role": loop_role(names.get(body, ""))}
+           for body in _innermost(txt)]
     return sorted(out, key=lambda c: -c["kernels_per_step"])
 
 

@@ -32,7 +32,7 @@ import tempfile
 
 import jax
 
-from experiments.fusion_census import _computations, _instr, forward_program, gradient_program
+from experiments.fusion_census import _computations, _instr, forward_program, gradient_program, loop_role
 from ftcjax.cli import add_precision_arg, write_json
 
 _CONTAINERS = {"while", "call", "conditional"}      # their events hold other kernels' time
@@ -53,15 +53,6 @@ def hlo_index(txt: str) -> dict:
             if opcode == "while":
                 whiles[re.search(r"body=%?([\w.\-]+)", rest).group(1)] = (name, instr[name][2])
     return {"instructions": instr, "while_bodies": whiles}
-
-
-def loop_role(op_name: str) -> str:
-    """What a while loop of a differentiated rollout does, from its ``op_name``."""
-    if "rematted_computation" in op_name:
-        return "recomputation"
-    if "transpose(" in op_name:
-        return "reverse"
-    return "forward"
 
 
 def kernel_times(events: list, index: dict, top: int = 25) -> dict:

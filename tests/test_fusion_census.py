@@ -3,7 +3,7 @@
 import jax
 import jax.numpy as jnp
 
-from experiments.fusion_census import census
+from experiments.fusion_census import census, loops
 
 
 def _hlo(body, x):
@@ -25,3 +25,14 @@ def test_a_reduction_adds_a_kernel():
     plain = census(_hlo(lambda v: jnp.sin(v) * 2.0 + 1.0, jnp.ones(64)), 64)
     red = census(_hlo(lambda v: jnp.sin(v) / jnp.sum(jnp.sin(v)), jnp.ones(64)), 64)
     assert red["kernels_per_step"] > plain["kernels_per_step"], (plain, red)
+
+
+def test_the_loops_of_a_gradient_are_labelled_by_role():
+    # jax.grad of a scan: XLA keeps the forward loop and the transposed (reverse) loop; the
+    # census labels each from its while's op_name (the transpose marks the reverse pass).
+    def f(x):
+        return jnp.sum(jax.lax.scan(lambda c, _: (jnp.sin(c) * 1.1, None), x, None, length=10)[0])
+
+    txt = jax.jit(jax.grad(f)).lower(jnp.ones(64)).compile().as_text()
+    roles = sorted(c["role"] for c in loops(txt, 64))
+    assert roles == ["forward", "reverse"], roles
