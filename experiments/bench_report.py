@@ -47,6 +47,8 @@ def _fmt(v, spec):
 def _kernel_rows(res, d, census):
     """The table's rows of the fusion census: kernels and bytes per step, fused against vmap,
     the gradient's loops."""
+    grad = res["fusion_census"].get("gradient_loops", [])
+    roles = ", ".join(x["role"] for x in grad) if all("role" in x for x in grad) else "largest first"
     return [
         (
             "kernels per step / bytes materialised per sample-step (forward loop)",
@@ -62,10 +64,8 @@ def _kernel_rows(res, d, census):
         if "vmap" in res["fusion_census"]
         else None,
         (
-            "kernels per step, the gradient's loops ("
-            + (", ".join(x["role"] for x in res["fusion_census"]["gradient_loops"])
-               if all("role" in x for x in res["fusion_census"]["gradient_loops"]) else "largest first") + ")",
-            " + ".join(str(x["kernels_per_step"]) for x in res["fusion_census"]["gradient_loops"])
+            f"kernels per step, the gradient's loops ({roles})",
+            " + ".join(str(x["kernels_per_step"]) for x in grad)
             + f" = {d['gradient_kernels_over_forward']:.1f}x the forward loop's",
             "<= 4x",
         )

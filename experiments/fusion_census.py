@@ -132,16 +132,24 @@ def loop_role(op_name: str) -> str:
     return "forward"
 
 
+def while_ops(txt: str) -> dict:
+    """Per while-loop body of optimised HLO text ``txt``: (the while instruction, its ``op_name``)."""
+    out = {}
+    for lines in _computations(txt).values():
+        for line in lines:
+            p = _instr(line)
+            if p is not None and p[2] == "while":
+                op = re.search(r'op_name="([^"]*)"', p[3])
+                out[re.search(r"body=%?([\w.\-]+)", p[3]).group(1)] = (p[0], op.group(1) if op else "")
+    return out
+
+
 def loops(txt: str, per_step_samples: int) -> list:
     """The census of every innermost while loop of ``txt`` (one that runs no loop inside), largest
     first, each with its ``role`` (``loop_role`` of the while's op_name: for a gradient, the forward
     pass, the block's recomputation or the reverse pass)."""
-    names = {}
-    for line in re.findall(r"while\(.*", txt):
-        body, op = re.search(r"body=%?([\w.\-]+)", line), re.search(r'op_name="([^"]*)"', line)
-        if body:
-            names[body.group(1)] = op.group(1) if op else ""
-    out = [census(txt, per_step_samples, body) | {"role": loop_role(names.get(body, ""))}
+    whiles = while_ops(txt)
+    out = [census(txt, per_step_samples, body) | {"role": loop_role(whiles.get(body, ("", ""))[1])}
            for body in _innermost(txt)]
     return sorted(out, key=lambda c: -c["kernels_per_step"])
 

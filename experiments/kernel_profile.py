@@ -32,7 +32,7 @@ import tempfile
 
 import jax
 
-from experiments.fusion_census import _computations, _instr, forward_program, gradient_program, loop_role
+from experiments.fusion_census import _computations, _instr, forward_program, gradient_program, loop_role, while_ops
 from ftcjax.cli import add_precision_arg, write_json
 
 _CONTAINERS = {"while", "call", "conditional"}      # their events hold other kernels' time
@@ -41,7 +41,7 @@ _CONTAINERS = {"while", "call", "conditional"}      # their events hold other ke
 def hlo_index(txt: str) -> dict:
     """Per instruction of optimised HLO text: its computation, opcode and ``op_name``; and per
     while-loop body, the while instruction and that instruction's ``op_name``."""
-    instr, whiles = {}, {}
+    instr = {}
     for comp, lines in _computations(txt).items():
         for line in lines:
             p = _instr(line)
@@ -50,9 +50,7 @@ def hlo_index(txt: str) -> dict:
             name, _, opcode, rest = p
             op = re.search(r'op_name="([^"]*)"', rest)
             instr[name] = (comp, opcode, op.group(1) if op else "")
-            if opcode == "while":
-                whiles[re.search(r"body=%?([\w.\-]+)", rest).group(1)] = (name, instr[name][2])
-    return {"instructions": instr, "while_bodies": whiles}
+    return {"instructions": instr, "while_bodies": while_ops(txt)}
 
 
 def kernel_times(events: list, index: dict, top: int = 25) -> dict:
