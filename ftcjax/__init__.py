@@ -61,6 +61,7 @@ from .simulate import (
     rollout_batch,
     sample_mesh,
     shard_samples,
+    step_record,
 )
 from .types import Log, PlantState, SimConfig, pytree, static_field, tree_cast
 
@@ -100,6 +101,7 @@ __all__ = [
     "SimConfig",
     "batch_size",
     "closed_loop_step",
+    "step_record",
     "exponents",
     "get_controller",
     "hover_state",

@@ -34,7 +34,8 @@ from .tracing import fewer_collections
 from .types import Log, PlantState, SimConfig, pytree
 from .validation import canonical, controller_spec, resolved, validate_config, validate_gains
 
-__all__ = ["rollout", "rollout_impl", "closed_loop_step", "LoopCarry", "stage_winds", "exogenous", "all_finite"]
+__all__ = ["rollout", "rollout_impl", "closed_loop_step", "step_record", "LoopCarry", "stage_winds", "exogenous",
+           "all_finite"]
 
 
 def stage_winds(t, dist, dt, method: str = "rk4"):
@@ -99,17 +100,11 @@ class LoopCarry:
     invalid: Any = None
 
 
-def closed_loop_step(cfg: SimConfig, gains, sc: Scenario, carry: LoopCarry, k, exo=None):
-    """One closed-loop step at t = k dt for one sample.
-
-    exo: ``exogenous(cfg, sc, k)`` if the caller has it (computed here otherwise). Returns
-    (next ``LoopCarry``, the step's record: a one-row ``Log`` of the values at time t, before the
-    step, whose ``diverged`` and ``diverged_t`` are both the flag at t). The controller is given
-    ``ControllerInfo.from_scenario(sc)``, never the true plant.
-    """
+def _observe_and_command(cfg: SimConfig, gains, sc: Scenario, carry: LoopCarry, k, exo):
+    """The part of step k that reads the carry and no plant integration: the exogenous inputs,
+    the measurement, the controller's command and next state, and the step's record."""
     spec = controller_spec(cfg)
     x, cs, div = carry.plant, carry.ctrl, carry.diverged
-    dtype = x.vel_w.dtype
     t, ref, winds = exogenous(cfg, sc, k) if exo is None else exo
     if sc.sensors is None:
         x_meas, buf = x, None
@@ -117,6 +112,31 @@ def closed_loop_step(cfg: SimConfig, gains, sc: Scenario, carry: LoopCarry, k, e
         buf, x_meas = sensor_update(sc.sensors, carry.sensor, x, k)
     u_c, cs_next, diag = spec.step(cfg, gains, ControllerInfo.from_scenario(sc), cs, x_meas, ref, t)
     u = saturate(u_c, sc.plant.u_min, sc.plant.u_max)                  # Eq. (10)
+    inv = jnp.asarray(False) if carry.invalid is None else carry.invalid
+    finite_or_0 = lambda v: jnp.where(jnp.isfinite(v), v, jnp.zeros_like(v))  # noqa: E731  (the log stays finite)
+    rec = Log(t=t, state=x, ref_pos=finite_or_0(ref.pos), ref_vel=finite_or_0(ref.vel), u_cmd=finite_or_0(u_c),
+              u_sat=finite_or_0(u), ctrl=diag, diverged=div, diverged_t=div, invalid=inv)
+    return (t, ref, winds), x_meas, buf, u_c, u, cs_next, rec
+
+
+def step_record(cfg: SimConfig, gains, sc: Scenario, carry: LoopCarry, k, exo=None) -> Log:
+    """The record ``closed_loop_step`` returns for step k, without the step: what it holds (the
+    values at t, before the step) depends on the carry and the controller only, not on the plant's
+    integration, so a rollout computes it at a logged step's carry and runs the steps unrecorded."""
+    return _observe_and_command(cfg, gains, sc, carry, k, exo)[-1]
+
+
+def closed_loop_step(cfg: SimConfig, gains, sc: Scenario, carry: LoopCarry, k, exo=None):
+    """One closed-loop step at t = k dt for one sample.
+
+    exo: ``exogenous(cfg, sc, k)`` if the caller has it (computed here otherwise). Returns
+    (next ``LoopCarry``, the step's record: a one-row ``Log`` of the values at time t, before the
+    step, whose ``diverged`` and ``diverged_t`` are both the flag at t; ``step_record`` alone). The
+    controller is given ``ControllerInfo.from_scenario(sc)``, never the true plant.
+    """
+    x, cs, div = carry.plant, carry.ctrl, carry.diverged
+    dtype = x.vel_w.dtype
+    (t, ref, winds), x_meas, buf, u_c, u, cs_next, rec = _observe_and_command(cfg, gains, sc, carry, k, exo)
 
     def f(tt, xx, wind):
         return plant_derivative(tt, xx, u, sc.plant, sc.dist, cfg.com_model, cfg.motor_clip, wind, sc.faults)
@@ -133,11 +153,7 @@ def closed_loop_step(cfg: SimConfig, gains, sc: Scenario, carry: LoopCarry, k, e
     div_next = div | bad
     x_next = _tree_select(div_next, x, x_next)
     cs_next = _tree_select(div_next, cs, cs_next)
-    inv = jnp.asarray(False) if carry.invalid is None else carry.invalid
-    inv_next = inv | (bad_in & ~div)
-    finite_or_0 = lambda v: jnp.where(jnp.isfinite(v), v, jnp.zeros_like(v))  # noqa: E731  (the log stays finite)
-    rec = Log(t=t, state=x, ref_pos=finite_or_0(ref.pos), ref_vel=finite_or_0(ref.vel), u_cmd=finite_or_0(u_c),
-              u_sat=finite_or_0(u), ctrl=diag, diverged=div, diverged_t=div, invalid=inv)
+    inv_next = rec.invalid | (bad_in & ~div)
     if buf is not None:
         buf = _tree_select(div_next, carry.sensor, buf)
     return LoopCarry(plant=x_next, ctrl=cs_next, diverged=div_next, sensor=buf, invalid=inv_next), rec
@@ -164,15 +180,19 @@ def rollout_impl(cfg: SimConfig, gains, sc: Scenario) -> Log:
         carry, rec = closed_loop_step(cfg, gains, sc, carry, k, exo)
         return (carry, exogenous(cfg, sc, k + 1, after=carry.diverged)), rec
 
+    def steps(carry_exo, k0, n):                    # n unrecorded steps from step k0
+        return jax.lax.fori_loop(0, n, lambda i, c: step(c, k0 + i)[0], carry_exo)
+
     if not cfg.remat and L > 1:
-        # Forward runs: n_blocks + 1 blocks, each the recorded first step peeled off a loop over
-        # the block's other steps (XLA then removes their records with everything only those need,
-        # the diagnostics). The last block is the final row at t = duration: its step is recorded
-        # and its carry discarded, so the step is traced twice, not three times (compile time).
-        def block(carry, kb):
-            new, rec = step(carry, kb * L)
-            rest = lambda c: jax.lax.fori_loop(1, L, lambda i, cc: step(cc, kb * L + i)[0], c)  # noqa: E731
-            return jax.lax.cond(kb == n_blocks, lambda c, n: c, lambda c, n: rest(n), carry, new), rec
+        # Forward runs: n_blocks + 1 blocks, each the record of its first step from the carry
+        # (step_record: the controller, no plant), then a loop over the block's L steps whose
+        # records XLA removes with everything only they need (the diagnostics). The step is traced
+        # and compiled once (docs/performance.md, "The record from the carry"). The last block is
+        # the final row at t = duration, its steps skipped.
+        def block(carry_exo, kb):
+            rec = step_record(cfg, gains, sc, carry_exo[0], kb * L, carry_exo[1])
+            new = jax.lax.cond(kb == n_blocks, lambda c: c, lambda c: steps(c, kb * L, L), carry_exo)
+            return new, rec
 
         carry, r = jax.lax.scan(block, carry0, jnp.arange(n_blocks + 1, dtype=jnp.int32))
         return r.replace(diverged=carry[0].diverged, invalid=carry[0].invalid)
@@ -181,9 +201,8 @@ def rollout_impl(cfg: SimConfig, gains, sc: Scenario) -> Log:
         k0 = kb * L
         if L == 1:
             return step(carry, k0)
-        # Gradients (remat): one loop over the L steps that keeps the first step's record, so the
-        # step is traced, compiled and differentiated once, not twice (docs/performance.md, "Why
-        # the engine is shaped so"; in a forward run the kept records would cost time).
+        # Gradients (remat): one loop over the L steps that keeps the first step's record. Its
+        # record from the carry instead (as the forward runs) made the fused gradient 1.19x slower.
         rec0 = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype),
                                       jax.eval_shape(lambda c: step(c, k0)[1], carry))
 
@@ -197,7 +216,7 @@ def rollout_impl(cfg: SimConfig, gains, sc: Scenario) -> Log:
     carry, recs = jax.lax.scan(jax.checkpoint(block) if cfg.remat else block, carry0,
                                jnp.arange(n_blocks, dtype=jnp.int32))
     # The final row, at t = duration: the controller's output there, no further step.
-    _, last = closed_loop_step(cfg, gains, sc, carry[0], jnp.asarray(cfg.n_steps, jnp.int32), carry[1])
+    last = step_record(cfg, gains, sc, carry[0], jnp.asarray(cfg.n_steps, jnp.int32), carry[1])
     r = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b[None]], 0), recs, last)
     return r.replace(diverged=carry[0].diverged, invalid=carry[0].invalid)
 

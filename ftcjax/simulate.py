@@ -24,6 +24,7 @@ from .closed_loop import (
     rollout_impl,
     rollout_jit,
     stage_winds,
+    step_record,
 )
 from .integrators import INTEGRATORS, Integrator, get_integrator, integrate
 from .validation import canonical, controller_spec, resolved, validate_config, validate_gains
@@ -31,6 +32,6 @@ from .validation import canonical, controller_spec, resolved, validate_config, v
 _all_finite, _rollout_jit = all_finite, rollout_jit          # the names the tests have always used
 __all__ = ["rollout", "rollout_batch", "rollout_impl", "lower_rollout_batch", "validate_config", "validate_gains",
            "canonical", "controller_spec", "resolved", "integrate", "Integrator", "get_integrator",
-           "closed_loop_step", "LoopCarry", "stage_winds", "exogenous", "all_finite", "sample_mesh",
+           "closed_loop_step", "step_record", "LoopCarry", "stage_winds", "exogenous", "all_finite", "sample_mesh",
            "shard_samples", "INTEGRATORS", "resolve_micro_batch", "MICRO_BATCH_SIZES",
            "SMALL_MICRO_BATCH_SIZES", "DEFAULT_MICRO_BATCH"]

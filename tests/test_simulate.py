@@ -7,8 +7,10 @@ import pytest
 
 import ftcjax
 from experiments.fusion_census import census
-from ftcjax import simulate
+from ftcjax import closed_loop, simulate
 from ftcjax.closed_loop import exogenous
+from ftcjax.controllers import ControllerInfo
+from ftcjax.validation import controller_spec, resolved
 
 CFG = ftcjax.SimConfig(dt=1e-3, duration=1.0, log_every=50)
 
@@ -303,3 +305,34 @@ def test_carried_inputs_are_written_in_place_and_unchanged():
     assert copies_free > 0           # the mechanism this guards against is still XLA's behaviour
     assert copies_tied == 0
     np.testing.assert_array_equal(x_tied, x_free)
+
+
+def test_a_forward_rollout_traces_the_step_once_and_records_from_the_carry(monkeypatch):
+    # A forward rollout records each block's first step by step_record (the controller at the
+    # carry, no plant) and runs the block's steps unrecorded: one traced step, so RK4's four plant
+    # evaluations are traced four times, not eight (the recorded step peeled off the loop was a
+    # second copy of the step in every program).
+    calls = []
+    real = closed_loop.plant_derivative
+    monkeypatch.setattr(closed_loop, "plant_derivative", lambda *a, **k: calls.append(1) or real(*a, **k))
+    cfg = resolved(ftcjax.SimConfig(dt=1e-3, duration=0.05, log_every=10))
+    sc, g = ftcjax.Scenario.case2(), ftcjax.Gains.paper()
+    jax.make_jaxpr(lambda gg, s: closed_loop.rollout_impl(cfg, gg, s))(g, sc)
+    assert len(calls) == 4
+    monkeypatch.undo()
+    # step_record is the record closed_loop_step returns, at a carry 20 steps into Case 2. Two
+    # programs: XLA may contract a multiply and an add into one fused multiply-add in one and not
+    # in the other, an ulp each, so the commands agree to 1e-13 relative, not bit for bit; the
+    # state, time and flags are copied from the carry and equal exactly.
+    exo = exogenous(cfg, sc, 0)
+    cs = controller_spec(cfg).init(cfg, g, ControllerInfo.from_scenario(sc), sc.x0, exo[1])
+    carry = closed_loop.LoopCarry(plant=sc.x0, ctrl=cs, diverged=jnp.asarray(False), invalid=jnp.asarray(False))
+    step = jax.jit(lambda c, k: closed_loop.closed_loop_step(cfg, g, sc, c, k))
+    for k in range(20):
+        carry = step(carry, k)[0]
+    want = step(carry, 20)[1]
+    got = jax.jit(lambda c, k: closed_loop.step_record(cfg, g, sc, c, k))(carry, 20)
+    for a, b in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(want), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-13, atol=1e-13 * (1 + float(jnp.max(jnp.abs(b)))))
+    np.testing.assert_array_equal(got.state.pos_w, carry.plant.pos_w)
+    assert float(got.t) == 20 * cfg.dt and not bool(got.diverged)
