@@ -204,7 +204,7 @@ def rollout_impl(cfg: SimConfig, gains, sc: Scenario) -> Log:
         # Gradients (remat): one loop over the L steps that keeps the first step's record. Its
         # record from the carry instead (as the forward runs) made the fused gradient 1.19x slower.
         rec0 = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype),
-                                      jax.eval_shape(lambda c: step(c, k0)[1], carry))
+                                      jax.eval_shape(lambda c: step_record(cfg, gains, sc, c[0], k0, c[1]), carry))
 
         def body(i, c):
             carry, rec = c
