@@ -34,8 +34,8 @@ from .tracing import fewer_collections
 from .types import Log, PlantState, SimConfig, pytree
 from .validation import canonical, controller_spec, resolved, validate_config, validate_gains
 
-__all__ = ["rollout", "rollout_impl", "closed_loop_step", "step_record", "LoopCarry", "stage_winds", "exogenous",
-           "all_finite"]
+__all__ = ["rollout", "rollout_impl", "closed_loop_step", "step_record", "initial_carry", "LoopCarry", "stage_winds",
+           "exogenous", "all_finite"]
 
 
 def stage_winds(t, dist, dt, method: str = "rk4"):
@@ -159,21 +159,27 @@ def closed_loop_step(cfg: SimConfig, gains, sc: Scenario, carry: LoopCarry, k, e
     return LoopCarry(plant=x_next, ctrl=cs_next, diverged=div_next, sensor=buf, invalid=inv_next), rec
 
 
-def rollout_impl(cfg: SimConfig, gains, sc: Scenario) -> Log:
-    """The rollout of one sample, unjitted and unchecked (``rollout`` checks, resolves and jits
-    it; the batching vmaps it; ``memory`` traces it for the log's size)."""
-    spec = controller_spec(cfg)
-    L = cfg.log_every
-    n_blocks = cfg.n_steps // L
+def initial_carry(cfg: SimConfig, gains, sc: Scenario):
+    """(the ``LoopCarry`` at t = 0, ``exogenous(cfg, sc, 0)``) for one sample: the plant at
+    ``sc.x0``, the sensor buffer filled with its first measurement, the controller initialised on
+    that measurement and the reference at t = 0, no flag set."""
     exo0 = exogenous(cfg, sc, jnp.asarray(0, jnp.int32))
     if sc.sensors is None:
         buf0, x0_meas = None, sc.x0
     else:
         buf0 = sensor_init(sc.sensors, sc.x0)
         x0_meas = jax.tree_util.tree_map(lambda b: b[0], buf0)
-    cs0 = spec.init(cfg, gains, ControllerInfo.from_scenario(sc), x0_meas, exo0[1])
-    carry0 = (LoopCarry(plant=sc.x0, ctrl=cs0, diverged=jnp.asarray(False), sensor=buf0,
-                        invalid=jnp.asarray(False)), exo0)
+    cs0 = controller_spec(cfg).init(cfg, gains, ControllerInfo.from_scenario(sc), x0_meas, exo0[1])
+    return LoopCarry(plant=sc.x0, ctrl=cs0, diverged=jnp.asarray(False), sensor=buf0,
+                     invalid=jnp.asarray(False)), exo0
+
+
+def rollout_impl(cfg: SimConfig, gains, sc: Scenario) -> Log:
+    """The rollout of one sample, unjitted and unchecked (``rollout`` checks, resolves and jits
+    it; the batching vmaps it; ``memory`` traces it for the log's size)."""
+    L = cfg.log_every
+    n_blocks = cfg.n_steps // L
+    carry0 = initial_carry(cfg, gains, sc)
 
     def step(carry_exo, k):
         carry, exo = carry_exo

@@ -9,8 +9,7 @@ import ftcjax
 from experiments.fusion_census import census
 from ftcjax import closed_loop, simulate
 from ftcjax.closed_loop import exogenous
-from ftcjax.controllers import ControllerInfo
-from ftcjax.validation import controller_spec, resolved
+from ftcjax.validation import resolved
 
 CFG = ftcjax.SimConfig(dt=1e-3, duration=1.0, log_every=50)
 
@@ -324,9 +323,7 @@ def test_a_forward_rollout_traces_the_step_once_and_records_from_the_carry(monke
     # programs: XLA may contract a multiply and an add into one fused multiply-add in one and not
     # in the other, an ulp each, so the commands agree to 1e-13 relative, not bit for bit; the
     # state, time and flags are copied from the carry and equal exactly.
-    exo = exogenous(cfg, sc, 0)
-    cs = controller_spec(cfg).init(cfg, g, ControllerInfo.from_scenario(sc), sc.x0, exo[1])
-    carry = closed_loop.LoopCarry(plant=sc.x0, ctrl=cs, diverged=jnp.asarray(False), invalid=jnp.asarray(False))
+    carry = closed_loop.initial_carry(cfg, g, sc)[0]
     step = jax.jit(lambda c, k: closed_loop.closed_loop_step(cfg, g, sc, c, k))
     for k in range(20):
         carry = step(carry, k)[0]

@@ -21,13 +21,12 @@ import pytest
 
 import ftcjax
 from ftcjax import CONTROLLERS
-from ftcjax.closed_loop import LoopCarry, closed_loop_step, exogenous
-from ftcjax.controllers import ControllerInfo
+from ftcjax.closed_loop import closed_loop_step, initial_carry
 from ftcjax.devices import CPU_COLLECTIVE_FLAGS, MULTI_OUTPUT_FUSION_FLAG
 from ftcjax.numerics import vsig
 from ftcjax.sampling import ScenarioRanges, sample_scenarios
 from ftcjax.soa import soa_vmap
-from ftcjax.validation import controller_spec, resolved
+from ftcjax.validation import resolved
 
 
 def _close(a, b, rtol):
@@ -57,17 +56,7 @@ def _reference_step(cfg, gains, scs, carry, k):
 def _random_carries(cfg, gains, scs):
     """One loop carry per sample, at the sampled (random) initial states, advanced 7 steps by the
     reference so that the controllers' observers and filters hold nonzero states."""
-    spec = controller_spec(cfg)
-
-    def init(sc):
-        exo = exogenous(cfg, sc, jnp.asarray(0, jnp.int32))
-        x_meas = sc.x0 if sc.sensors is None else jax.tree_util.tree_map(
-            lambda b: b[0], ftcjax.sensors.sensor_init(sc.sensors, sc.x0))
-        cs = spec.init(cfg, gains, ControllerInfo.from_scenario(sc), x_meas, exo[1])
-        buf = None if sc.sensors is None else ftcjax.sensors.sensor_init(sc.sensors, sc.x0)
-        return LoopCarry(plant=sc.x0, ctrl=cs, diverged=jnp.asarray(False), sensor=buf, invalid=jnp.asarray(False))
-
-    c = jax.jit(jax.vmap(init))(scs)
+    c = jax.jit(jax.vmap(lambda sc: initial_carry(cfg, gains, sc)[0]))(scs)
     for k in range(7):
         c = _reference_step(cfg, gains, scs, c, jnp.asarray(k, jnp.int32))[0]
     return c
