@@ -15,16 +15,25 @@ Each claim is a signed margin (> 0 when the claim holds) and a floor measured in
   XLA version, an algebraically equal rewrite) moves the numbers by about as much as the twin
   does; a margin inside that cannot be told from round-off.
 
-A comparison of two quantities uses the larger of their floors. ``verdict``: "holds" (margin >
-floor), "fails" (margin < -floor) or "not separable" (|margin| <= floor: the run cannot tell). A
-claim over several comparisons fails if any fails and holds only if all hold.
+A comparison of two quantities uses the sum of their floors: each may move by its own floor, so
+their difference by the sum (with the larger of the two alone, a re-run on another CPU could turn
+"not separable" into "fails": docs/readings.md, "Judging the claims"). ``verdict``: "holds"
+(margin > floor), "fails" (margin < -floor) or "not separable" (|margin| <= floor: the run cannot
+tell). A claim over several comparisons fails if any fails and holds only if all hold.
+
+    python -m experiments.claims FILE    # judge a results.json's stored numbers again, in place
 """
 
 from __future__ import annotations
 
+import argparse
+import json
+
 import numpy as np
 
-__all__ = ["VERDICTS", "PAPER", "TWIN_ULPS", "verdict", "combine", "claims", "table"]
+from ftcjax.files import write_json
+
+__all__ = ["VERDICTS", "PAPER", "TWIN_ULPS", "verdict", "combine", "claims", "judged", "rejudge", "table"]
 
 VERDICTS = ("holds", "fails", "not separable")
 PAPER = ("proposed", "no_do", "bs", "no_aux")
@@ -111,24 +120,24 @@ def claims(r, other=None, t_log: float = 0.0, twin=None) -> dict:
         out[f"case1_{c}_steady_z_below_1cm"] = _claim(0.01 - z, F.steady("case1", c, 2), value_m=z)
     p, b = c1["proposed"]["steady_abs_error"][:2], c1["bs"]["steady_abs_error"][:2]
     out["case1_proposed_steady_xy_below_bs"] = _all(
-        [_claim(b[i] - p[i], max(F.steady("case1", "proposed", i), F.steady("case1", "bs", i)),
+        [_claim(b[i] - p[i], F.steady("case1", "proposed", i) + F.steady("case1", "bs", i),
                 axis="xy"[i], proposed_m=float(p[i]), bs_m=float(b[i])) for i in range(2)],
         proposed_m=[float(x) for x in p], bs_m=[float(x) for x in b])
     norms = {k: float(np.linalg.norm(v["steady_abs_error"])) for k, v in c1.items()}
     rest = max((k for k in norms if k != "no_do"), key=norms.get)
     out["case1_no_do_worst_under_wind"] = _claim(
-        norms["no_do"] - norms[rest], max(F.steady_norm("case1", "no_do"), F.steady_norm("case1", rest)),
+        norms["no_do"] - norms[rest], F.steady_norm("case1", "no_do") + F.steady_norm("case1", rest),
         worst=max(norms, key=norms.get), steady_norm_m=norms)
     dp, dn = float(c1["proposed"]["desaturation_time"]), float(c1["no_aux"]["desaturation_time"])
     out["case1_no_aux_saturates_ut_longer"] = _claim(
-        dn - dp, max(F.time("case1", "proposed", "desaturation_time"), F.time("case1", "no_aux", "desaturation_time")),
+        dn - dp, F.time("case1", "proposed", "desaturation_time") + F.time("case1", "no_aux", "desaturation_time"),
         proposed_s=dp, no_aux_s=dn)
     for key in ("rmse_norm", "rmse_norm_after_10s"):
         v = {k: float(c2[k][key]) for k in ("proposed", "bs", "no_do")}
         fl = {k: F.rmse("case2", k, key) for k in v}
         out[f"case2_{key}_proposed_lt_bs_lt_no_do"] = _all(
-            [_claim(v["bs"] - v["proposed"], max(fl["bs"], fl["proposed"]), pair="proposed < bs"),
-             _claim(v["no_do"] - v["bs"], max(fl["no_do"], fl["bs"]), pair="bs < no_do")], values_m=v)
+            [_claim(v["bs"] - v["proposed"], fl["bs"] + fl["proposed"], pair="proposed < bs"),
+             _claim(v["no_do"] - v["bs"], fl["no_do"] + fl["bs"], pair="bs < no_do")], values_m=v)
     allres = [s for case in r.values() for s in case.values()]
     for name, ok in (("no_variant_diverges", not any(s["diverged"] for s in allres)),
                      ("no_nan_anywhere", all(s["finite"] for s in allres))):
@@ -136,6 +145,34 @@ def claims(r, other=None, t_log: float = 0.0, twin=None) -> dict:
     for c in out.values():
         if "floor" in c or "parts" in c:
             c["floor_basis"] = F.basis()
+    return out
+
+
+def judged(runs, half=None, t_log: float = 0.0, twins=(None, None)):
+    """(the claims at dt, the claims at dt/2 or None): ``runs`` and ``half`` the cases at dt and
+    dt/2, each judged with the other and with its own round-off twin (``twins``) in its floors."""
+    if half is None:
+        return claims(runs, t_log=t_log, twin=twins[0]), None
+    return (claims(runs, other=half, t_log=t_log, twin=twins[0]),
+            claims(half, other=runs, t_log=t_log, twin=twins[1]))
+
+
+def rejudge(results: dict) -> dict:
+    """``results`` (an ``experiments.paper`` results.json) with its claims judged again from its
+    stored numbers: the verdicts under this module's rules of a run made under earlier ones."""
+    cases = ("case1", "case2", "circle")
+    runs = {k: results[k] for k in cases}
+    dc = results.get("dt_check")
+    half = None if dc is None else {**{k: dc[k] for k in ("case1", "case2")}, "circle": results["circle"]}
+    rc = results.get("roundoff_check")
+    twins = (None if rc is None else {k: rc[k] for k in cases if k in rc},
+             None if dc is None or "roundoff_check" not in dc else
+             {k: dc["roundoff_check"][k] for k in cases if k in dc["roundoff_check"]})
+    at_dt, at_half = judged(runs, half, results["settings"]["dt"] * results["settings"]["log_every"], twins)
+    out = dict(results, claims=at_dt)
+    if at_half is not None:
+        out["dt_check"] = dict(dc, claims=at_half,
+                               same_conclusions=all(at_half[k]["verdict"] == at_dt[k]["verdict"] for k in at_half))
     return out
 
 
@@ -210,3 +247,24 @@ def baselines_table(results: dict) -> str:
         steady = cell("case1", c, lambda s: f"{np.linalg.norm(s['steady_abs_error']):.4f}")
         rows.append(f"| {c} | {rmse['case1']} | {steady} | {rmse['case2']} | {rmse['circle']} |")
     return "\n".join(rows)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description="Judge an experiments.paper results.json's claims again from its "
+                                 "stored numbers (rewritten in place) and print the README's table.")
+    ap.add_argument("file", help="results.json of python -m experiments.paper")
+    args = ap.parse_args(argv)
+    try:
+        with open(args.file) as f:
+            res = json.load(f)
+        if not all(k in res for k in ("case1", "case2", "circle", "settings")):
+            ap.error(f"{args.file} is not a results.json of experiments.paper (no case1/case2/circle/settings)")
+    except (OSError, json.JSONDecodeError) as e:
+        ap.error(f"cannot read {args.file}: {e}")
+    res = rejudge(res)
+    write_json(args.file, res)
+    print(table(res))
+
+
+if __name__ == "__main__":
+    main()

@@ -27,7 +27,7 @@ import time
 import numpy as np
 
 import ftcjax
-from experiments.claims import PAPER, TWIN_ULPS, claims
+from experiments.claims import PAPER, TWIN_ULPS, judged
 from experiments.paper_figures import figures
 from ftcjax import metrics
 from ftcjax.cli import (
@@ -110,10 +110,9 @@ def judge(results, half, t_log, dt_half, twins=(None, None)):
     part of the floors where there are some)."""
     runs = {case: results[case] for case in CASES}
     if half is None:
-        return claims(runs, t_log=t_log, twin=twins[0]), None
+        return judged(runs, t_log=t_log, twins=twins)[0], None
     half = dict(half, circle=results["circle"])
-    ch = claims(half, other=runs, t_log=t_log, twin=twins[1])
-    at_dt = claims(runs, other=half, t_log=t_log, twin=twins[0])
+    at_dt, ch = judged(runs, half, t_log, twins)
     return at_dt, {
         "dt": dt_half,
         "claims": ch,

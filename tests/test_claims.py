@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import ftcjax
-from experiments.claims import TWIN_ULPS, baselines_table, claims, combine, table, verdict
+from experiments.claims import TWIN_ULPS, baselines_table, claims, combine, rejudge, table, verdict
 from experiments.paper import twin_scenario
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -36,11 +36,11 @@ def _runs():
 
 def test_a_difference_inside_the_chatter_is_not_separable():
     """Case 1's x/y claim on the committed run, with BS's steady x error moved: by less than the
-    chatter (the larger steady-error std of the two) it is not separable; far below the proposed
+    chatter (the two steady-error stds together) it is not separable; far below the proposed
     value it fails; far above on both axes it holds. The floor is the run's own number."""
     r = _runs()
     p, b = r["case1"]["proposed"], r["case1"]["bs"]
-    floor = max(p["steady_abs_error_std"][0], b["steady_abs_error_std"][0])
+    floor = p["steady_abs_error_std"][0] + b["steady_abs_error_std"][0]
     for shift, want in ((0.5 * floor, "not separable"), (-10 * floor - 1e-3, "fails")):
         q = copy.deepcopy(r)
         q["case1"]["bs"]["steady_abs_error"][0] = p["steady_abs_error"][0] + shift
@@ -50,6 +50,27 @@ def test_a_difference_inside_the_chatter_is_not_separable():
     for i in range(2):
         q["case1"]["bs"]["steady_abs_error"][i] = p["steady_abs_error"][i] + 1.0
     assert claims(q)["case1_proposed_steady_xy_below_bs"]["verdict"] == "holds"
+
+
+def test_a_verdict_survives_each_side_moving_by_its_floor():
+    """A comparison's floor is the sum of its two sides' floors, so "holds" means the ordering
+    stays however each side moves within its own floor, and a margin that such moves can reverse
+    is "not separable". Case 1's x claim on the committed run (floors: the two stds, similar in
+    size, so the larger alone is below their sum): BS's x error set a margin 1.01x the sum above
+    the proposed one holds, and moving BS down and proposed up by their floors keeps the order;
+    a margin of 1.5x the larger floor (inside the sum) is not separable, and those moves reverse it."""
+    r = _runs()
+    p, b = r["case1"]["proposed"], r["case1"]["bs"]
+    fp, fb = p["steady_abs_error_std"][0], b["steady_abs_error_std"][0]
+    assert 1.5 * max(fp, fb) < fp + fb
+    name = "case1_proposed_steady_xy_below_bs"
+    for margin, want in (((fp + fb) * 1.01, "holds"), (1.5 * max(fp, fb), "not separable")):
+        q = copy.deepcopy(r)
+        q["case1"]["bs"]["steady_abs_error"][0] = p["steady_abs_error"][0] + margin
+        q["case1"]["bs"]["steady_abs_error"][1] = p["steady_abs_error"][1] + 1.0
+        assert claims(q)[name]["parts"][0]["verdict"] == want, margin
+        worst = (p["steady_abs_error"][0] + margin - fb) - (p["steady_abs_error"][0] + fp)
+        assert (worst > 0) == (want == "holds"), (margin, worst)
 
 
 @pytest.mark.parametrize("which", ["other", "twin"])
@@ -135,9 +156,35 @@ def test_every_claim_has_a_verdict_and_the_readme_tables_are_the_committed_run()
     twin = {k: res["roundoff_check"][k] for k in ("case1", "case2", "circle")}
     again = claims(_runs(), other=half, t_log=t_log, twin=twin)
     _assert_same_claims(again, res["claims"])   # verdicts, margins and floors, recomputed from the stored numbers
+    # rejudge (python -m experiments.claims FILE) gives the same, at dt/2 too
+    judged_again = rejudge(res)
+    _assert_same_claims(judged_again["claims"], res["claims"])
+    _assert_same_claims(judged_again["dt_check"]["claims"], res["dt_check"]["claims"])
+    assert judged_again["dt_check"]["same_conclusions"] is res["dt_check"]["same_conclusions"] is True
     with open(os.path.join(ROOT, "README.md")) as f:
         readme = f.read()
     assert table(res) in readme
     with open(os.path.join(ROOT, "docs", "guide", "baselines.md")) as f:
         assert baselines_table(res) in f.read()
     np.testing.assert_equal(res["settings"]["dtype"], "float64")
+
+
+def test_the_command_judges_a_copy_again_and_refuses_another_file(tmp_path):
+    """python -m experiments.claims FILE rewrites a results.json's claims from its numbers: on a
+    copy of the committed run whose verdicts were overwritten, the committed ones come back; a
+    file that is not a paper run is refused by name before anything is written."""
+    from experiments.claims import main
+    with open(RESULTS) as f:
+        res = json.load(f)
+    spoilt = copy.deepcopy(res)
+    for c in spoilt["claims"].values():
+        c["verdict"] = "fails"
+    path = tmp_path / "results.json"
+    path.write_text(json.dumps(spoilt))
+    main([str(path)])
+    _assert_same_claims(json.loads(path.read_text())["claims"], res["claims"])
+    other = tmp_path / "other.json"
+    other.write_text(json.dumps({"case1": {}}))
+    with pytest.raises(SystemExit):
+        main([str(other)])
+    assert json.loads(other.read_text()) == {"case1": {}}
