@@ -33,7 +33,7 @@ import numpy as np
 
 from ftcjax.files import write_json
 
-__all__ = ["VERDICTS", "PAPER", "TWIN_ULPS", "verdict", "combine", "claims", "judged", "rejudge", "table"]
+__all__ = ["VERDICTS", "PAPER", "TWIN_ULPS", "verdict", "combine", "claims", "judged", "rejudge", "same_conclusions", "table"]
 
 VERDICTS = ("holds", "fails", "not separable")
 PAPER = ("proposed", "no_do", "bs", "no_aux")
@@ -157,6 +157,11 @@ def judged(runs, half=None, t_log: float = 0.0, twins=(None, None)):
             claims(half, other=runs, t_log=t_log, twin=twins[1]))
 
 
+def same_conclusions(at_dt: dict, at_half: dict) -> bool:
+    """Whether every claim has the same verdict at dt and at dt/2."""
+    return all(at_half[k]["verdict"] == at_dt[k]["verdict"] for k in at_half)
+
+
 def rejudge(results: dict) -> dict:
     """``results`` (an ``experiments.paper`` results.json) with its claims judged again from its
     stored numbers: the verdicts under this module's rules of a run made under earlier ones."""
@@ -171,8 +176,7 @@ def rejudge(results: dict) -> dict:
     at_dt, at_half = judged(runs, half, results["settings"]["dt"] * results["settings"]["log_every"], twins)
     out = dict(results, claims=at_dt)
     if at_half is not None:
-        out["dt_check"] = dict(dc, claims=at_half,
-                               same_conclusions=all(at_half[k]["verdict"] == at_dt[k]["verdict"] for k in at_half))
+        out["dt_check"] = dict(dc, claims=at_half, same_conclusions=same_conclusions(at_dt, at_half))
     return out
 
 

@@ -27,7 +27,7 @@ import time
 import numpy as np
 
 import ftcjax
-from experiments.claims import PAPER, TWIN_ULPS, judged
+from experiments.claims import PAPER, TWIN_ULPS, judged, same_conclusions
 from experiments.paper_figures import figures
 from ftcjax import metrics
 from ftcjax.cli import (
@@ -116,7 +116,7 @@ def judge(results, half, t_log, dt_half, twins=(None, None)):
     return at_dt, {
         "dt": dt_half,
         "claims": ch,
-        "same_conclusions": all(ch[k]["verdict"] == at_dt[k]["verdict"] for k in ch),
+        "same_conclusions": same_conclusions(at_dt, ch),
         "case1": half["case1"],
         "case2": half["case2"],
     }
