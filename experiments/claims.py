@@ -33,7 +33,8 @@ import numpy as np
 
 from ftcjax.files import write_json
 
-__all__ = ["VERDICTS", "PAPER", "TWIN_ULPS", "verdict", "combine", "claims", "judged", "rejudge", "same_conclusions", "table"]
+__all__ = ["VERDICTS", "PAPER", "TWIN_ULPS", "verdict", "combine", "claims", "judged", "rejudge", "same_conclusions",
+           "table"]
 
 VERDICTS = ("holds", "fails", "not separable")
 PAPER = ("proposed", "no_do", "bs", "no_aux")

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import ftcjax
-from experiments.claims import TWIN_ULPS, baselines_table, claims, combine, rejudge, table, verdict
+from experiments.claims import TWIN_ULPS, baselines_table, claims, combine, main, rejudge, table, verdict
 from experiments.paper import twin_scenario
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -173,7 +173,6 @@ def test_the_command_judges_a_copy_again_and_refuses_another_file(tmp_path):
     """python -m experiments.claims FILE rewrites a results.json's claims from its numbers: on a
     copy of the committed run whose verdicts were overwritten, the committed ones come back; a
     file that is not a paper run is refused by name before anything is written."""
-    from experiments.claims import main
     with open(RESULTS) as f:
         res = json.load(f)
     spoilt = copy.deepcopy(res)
