@@ -12,13 +12,14 @@ import ftcjax
 from experiments import crash_check
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-RESULTS = {2: os.path.join(ROOT, "docs", "crash_check.json"), 3: os.path.join(ROOT, "docs", "crash_check_seed3.json")}
+RESULTS = {2: os.path.join(ROOT, "docs", "crash_check.json"), 3: os.path.join(ROOT, "docs", "crash_check_seed3.json"),
+           4: os.path.join(ROOT, "docs", "crash_check_seed4.json")}
 
 
 @pytest.mark.parametrize("seed", sorted(RESULTS))
 def test_the_table_is_the_committed_json_and_covers_every_committed_set(seed):
-    """Each table in docs/tuning.md is ``render`` of its committed JSON (seeds 2 and 3, neither
-    training's 0 nor validation's 1); its sets are exactly the gains files in docs/tuned; each
+    """Each table in docs/tuning.md is ``render`` of its committed JSON (seeds 2, 3 and 4, none
+    of them training's 0 or validation's 1); its sets are exactly the gains files in docs/tuned; each
     row's total is the sum of its families, and each family's count is the length of its list of
     crashed samples (a second record of the same result)."""
     res = json.load(open(RESULTS[seed]))
