@@ -169,7 +169,7 @@ def test_every_claim_has_a_verdict_and_the_readme_tables_are_the_committed_run()
     np.testing.assert_equal(res["settings"]["dtype"], "float64")
 
 
-def test_the_command_judges_a_copy_again_and_refuses_another_file(tmp_path):
+def test_the_command_judges_a_copy_again_and_refuses_another_file(tmp_path, capsys):
     """python -m experiments.claims FILE rewrites a results.json's claims from its numbers: on a
     copy of the committed run whose verdicts were overwritten, the committed ones come back; a
     file that is not a paper run is refused by name before anything is written."""
@@ -186,4 +186,6 @@ def test_the_command_judges_a_copy_again_and_refuses_another_file(tmp_path):
     other.write_text(json.dumps({"case1": {}}))
     with pytest.raises(SystemExit):
         main([str(other)])
+    err = capsys.readouterr().err
+    assert str(other) in err and "not a results.json" in err, err
     assert json.loads(other.read_text()) == {"case1": {}}
