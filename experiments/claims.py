@@ -31,6 +31,7 @@ import json
 
 import numpy as np
 
+from ftcjax.cli import file_system_errors
 from ftcjax.files import write_json
 
 __all__ = ["VERDICTS", "PAPER", "TWIN_ULPS", "verdict", "combine", "claims", "judged", "rejudge", "same_conclusions",
@@ -254,6 +255,7 @@ def baselines_table(results: dict) -> str:
     return "\n".join(rows)
 
 
+@file_system_errors("experiments.claims")
 def main(argv=None):
     ap = argparse.ArgumentParser(description="Judge an experiments.paper results.json's claims again from its "
                                  "stored numbers (rewritten in place) and print the README's table.")
