@@ -22,6 +22,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
+from . import remat
 from .controllers import ControllerInfo
 from .disturbances import steady_gust_wind, turbulence_wind
 from .integrators import get_integrator
@@ -34,8 +35,8 @@ from .tracing import fewer_collections
 from .types import Log, PlantState, SimConfig, pytree
 from .validation import canonical, controller_spec, resolved, validate_config, validate_gains
 
-__all__ = ["rollout", "rollout_impl", "closed_loop_step", "step_record", "initial_carry", "LoopCarry", "stage_winds",
-           "exogenous", "all_finite"]
+__all__ = ["rollout", "rollout_impl", "rollout_vjp", "closed_loop_step", "step_record", "initial_carry", "LoopCarry",
+           "stage_winds", "exogenous", "all_finite"]
 
 
 def stage_winds(t, dist, dt, method: str = "rk4"):
@@ -225,6 +226,40 @@ def rollout_impl(cfg: SimConfig, gains, sc: Scenario) -> Log:
     last = step_record(cfg, gains, sc, carry[0], jnp.asarray(cfg.n_steps, jnp.int32), carry[1])
     r = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b[None]], 0), recs, last)
     return r.replace(diverged=carry[0].diverged, invalid=carry[0].invalid)
+
+
+def rollout_vjp(cfg: SimConfig, gains, sc: Scenario):
+    """(the Log of ``rollout_impl(cfg, gains, sc)``, pullback): reverse mode with respect to the
+    gains by checkpointed blocks of ``cfg.log_every`` steps (``ftcjax.remat.blocks_vjp``; the
+    schedule of ``SimConfig.remat``), the scenario held fixed. ``pullback(ct_log)`` takes the
+    Log's cotangent (float0 at its integer and boolean leaves, as ``jax.vjp`` gives) and returns
+    the gains' cotangent. Unjitted and unchecked, like ``rollout_impl``; the tuner's gradient."""
+    L = cfg.log_every
+    n_blocks = cfg.n_steps // L
+
+    def step(g, carry_exo, k):
+        carry, exo = carry_exo
+        carry, rec = closed_loop_step(cfg, g, sc, carry, k, exo)
+        return (carry, exogenous(cfg, sc, k + 1, after=carry.diverged)), rec
+
+    def assemble(recs, carry, g):
+        # The final row, at t = duration, as rollout_impl adds it.
+        last = step_record(cfg, g, sc, carry[0], jnp.asarray(cfg.n_steps, jnp.int32), carry[1])
+        r = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b[None]], 0), recs, last)
+        return r.replace(diverged=carry[0].diverged, invalid=carry[0].invalid)
+
+    carry0, init_vjp = jax.vjp(lambda g: initial_carry(cfg, g, sc), gains)
+    (carry, recs), blocks_pullback = remat.blocks_vjp(step, gains, carry0, n_blocks, L)
+    log, assemble_vjp = jax.vjp(assemble, recs, carry, gains)
+
+    def pullback(ct_log):
+        ct_recs, ct_carry, ct_g = assemble_vjp(ct_log)
+        ct_g_steps, ct_carry0 = blocks_pullback(ct_carry, ct_recs)
+        (ct_g_init,) = init_vjp(ct_carry0)
+        return jax.tree_util.tree_map(lambda a, b, c: a if a.dtype == jax.dtypes.float0 else a + b + c,
+                                      ct_g, ct_g_steps, ct_g_init)
+
+    return log, pullback
 
 
 rollout_jit = jax.jit(rollout_impl, static_argnums=0)   # compiled per (cfg, shapes); rollout calls it

@@ -258,3 +258,32 @@ def test_the_fusion_flag_is_set_at_import_and_can_be_refused():
     assert flags_after_import(FTCJAX_NO_FUSION_FLAG="1", XLA_FLAGS=f"--x=1 {MULTI_OUTPUT_FUSION_FLAG}") == "--x=1"
     own = "--xla_backend_extra_options=xla_cpu_flatten_after_fusion"
     assert flags_after_import(XLA_FLAGS=own) == own
+
+
+def test_rows_written_and_read_at_a_loop_counter_stay_in_the_batch_last_buffer():
+    """A buffer too large to split (a loop's per-step record, as ``ftcjax.remat`` keeps one),
+    written and read a row at a time at the loop's counter: the same values as ``jax.vmap``, bit
+    for bit (data movement only), with no transposition of the buffer in the compiled program
+    (the generic rule would move the batch axis to the front and back at every write)."""
+    L, K = 12, 40                       # L x K > SPLIT_MAX: kept whole
+
+    def f(x, w):
+        def write(i, buf):
+            row = jnp.sin(x * (i + 1).astype(x.dtype)) + w
+            return jax.lax.dynamic_update_index_in_dim(buf, row, i, 0)
+
+        buf = jax.lax.fori_loop(0, L, write, jnp.zeros((L, K), x.dtype))
+
+        def read(i, acc):
+            return acc + jax.lax.dynamic_index_in_dim(buf, L - 1 - i, 0, keepdims=False) * i
+
+        return buf, jax.lax.fori_loop(0, L, read, jnp.zeros((K,), x.dtype))
+
+    x = jnp.linspace(-1.0, 1.0, 6 * K).reshape(6, K)
+    w = jnp.linspace(0.0, 0.5, K)
+    a = jax.jit(soa_vmap(f, in_axes=(0, None)))(x, w)
+    b = jax.vmap(f, in_axes=(0, None))(x, w)
+    for u, v in zip(a, b, strict=True):
+        np.testing.assert_array_equal(u, v)
+    hlo = jax.jit(soa_vmap(f, in_axes=(0, None))).lower(x, w).compile().as_text()
+    assert " transpose(" not in hlo

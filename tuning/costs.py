@@ -22,7 +22,7 @@ from ftcjax.stability.solver import softmin
 
 from .estimators import _mean_ok
 from .mixture import Mixture
-from .objective import SampleCosts, sample_cost
+from .objective import SampleCosts, sample_cost, sample_cost_grad
 from .parametrize import Parametrization
 from .projection import project
 from .tuner import Tuner
@@ -102,6 +102,13 @@ def sample_costs(tuner: Tuner, base, theta, batch, mode: Optional[str] = None):
 
     if mode is None:
         fn = lambda th, sc: one(th, sc)[1]  # noqa: E731
+    elif mode == "reverse" and cfg.remat:
+        # The rollout's explicit reverse pass (residual buffers kept from block to block and
+        # packed: docs/performance.md, "The residual buffers, owned"), chained through the gains.
+        def fn(th, sc):
+            gains, to_gains_vjp = jax.vjp(par.to_gains, th)
+            out, ct_gains = sample_cost_grad(cfg, gains, sc, tuner.objective)
+            return out, to_gains_vjp(ct_gains)[0]
     elif mode == "reverse":
         def fn(th, sc):
             (_, out), g = jax.value_and_grad(one, has_aux=True)(th, sc)

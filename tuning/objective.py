@@ -54,7 +54,7 @@ import jax
 import jax.numpy as jnp
 
 import ftcjax
-from ftcjax.closed_loop import rollout_impl
+from ftcjax.closed_loop import rollout_impl, rollout_vjp
 from ftcjax.validation import resolved
 
 __all__ = ["Objective", "ObjectiveLike", "SampleCosts", "crash_cost", "crash_penalized", "per_sample_cost",
@@ -203,6 +203,24 @@ def sample_cost(cfg, gains, scenario, objective: Objective = Objective()):
     add = lambda tree: jax.tree_util.tree_map(lambda x: x[None], tree)  # noqa: E731
     sc, _ = per_sample_cost(add(log), add(scenario), cfg, objective)
     return jax.tree_util.tree_map(lambda x: x[0], sc)
+
+
+def sample_cost_grad(cfg, gains, scenario, objective: Objective = Objective()):
+    """(``sample_cost``'s SampleCosts, the gradient of its J with respect to the gains) by the
+    rollout's explicit reverse pass over checkpointed blocks (``ftcjax.closed_loop.rollout_vjp``:
+    the schedule of ``SimConfig.remat``, whose residual buffers the reverse pass owns), equal to
+    ``jax.grad`` of ``sample_cost`` with ``cfg.remat`` to round-off."""
+    cfg = resolved(cfg)
+    log, pullback = rollout_vjp(cfg, gains, scenario)
+    add = lambda tree: jax.tree_util.tree_map(lambda x: x[None], tree)  # noqa: E731
+
+    def costs(lg):
+        sc = jax.tree_util.tree_map(lambda x: x[0], per_sample_cost(add(lg), add(scenario), cfg, objective)[0])
+        return sc.J, sc
+
+    J, costs_vjp, out = jax.vjp(costs, log, has_aux=True)
+    (ct_log,) = costs_vjp(jnp.ones_like(J))
+    return out, pullback(ct_log)
 
 
 def batch_loss(cfg, gains, scenarios, objective: Objective = Objective()):

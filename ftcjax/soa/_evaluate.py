@@ -15,6 +15,7 @@ from ._primitives import (
     _INLINE,
     _MOVEMENT,
     _REDUCE,
+    _dynamic_rows,
     _elementwise,
     _fallback,
     _movement,
@@ -68,8 +69,13 @@ def _apply(ctx, eqn, ins):
         r = random_rule(ctx, eqn, [ctx.split(a, v.aval) for a, v in zip(ins, eqn.invars, strict=True)])
         if r is not None:
             return r
-    if any(isinstance(a, _Dense) and _whole(v.aval) for a, v in zip(ins, eqn.invars, strict=True)) or \
-            any(_whole(v.aval) for v in eqn.outvars):
+    whole = any(isinstance(a, _Dense) and _whole(v.aval) for a, v in zip(ins, eqn.invars, strict=True)) or \
+        any(_whole(v.aval) for v in eqn.outvars)
+    if whole and name in ("dynamic_slice", "dynamic_update_slice"):
+        r = _dynamic_rows(ctx, eqn, ins)
+        if r is not None:
+            return r
+    if whole:
         return _fallback(ctx, eqn, ins)
     ins = [ctx.split(a, v.aval) for a, v in zip(ins, eqn.invars, strict=True)]
     if name in _ELEMENTWISE:

@@ -199,3 +199,35 @@ def _fallback(ctx, eqn, ins):
         d = _Dense(r, batched)
         outs.append(d if _whole(v.aval) else ctx.split(d, v.aval))
     return outs if eqn.primitive.multiple_results else outs[0]
+
+
+def _dynamic_rows(ctx, eqn, ins):
+    """``dynamic_slice`` and ``dynamic_update_slice`` of a whole value at indices that are the
+    same for every sample (a loop's counter): applied to the batch-last array directly, the batch
+    axis taken whole, so a buffer written row by row stays in place (``_fallback``'s ``vmap``
+    would move the batch axis to the front and back). None when an index depends on the sample."""
+    name = eqn.primitive.name
+    n_data = 2 if name == "dynamic_update_slice" else 1
+    dense = [ctx.dense(a, v.aval) for a, v in zip(ins, eqn.invars, strict=True)]
+    if any(d.batched for d in dense[n_data:]):
+        return None
+    idx = [d.x for d in dense[n_data:]]
+    zero = jnp.zeros((), idx[0].dtype) if idx else 0
+    if name == "dynamic_slice":
+        op = dense[0]
+        sizes = tuple(eqn.params["slice_sizes"])
+        if op.batched:
+            res = _Dense(lax.dynamic_slice(op.x, idx + [zero], sizes + (ctx.B,)), True)
+        else:
+            res = _Dense(lax.dynamic_slice(op.x, idx, sizes), False)
+    else:
+        op, up = dense[0], dense[1]
+        batched = op.batched or up.batched
+        x, u = op.x, up.x
+        if batched and not op.batched:
+            x = jnp.broadcast_to(x[..., None], x.shape + (ctx.B,))
+        if batched and not up.batched:
+            u = jnp.broadcast_to(u[..., None], u.shape + (ctx.B,))
+        res = _Dense(lax.dynamic_update_slice(x, u, idx + ([zero] if batched else [])), batched)
+    v = eqn.outvars[0]
+    return res if _whole(v.aval) else ctx.split(res, v.aval)
