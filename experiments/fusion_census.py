@@ -127,7 +127,7 @@ def loop_role(op_name: str) -> str:
     """What a while loop of a differentiated rollout does, from its ``op_name``."""
     if "rematted_computation" in op_name:
         return "recomputation"
-    if "transpose(" in op_name:
+    if "transpose(" in op_name or "reverse_pass" in op_name:    # JAX's transpose, ftcjax.remat's pullback
         return "reverse"
     return "forward"
 

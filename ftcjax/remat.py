@@ -229,7 +229,8 @@ def _reverse(step, n_blocks, L, params, firsts, ct_carry, ct_recs):
             d_c, d_p = vjp((_cotangent(carry_like, ct_c), ct_rec))
             return _floats(d_c), [a + b for a, b in zip(ct_p, d_p, strict=True)]
 
-        ct_c, ct_p = jax.lax.fori_loop(0, L, back, (ct_c, ct_p))
+        with jax.named_scope("reverse_pass"):                # read by experiments.fusion_census.loop_role
+            ct_c, ct_p = jax.lax.fori_loop(0, L, back, (ct_c, ct_p))
         return ct_c, ct_p, bufs
 
     ct_c, ct_p, _ = jax.lax.fori_loop(0, n_blocks, one_block, (ct_c0, ct_p0, bufs0))

@@ -65,3 +65,6 @@ def test_loop_roles_of_a_differentiated_rollout():
     assert loop_role(remat) == "recomputation"
     assert loop_role("jit(f)/vmap(transpose(jvp()))/while/body/closed_call/checkpoint/while") == "reverse"
     assert loop_role("jit(f)/vmap(jvp())/while/body/closed_call/while") == "forward"
+    # ftcjax.remat's explicit pullback: its recomputation and its reverse loop are named so
+    assert loop_role("jit(f)/while/body/rematted_computation/while") == "recomputation"
+    assert loop_role("jit(f)/while/body/reverse_pass/while") == "reverse"
