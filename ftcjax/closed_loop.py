@@ -228,12 +228,28 @@ def rollout_impl(cfg: SimConfig, gains, sc: Scenario) -> Log:
     return r.replace(diverged=carry[0].diverged, invalid=carry[0].invalid)
 
 
+def _record_used(step, gains, carry0, log_used):
+    """The indices of a record row's floating leaves whose Log leaves ``log_used`` marks (a record
+    row has the Log's structure); None for all."""
+    if log_used is None:
+        return None
+    rec = jax.eval_shape(lambda c: step(gains, c, jnp.int32(0))[1], carry0)
+    leaves = jax.tree_util.tree_leaves(rec)
+    if len(leaves) != len(log_used):
+        raise ValueError(f"log_used has {len(log_used)} entries for a Log of {len(leaves)} leaves")
+    return [i for i, (x, u) in enumerate(zip(leaves, log_used, strict=True))
+            if u and jnp.issubdtype(x.dtype, jnp.inexact)]
+
+
 def rollout_vjp(cfg: SimConfig, gains, sc: Scenario):
     """(the Log of ``rollout_impl(cfg, gains, sc)``, pullback): reverse mode with respect to the
     gains by checkpointed blocks of ``cfg.log_every`` steps (``ftcjax.remat.blocks_vjp``; the
     schedule of ``SimConfig.remat``), the scenario held fixed. ``pullback(ct_log)`` takes the
     Log's cotangent (float0 at its integer and boolean leaves, as ``jax.vjp`` gives) and returns
-    the gains' cotangent. Unjitted and unchecked, like ``rollout_impl``; the tuner's gradient."""
+    the gains' cotangent; ``pullback(ct_log, log_used)`` with, for each leaf of the Log
+    (``jax.tree_util.tree_leaves`` order), whether its cotangent may be nonzero: the per-step
+    derivatives of the others are then not computed. Unjitted and unchecked, like
+    ``rollout_impl``; the tuner's gradient."""
     L = cfg.log_every
     n_blocks = cfg.n_steps // L
 
@@ -252,9 +268,9 @@ def rollout_vjp(cfg: SimConfig, gains, sc: Scenario):
     (carry, recs), blocks_pullback = remat.blocks_vjp(step, gains, carry0, n_blocks, L)
     log, assemble_vjp = jax.vjp(assemble, recs, carry, gains)
 
-    def pullback(ct_log):
+    def pullback(ct_log, log_used=None):
         ct_recs, ct_carry, ct_g = assemble_vjp(ct_log)
-        ct_g_steps, ct_carry0 = blocks_pullback(ct_carry, ct_recs)
+        ct_g_steps, ct_carry0 = blocks_pullback(ct_carry, ct_recs, _record_used(step, gains, carry0, log_used))
         (ct_g_init,) = init_vjp(ct_carry0)
         return jax.tree_util.tree_map(lambda a, b, c: a if a.dtype == jax.dtypes.float0 else a + b + c,
                                       ct_g, ct_g_steps, ct_g_init)

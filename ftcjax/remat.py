@@ -71,11 +71,15 @@ def blocks_vjp(step, params, carry0, n_blocks: int, L: int):
     int32 step index): ((the final carry, the stacked records of each block's first step),
     pullback). ``pullback(ct_carry, ct_recs)`` returns the cotangents of (params, carry0); integer
     and boolean leaves take and give float0 cotangents. The forward pass keeps each block's first
-    carry; the pullback recomputes a block at a time into buffers it allocates once."""
+    carry; the pullback recomputes a block at a time into buffers it allocates once.
+
+    ``pullback(ct_carry, ct_recs, rec_used)``: rec_used, the indices of the record's floating
+    leaves whose cotangents may be nonzero (None: all); the others' cotangents are ignored, and
+    their derivatives neither stored nor run."""
     carry, recs, firsts = _forward(step, params, carry0, n_blocks, L, keep=True)
 
-    def pullback(ct_carry, ct_recs):
-        return _reverse(step, n_blocks, L, params, firsts, ct_carry, ct_recs)
+    def pullback(ct_carry, ct_recs, rec_used=None):
+        return _reverse(step, n_blocks, L, params, firsts, ct_carry, ct_recs, rec_used)
 
     return (carry, recs), pullback
 
@@ -85,8 +89,8 @@ class _StepVJP:
     ``__call__`` gives (the carry after step k, the VJP's array
     leaves, a function that rebuilds the VJP from them; ``jax.vjp``'s VJP is a pytree)."""
 
-    def __init__(self, step, params):
-        self.step = step
+    def __init__(self, step, params, rec_used):
+        self.step, self.rec_used = step, rec_used
         self.p_leaves, self.p_def = jax.tree_util.tree_flatten(params)
         self.diff = [i for i, x in enumerate(self.p_leaves) if _floating(x)]
 
@@ -107,7 +111,7 @@ class _StepVJP:
             for i, v in zip(self.diff, pd, strict=True):
                 leaves[i] = v
             new, rec = self.step(jax.tree_util.tree_unflatten(self.p_def, leaves), c, k)
-            return new, rec
+            return new, [jax.tree_util.tree_leaves(rec)[i] for i in self.rec_used]
 
         (new, _), vjp = jax.vjp(f, carry, self.differentiated())
         leaves, treedef = jax.tree_util.tree_flatten(vjp)
@@ -182,12 +186,14 @@ class _Packing:
         return out
 
 
-def _reverse(step, n_blocks, L, params, firsts, ct_carry, ct_recs):
+def _reverse(step, n_blocks, L, params, firsts, ct_carry, ct_recs, rec_used):
     """The pullback of ``blocks_vjp``: the blocks in reverse, each recomputed into the buffers
     (allocated here, once) and then run back over step by step."""
     carry_like = _index(firsts, 0)
-    rec_like = _index(ct_recs, 0)
-    sv = _StepVJP(step, params)
+    rec_leaves = jax.tree_util.tree_leaves(ct_recs)
+    if rec_used is None:
+        rec_used = [i for i, x in enumerate(rec_leaves) if _floating(x)]
+    sv = _StepVJP(step, params, list(rec_used))
     where, n_kept = sv.layout(carry_like)
     # One step's residuals: the invariant ones serve every step; the others give the buffers' shapes.
     _, probe, _ = sv(carry_like, jnp.int32(0))
@@ -218,14 +224,14 @@ def _reverse(step, n_blocks, L, params, firsts, ct_carry, ct_recs):
 
         with jax.named_scope("rematted_computation"):       # the loop's role, as JAX's remat names it
             _, bufs = jax.lax.fori_loop(0, L, record, (_index(firsts, kb), bufs))
-        ct_r = _floats(_index(ct_recs, kb))
+        ct_r = [rec_leaves[i][kb] for i in sv.rec_used]
 
         def back(jj, cc):
             i = L - 1 - jj
             ct_c, ct_p = cc
             rows = pack.values([jax.lax.dynamic_index_in_dim(b, i, 0, keepdims=False) for b in bufs])
             vjp = built["rebuild"]([x if w is None else rows[w] for w, x in zip(where, probe, strict=True)])
-            ct_rec = _cotangent(rec_like, [jnp.where(i == 0, r, jnp.zeros_like(r)) for r in ct_r])
+            ct_rec = [jnp.where(i == 0, r, jnp.zeros_like(r)) for r in ct_r]
             d_c, d_p = vjp((_cotangent(carry_like, ct_c), ct_rec))
             return _floats(d_c), [a + b for a, b in zip(ct_p, d_p, strict=True)]
 

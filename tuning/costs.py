@@ -100,19 +100,22 @@ def sample_costs(tuner: Tuner, base, theta, batch, mode: Optional[str] = None):
         out = sample_cost(cfg, par.to_gains(th), sc, tuner.objective)
         return out.J, out
 
+    fused_fn = None
     if mode is None:
         fn = lambda th, sc: one(th, sc)[1]  # noqa: E731
-    elif mode == "reverse" and cfg.remat:
-        # The rollout's explicit reverse pass (residual buffers kept from block to block and
-        # packed: docs/performance.md, "The residual buffers, owned"), chained through the gains.
-        def fn(th, sc):
-            gains, to_gains_vjp = jax.vjp(par.to_gains, th)
-            out, ct_gains = sample_cost_grad(cfg, gains, sc, tuner.objective)
-            return out, to_gains_vjp(ct_gains)[0]
     elif mode == "reverse":
         def fn(th, sc):
             (_, out), g = jax.value_and_grad(one, has_aux=True)(th, sc)
             return out, g
+
+        if cfg.remat:
+            # Groups by the fused engine: the rollout's explicit reverse pass (residual buffers
+            # kept from block to block, packed; docs/performance.md, "The residual buffers,
+            # owned"), chained through the gains. Under vmap it gained nothing.
+            def fused_fn(th, sc):
+                gains, to_gains_vjp = jax.vjp(par.to_gains, th)
+                out, ct_gains = sample_cost_grad(cfg, gains, sc, tuner.objective)
+                return out, to_gains_vjp(ct_gains)[0]
     else:
         def fn(th, sc):
             return one(th, sc)[1], jax.jacfwd(lambda t: one(t, sc)[0])(th)
@@ -126,7 +129,7 @@ def sample_costs(tuner: Tuner, base, theta, batch, mode: Optional[str] = None):
     else:
         steps = cfg.log_every if cfg.remat else cfg.n_steps
         size = jnp.dtype(batch.x0.vel_w.dtype).itemsize
-        local = functools.partial(_grouped, fn, steps, size)
+        local = functools.partial(_grouped, fn, fused_fn or fn, steps, size)
     n_dev = jax.device_count()
     if n_dev > 1 and ftcjax.batch_size(batch) % n_dev == 0:
         spec = PartitionSpec("samples")
@@ -169,12 +172,14 @@ def gradient_engine(group: int):
     return soa_vmap if group >= FUSED_GRADIENT_MIN_GROUP else jax.vmap
 
 
-def _grouped(fn, block_steps, itemsize, theta, batch):
-    """``fn`` (one sample's costs and gradient) over ``batch``, vectorised by ``gradient_engine``
-    in ``gradient_group``'s groups one after another (``ftcjax.batching.in_groups``)."""
+def _grouped(fn, fused_fn, block_steps, itemsize, theta, batch):
+    """One sample's costs and gradient over ``batch``, vectorised by ``gradient_engine`` in
+    ``gradient_group``'s groups one after another (``ftcjax.batching.in_groups``): ``fused_fn``
+    where the fused engine runs the groups, ``fn`` where vmap does (the same values to round-off)."""
     n = ftcjax.batch_size(batch)
     g = gradient_group(n, block_steps, itemsize)
-    vf = gradient_engine(g)(fn, in_axes=(None, 0))
+    engine = gradient_engine(g)
+    vf = engine(fused_fn if engine is soa_vmap else fn, in_axes=(None, 0))
     if g == n:
         return vf(theta, batch)
     return in_groups(lambda b: vf(theta, b), g, batch)

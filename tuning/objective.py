@@ -52,6 +52,8 @@ from typing import NamedTuple, Optional, Protocol, runtime_checkable
 
 import jax
 import jax.numpy as jnp
+import numpy as np
+from jax.extend import core as jcore
 
 import ftcjax
 from ftcjax.closed_loop import rollout_impl, rollout_vjp
@@ -205,22 +207,43 @@ def sample_cost(cfg, gains, scenario, objective: Objective = Objective()):
     return jax.tree_util.tree_map(lambda x: x[0], sc)
 
 
+def differentiated_leaves(f, tree) -> list:
+    """For each floating leaf of ``tree`` (shapes suffice), whether the gradient of the scalar
+    ``f(tree)`` can be nonzero there, read off the gradient's jaxpr: False where that gradient is
+    a constant zero (a leaf ``f`` does not read, or reads only through a test such as
+    ``isfinite``); True for other leaves, integer and boolean ones included."""
+    floating = [jnp.issubdtype(x.dtype, jnp.inexact) for x in jax.tree_util.tree_leaves(tree)]
+    closed = jax.make_jaxpr(jax.grad(f, allow_int=True))(tree)
+    made = {v: eqn for eqn in closed.jaxpr.eqns for v in eqn.outvars}
+
+    def zero(v):
+        if isinstance(v, jcore.Literal):
+            return not np.any(v.val)
+        eqn = made.get(v)
+        return eqn is not None and eqn.primitive.name in ("broadcast_in_dim", "convert_element_type") and \
+            all(zero(u) for u in eqn.invars)
+
+    return [not (fl and zero(v)) for fl, v in zip(floating, closed.jaxpr.outvars, strict=True)]
+
+
 def sample_cost_grad(cfg, gains, scenario, objective: Objective = Objective()):
     """(``sample_cost``'s SampleCosts, the gradient of its J with respect to the gains) by the
     rollout's explicit reverse pass over checkpointed blocks (``ftcjax.closed_loop.rollout_vjp``:
     the schedule of ``SimConfig.remat``, whose residual buffers the reverse pass owns), equal to
     ``jax.grad`` of ``sample_cost`` with ``cfg.remat`` to round-off."""
     cfg = resolved(cfg)
-    log, pullback = rollout_vjp(cfg, gains, scenario)
     add = lambda tree: jax.tree_util.tree_map(lambda x: x[None], tree)  # noqa: E731
 
     def costs(lg):
         sc = jax.tree_util.tree_map(lambda x: x[0], per_sample_cost(add(lg), add(scenario), cfg, objective)[0])
         return sc.J, sc
 
+    log, pullback = rollout_vjp(cfg, gains, scenario)
     J, costs_vjp, out = jax.vjp(costs, log, has_aux=True)
     (ct_log,) = costs_vjp(jnp.ones_like(J))
-    return out, pullback(ct_log)
+    # Only the Log leaves the cost reads get per-step derivatives (a diagnostic it ignores would
+    # otherwise be differentiated at every step, with a zero cotangent).
+    return out, pullback(ct_log, differentiated_leaves(lambda lg: costs(lg)[0], log))
 
 
 def batch_loss(cfg, gains, scenarios, objective: Objective = Objective()):
