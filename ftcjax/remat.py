@@ -69,13 +69,12 @@ def _forward(step, params, carry0, n_blocks, L, keep):
 def blocks_vjp(step, params, carry0, n_blocks: int, L: int):
     """``n_blocks`` blocks of ``L`` steps of ``step(params, carry, k) -> (carry, rec)`` (k the
     int32 step index): ((the final carry, the stacked records of each block's first step),
-    pullback). ``pullback(ct_carry, ct_recs)`` returns the cotangents of (params, carry0); integer
-    and boolean leaves take and give float0 cotangents. The forward pass keeps each block's first
-    carry; the pullback recomputes a block at a time into buffers it allocates once.
-
-    ``pullback(ct_carry, ct_recs, rec_used)``: rec_used, the indices of the record's floating
-    leaves whose cotangents may be nonzero (None: all); the others' cotangents are ignored, and
-    their derivatives neither stored nor run."""
+    pullback). ``pullback(ct_carry, ct_recs, rec_used=None)`` returns the cotangents of (params,
+    carry0); integer and boolean leaves take and give float0 cotangents. rec_used: the indices of
+    the record's floating leaves whose cotangents may be nonzero (None: all); the others'
+    cotangents are ignored, and their derivatives neither stored nor run. The forward pass keeps
+    each block's first carry; the pullback recomputes a block at a time into buffers it allocates
+    once."""
     carry, recs, firsts = _forward(step, params, carry0, n_blocks, L, keep=True)
 
     def pullback(ct_carry, ct_recs, rec_used=None):
@@ -85,9 +84,9 @@ def blocks_vjp(step, params, carry0, n_blocks: int, L: int):
 
 
 class _StepVJP:
-    """One step's derivative with respect to the carry and the parameters' floating leaves:
-    ``__call__`` gives (the carry after step k, the VJP's array
-    leaves, a function that rebuilds the VJP from them; ``jax.vjp``'s VJP is a pytree)."""
+    """One step's derivative with respect to the carry and the parameters' floating leaves, of the
+    carry and the record leaves ``rec_used``: ``__call__`` gives (the carry after step k, the VJP's
+    array leaves, a function that rebuilds the VJP from them; ``jax.vjp``'s VJP is a pytree)."""
 
     def __init__(self, step, params, rec_used):
         self.step, self.rec_used = step, rec_used
@@ -141,11 +140,11 @@ class _StepVJP:
 
 
 ROW_VALUES = 32
-"""The most residual values one buffer row holds. One step's ~400 kept residuals (float64, the
-benchmark's case) are written as ~15-20 rows of up to 32 values of one dtype, not one buffer each:
-the tuner's gradient took 0.82x (64 flights, fused engine), 0.87x (256, fused) and 0.90x (32,
-vmap) of JAX's checkpointed scan's time, against 0.97x, 0.95x and 1.19x with one buffer per
-residual (docs/performance.md, "The residual buffers, owned")."""
+"""The most residual values one buffer row holds: one step's ~400 kept residuals (float64, the
+benchmark's case) are written as ~15-20 rows of one dtype, not one buffer each. Against JAX's
+checkpointed scan, alternated in one process, one buffer per residual took 0.97x, 0.95x and 1.19x
+of its time (64 flights fused, 256 fused, 32 under vmap), rows of 32 0.82x, 0.87x and 0.90x, rows
+of 16 and 64 no better (docs/performance.md, "The residual buffers, owned")."""
 
 
 class _Packing:
