@@ -203,7 +203,9 @@ def _reverse(step, n_blocks, L, params, firsts, ct_carry, ct_recs, rec_used):
     pack = _Packing(kept_like)
     bufs0 = pack.buffers(L)
     ct_c0 = _floats(ct_carry)
-    ct_p0 = [jnp.zeros_like(x) for x in sv.differentiated()]
+    # zeros of the leaves' shapes, not zeros_like: a parameter may carry a sharding from outside
+    # the shard_map that runs this pullback
+    ct_p0 = [jnp.zeros(jnp.shape(x), jnp.result_type(x)) for x in sv.differentiated()]
     built = {}
 
     def one_block(j, c):
@@ -230,7 +232,7 @@ def _reverse(step, n_blocks, L, params, firsts, ct_carry, ct_recs, rec_used):
             ct_c, ct_p = cc
             rows = pack.values([jax.lax.dynamic_index_in_dim(b, i, 0, keepdims=False) for b in bufs])
             vjp = built["rebuild"]([x if w is None else rows[w] for w, x in zip(where, probe, strict=True)])
-            ct_rec = [jnp.where(i == 0, r, jnp.zeros_like(r)) for r in ct_r]
+            ct_rec = [jnp.where(i == 0, r, jnp.zeros(jnp.shape(r), r.dtype)) for r in ct_r]
             d_c, d_p = vjp((_cotangent(carry_like, ct_c), ct_rec))
             return _floats(d_c), [a + b for a, b in zip(ct_p, d_p, strict=True)]
 

@@ -369,3 +369,41 @@ def test_a_mixture_is_the_weighted_sum_of_its_families():
                       (dict(names=("x", "x")), "distinct")):
         with pytest.raises(ValueError, match=match):
             tuning.Mixture([a, b], **kw)
+
+
+TWO_DEVICE_FUSED_SCRIPT = r"""
+import json, os, sys
+import jax
+jax.config.update("jax_enable_x64", True)
+import jax.numpy as jnp, numpy as np
+sys.path.insert(0, os.getcwd())
+import ftcjax, tuning, tuning.costs
+from examples.pd_controller import PDGains
+from tests.test_tuning_pieces import PD_SIM, _pd_batch
+assert jax.device_count() == 2, jax.devices()
+tuner = tuning.Tuner(controller="pd_example", sim=PD_SIM, constraint=None)
+g = PDGains.default(jnp.float64)
+batch = jax.tree_util.tree_map(lambda x: jnp.concatenate([x, x]), _pd_batch())   # 4 flights, 2 per device
+theta = tuning.parametrization(tuner, g).to_theta(g)
+# The tuner's own placement: gains and theta replicated over the sample mesh (values from outside
+# the shard_map then carry that mesh's sharding into it).
+g, theta = jax.device_put((g, theta), jax.sharding.NamedSharding(ftcjax.sample_mesh(), jax.sharding.PartitionSpec()))
+run = lambda: jax.jit(lambda th, b: tuning.sample_costs(tuner, g, th, b, "reverse"))(theta, batch)
+sc0, G0 = run()                                   # groups of 2 rows: vmap, JAX's reverse mode
+tuning.costs.FUSED_GRADIENT_MIN_GROUP = 2         # now the fused engine and its explicit pullback
+sc1, G1 = run()
+J0, J1, G0, G1 = (np.asarray(x) for x in (sc0.J, sc1.J, G0, G1))
+print(json.dumps({"dJ": float(np.max(np.abs(J1 - J0) / np.abs(J0))), "dG": float(np.max(np.abs(G1 - G0))),
+                  "G": float(np.max(np.abs(G0))), "crashed": np.asarray(sc1.crashed).tolist()}))
+"""
+
+
+def test_the_fused_pullback_under_shard_map_on_two_devices_equals_the_vmapped_gradient():
+    """The tuner's gradient split over two host devices (``shard_map``), with the groups on each
+    device by the fused engine (its explicit pullback, ``ftcjax.remat``), equals the vmapped
+    gradient of JAX's reverse mode: J to 1e-12, G to 1e-12 of its largest entry (the two programs
+    round differently in the last bits; a 0.25 s hover without a sliding-mode term)."""
+    from conftest import run_on_two_devices  # noqa: PLC0415  (the script imports this module)
+    res = run_on_two_devices(TWO_DEVICE_FUSED_SCRIPT)
+    assert res["dJ"] < 1e-12 and res["dG"] <= 1e-12 * res["G"] and res["G"] > 0, res
+    assert res["crashed"] == [False, True, False, True], res

@@ -240,7 +240,7 @@ def sample_cost_grad(cfg, gains, scenario, objective: Objective = Objective()):
 
     log, pullback = rollout_vjp(cfg, gains, scenario)
     J, costs_vjp, out = jax.vjp(costs, log, has_aux=True)
-    (ct_log,) = costs_vjp(jnp.ones_like(J))
+    (ct_log,) = costs_vjp(jnp.ones(jnp.shape(J), J.dtype))
     # Only the Log leaves the cost reads get per-step derivatives (a diagnostic it ignores would
     # otherwise be differentiated at every step, with a zero cotangent).
     return out, pullback(ct_log, differentiated_leaves(lambda lg: costs(lg)[0], log))
