@@ -15,7 +15,7 @@ import ftcjax
 from ftcjax import remat
 from ftcjax.sampling import sample_scenarios
 from ftcjax.validation import canonical
-from tuning.objective import sample_cost, sample_cost_grad
+from tuning.objective import differentiated_leaves, sample_cost, sample_cost_grad
 
 
 def _toy_step(p, carry, k):
@@ -95,3 +95,19 @@ def test_the_tuners_gradient_equals_jax_reverse_mode_through_checkpointed_blocks
     assert scale > 0
     for a, b in zip(l1, l0, strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-10 * scale)
+
+
+def test_differentiated_leaves_marks_the_leaves_a_gradient_can_reach():
+    """``differentiated_leaves`` (which Log leaves the pullback differentiates): a leaf read only
+    through ``isfinite`` or not read at all has a constant-zero gradient (False); a leaf the value
+    depends on is True even where its gradient happens to be 0 at the point (x ** 2 at x = 0), and
+    an integer leaf is True (its cotangent is float0 either way, never dropped)."""
+    tree = {"used": jnp.zeros(3), "tested": jnp.ones(2), "unread": jnp.ones(4), "count": jnp.int32(3)}
+
+    def f(t):
+        return jnp.sum(t["used"] ** 2) + jnp.sum(jnp.isfinite(t["tested"])) + 0.0 * t["count"]
+
+    marks = differentiated_leaves(f, tree)
+    names = [jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_flatten_with_path(tree)[0]]
+    assert dict(zip(names, marks, strict=True)) == {"['count']": True, "['tested']": False, "['unread']": False,
+                                                     "['used']": True}
