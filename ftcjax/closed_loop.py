@@ -228,13 +228,12 @@ def rollout_impl(cfg: SimConfig, gains, sc: Scenario) -> Log:
     return r.replace(diverged=carry[0].diverged, invalid=carry[0].invalid)
 
 
-def _record_used(step, gains, carry0, log_used):
-    """The indices of a record row's floating leaves whose Log leaves ``log_used`` marks (a record
-    row has the Log's structure); None for all."""
+def _record_used(recs, log_used):
+    """The indices of the records' floating leaves whose Log leaves ``log_used`` marks (the
+    records have the Log's structure); None for all."""
     if log_used is None:
         return None
-    rec = jax.eval_shape(lambda c: step(gains, c, jnp.int32(0))[1], carry0)
-    leaves = jax.tree_util.tree_leaves(rec)
+    leaves = jax.tree_util.tree_leaves(recs)
     if len(leaves) != len(log_used):
         raise ValueError(f"log_used has {len(log_used)} entries for a Log of {len(leaves)} leaves")
     return [i for i, (x, u) in enumerate(zip(leaves, log_used, strict=True))
@@ -270,7 +269,7 @@ def rollout_vjp(cfg: SimConfig, gains, sc: Scenario):
 
     def pullback(ct_log, log_used=None):
         ct_recs, ct_carry, ct_g = assemble_vjp(ct_log)
-        ct_g_steps, ct_carry0 = blocks_pullback(ct_carry, ct_recs, _record_used(step, gains, carry0, log_used))
+        ct_g_steps, ct_carry0 = blocks_pullback(ct_carry, ct_recs, _record_used(recs, log_used))
         (ct_g_init,) = init_vjp(ct_carry0)
         return jax.tree_util.tree_map(lambda a, b, c: a if a.dtype == jax.dtypes.float0 else a + b + c,
                                       ct_g, ct_g_steps, ct_g_init)

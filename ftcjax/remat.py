@@ -22,7 +22,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.extend import core as jcore
+
+from .soa import depends_on_inputs
 
 __all__ = ["blocks_vjp"]
 
@@ -93,26 +94,16 @@ class _StepVJP:
         self.p_leaves, self.p_def = jax.tree_util.tree_flatten(params)
         self.diff = [i for i, x in enumerate(self.p_leaves) if _floating(x)]
 
-    def differentiated(self):
-        return [self.p_leaves[i] for i in self.diff]
-
-    def params_cotangent(self, cts):
-        """The parameters' cotangent tree: ``cts`` at the differentiated leaves, zeros elsewhere."""
-        out = [jnp.zeros(jnp.shape(x), jnp.result_type(x)) if _floating(x) else
-               np.zeros(jnp.shape(x), jax.dtypes.float0) for x in self.p_leaves]
-        for i, c in zip(self.diff, cts, strict=True):
-            out[i] = c
-        return jax.tree_util.tree_unflatten(self.p_def, out)
-
     def __call__(self, carry, k):
         def f(c, pd):
             leaves = list(self.p_leaves)
             for i, v in zip(self.diff, pd, strict=True):
                 leaves[i] = v
             new, rec = self.step(jax.tree_util.tree_unflatten(self.p_def, leaves), c, k)
-            return new, [jax.tree_util.tree_leaves(rec)[i] for i in self.rec_used]
+            rec_leaves = jax.tree_util.tree_leaves(rec)
+            return new, [rec_leaves[i] for i in self.rec_used]
 
-        (new, _), vjp = jax.vjp(f, carry, self.differentiated())
+        (new, _), vjp = jax.vjp(f, carry, [self.p_leaves[i] for i in self.diff])
         leaves, treedef = jax.tree_util.tree_flatten(vjp)
         arrays = [i for i, x in enumerate(leaves) if isinstance(x, jax.Array)]
 
@@ -129,13 +120,10 @@ class _StepVJP:
         depends on neither the carry nor k (the same at every step: JAX's scan hoists those too);
         a value that appears twice is kept once. Also the number of buffers."""
         closed = jax.make_jaxpr(lambda c, k: self(c, k)[1])(carry_like, jnp.int32(0))
-        dep = set(closed.jaxpr.invars)
-        for eqn in closed.jaxpr.eqns:
-            if any(not isinstance(v, jcore.Literal) and v in dep for v in eqn.invars):
-                dep.update(eqn.outvars)
+        dep = depends_on_inputs(closed.jaxpr)
         slots, where = {}, []
-        for v in closed.jaxpr.outvars:
-            where.append(None if isinstance(v, jcore.Literal) or v not in dep else slots.setdefault(v, len(slots)))
+        for v, d in zip(closed.jaxpr.outvars, dep, strict=True):
+            where.append(slots.setdefault(v, len(slots)) if d else None)
         return where, len(slots)
 
 
@@ -185,6 +173,15 @@ class _Packing:
         return out
 
 
+def _kept(where, values, n_kept):
+    """The per-step residuals among one step's ``values``, each once, in buffer order."""
+    kept = [None] * n_kept
+    for w, x in zip(where, values, strict=True):
+        if w is not None:
+            kept[w] = x
+    return kept
+
+
 def _reverse(step, n_blocks, L, params, firsts, ct_carry, ct_recs, rec_used):
     """The pullback of ``blocks_vjp``: the blocks in reverse, each recomputed into the buffers
     (allocated here, once) and then run back over step by step."""
@@ -196,16 +193,12 @@ def _reverse(step, n_blocks, L, params, firsts, ct_carry, ct_recs, rec_used):
     where, n_kept = sv.layout(carry_like)
     # One step's residuals: the invariant ones serve every step; the others give the buffers' shapes.
     _, probe, _ = sv(carry_like, jnp.int32(0))
-    kept_like = [None] * n_kept
-    for w, x in zip(where, probe, strict=True):
-        if w is not None:
-            kept_like[w] = x
-    pack = _Packing(kept_like)
+    pack = _Packing(_kept(where, probe, n_kept))
     bufs0 = pack.buffers(L)
     ct_c0 = _floats(ct_carry)
     # zeros of the leaves' shapes, not zeros_like: a parameter may carry a sharding from outside
     # the shard_map that runs this pullback
-    ct_p0 = [jnp.zeros(jnp.shape(x), jnp.result_type(x)) for x in sv.differentiated()]
+    ct_p0 = [jnp.zeros(jnp.shape(x), jnp.result_type(x)) for x in _floats(params)]
     built = {}
 
     def one_block(j, c):
@@ -216,11 +209,7 @@ def _reverse(step, n_blocks, L, params, firsts, ct_carry, ct_recs, rec_used):
         def record(i, cb):
             carry, bufs = cb
             new, values, built["rebuild"] = sv(carry, k0 + i)
-            kept = [None] * n_kept
-            for w, x in zip(where, values, strict=True):
-                if w is not None:
-                    kept[w] = x
-            rows = pack.rows(kept)
+            rows = pack.rows(_kept(where, values, n_kept))
             return new, [jax.lax.dynamic_update_index_in_dim(b, x, i, 0) for b, x in zip(bufs, rows, strict=True)]
 
         with jax.named_scope("rematted_computation"):       # the loop's role, as JAX's remat names it
@@ -241,4 +230,4 @@ def _reverse(step, n_blocks, L, params, firsts, ct_carry, ct_recs, rec_used):
         return ct_c, ct_p, bufs
 
     ct_c, ct_p, _ = jax.lax.fori_loop(0, n_blocks, one_block, (ct_c0, ct_p0, bufs0))
-    return sv.params_cotangent(ct_p), _cotangent(carry_like, ct_c)
+    return _cotangent(params, ct_p), _cotangent(carry_like, ct_c)

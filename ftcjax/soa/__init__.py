@@ -35,10 +35,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._evaluate import _eval_jaxpr
+from ._evaluate import _batched_vars, _eval_jaxpr
 from ._values import SPLIT_MAX, _const_value, _Ctx, _Dense, _whole
 
-__all__ = ["soa_vmap", "SPLIT_MAX"]
+__all__ = ["soa_vmap", "SPLIT_MAX", "depends_on_inputs"]
 
 
 def _run(jaxpr, B, leaves, batched, out_avals):
@@ -141,3 +141,10 @@ def _differentiable(jaxpr, B, batched, out_avals):
         return outs, tangents_out
 
     return run
+
+
+def depends_on_inputs(jaxpr) -> list:
+    """For each output of ``jaxpr``: whether it can depend on any of its inputs (not only on its
+    constants and literals); the dataflow pass that decides which values are batched, through
+    loops and branches."""
+    return _batched_vars(jaxpr, [True] * len(jaxpr.invars))
